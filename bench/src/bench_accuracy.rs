@@ -566,27 +566,35 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
             popts.min_quiet_s
         );
         println!(
-            "{:<28} {:>8} {:>10} {:>8} {:>8} {:>10}",
-            "profile", "horizon", "truth quiet", "precision", "recall", "announced"
+            "{:<28} {:>8} {:>10} {:>8} {:>8} {:>10} {:>8}",
+            "profile", "horizon", "truth quiet", "precision", "recall", "announced", "bound"
         );
         let mut worst2 = f64::INFINITY;
+        let mut bound2 = f64::INFINITY;
         for p in &profiles {
             let prof = crate::motion::Profile::load(p)
                 .map_err(|e| anyhow::anyhow!("{e}"))
                 .with_context(|| format!("loading {}", p.display()))?;
             for h in [1.0, 2.0, 3.0] {
                 let s = predictor_score(&prof, h, a.seed, popts);
+                // What no predictor can beat on this profile (crate::predictability).
+                let b = crate::predictability::precision_bound(p, h, &popts, a.seed)?;
                 println!(
-                    "{:<28} {:>6.1} s {:>9.1}% {:>8.3} {:>8.3} {:>10}",
+                    "{:<28} {:>6.1} s {:>9.1}% {:>8.3} {:>8.3} {:>10} {:>8}",
                     prof.name(),
                     h,
                     100.0 * s.truth_quiet_fraction,
                     s.precision,
                     s.recall,
-                    s.announced
+                    s.announced,
+                    b.map(|b| format!("{:.3}", b.bound))
+                        .unwrap_or_else(|| "-".into())
                 );
                 if h == 2.0 && s.announced > 0 {
                     worst2 = worst2.min(s.precision);
+                    if let Some(b) = b {
+                        bound2 = bound2.min(b.bound);
+                    }
                 }
             }
         }
@@ -595,6 +603,12 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
                 "[{}] quiescent-window precision at 2 s ≥ 0.8 on every profile (worst {worst2:.3})",
                 if worst2 >= 0.8 { "PASS" } else { "FAIL" }
             );
+            if bound2 < 0.8 {
+                println!(
+                    "       no predictor can reach 0.8 there: the bound (forecast-error trajectories that are \
+                     themselves quiescent, Anderson's inequality; docs/fusion.md) is {bound2:.3}"
+                );
+            }
         } else {
             println!("[FAIL] no quiescent window announced at 2 s");
         }

@@ -11,6 +11,7 @@ pub mod camera;
 pub mod camera_file;
 pub mod daemon;
 pub mod logging;
+pub mod predictability;
 pub mod probe;
 pub mod profile_cmd;
 pub mod progress;
