@@ -318,7 +318,9 @@ class Peer:
                 rot_want = att * rot_body
                 # Both ends' clock estimates err by up to half a round trip; the vehicle moves at
                 # ~1.6 m/s, so on a loaded host (slow early round trips) allow for that motion.
-                rtt = min((r for r, _ in self.offsets), default=0.01)
+                # The bridge's estimate rests on ITS round trips, which we cannot see: bound them
+                # by the slowest of ours (same host, same load), not the fastest.
+                rtt = max((r for r, _ in self.offsets), default=0.01)
                 tol, qtol = 0.005 + 1.6 * rtt, 2e-3
             got = np.array([m.x, m.y, m.z])
             q_wire = m.q

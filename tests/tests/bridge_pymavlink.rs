@@ -9,25 +9,12 @@ use crhf_bridge::{
     Bridge, BridgeConfig, BridgeStats, Degradation, MonotonicClock, MountConfig, Profile,
     SubmitOutcome, TargetEstimate,
 };
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc::{self, Receiver};
+use crhf_tests::{
+    json_number, peer_script, peer_tag_in_camera as tag_in_camera, python_ready, PythonPeer,
+};
+use nalgebra::Isometry3;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-
-/// The tag trajectory shared with tests/peers/autopilot.py (`tag_in_camera`).
-fn tag_in_camera(t: f64) -> Isometry3<f64> {
-    let p = Translation3::new(
-        0.15 + 0.10 * (1.3 * t).sin(),
-        -0.10 + 0.08 * (0.9 * t).cos(),
-        2.50 + 0.30 * (0.5 * t).sin(),
-    );
-    // R = Rz(yaw)·Ry(pitch)·Rx(roll), SPEC §3.
-    let q = UnitQuaternion::from_euler_angles(-0.05, 0.1 * t.sin(), 0.4 + 0.2 * t);
-    Isometry3::from_parts(p, q)
-}
 
 /// A pose no correct message may carry: if any invalid/stale/degraded estimate leaks,
 /// the peer sees geometry off its trajectory and fails.
@@ -35,121 +22,11 @@ fn poison() -> Isometry3<f64> {
     Isometry3::translation(3.0, -2.0, 1.0)
 }
 
-fn python() -> String {
-    std::env::var("CRHF_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-/// True when the Python peer can run; panics (test fails) when it cannot, unless
-/// CRHF_SKIP_PY=1 asks for an explicit skip.
-fn python_ready(test: &str) -> bool {
-    let probe = Command::new(python())
-        .args(["-c", "import pymavlink, numpy, scipy"])
-        .env("MAVLINK20", "1")
-        .output();
-    let why = match probe {
-        Ok(o) if o.status.success() => return true,
-        Ok(o) => format!(
-            "python3 lacks pymavlink/numpy/scipy: {}",
-            String::from_utf8_lossy(&o.stderr).trim()
-        ),
-        Err(e) => format!("cannot run {}: {e}", python()),
-    };
-    if std::env::var("CRHF_SKIP_PY").as_deref() == Ok("1") {
-        println!("SKIPPED {test}: {why} (CRHF_SKIP_PY=1)");
-        false
-    } else {
-        panic!(
-            "{why}. Install with `bash scripts/setup.sh --python`, or set CRHF_SKIP_PY=1 to skip"
-        );
-    }
-}
-
-struct Peer {
-    child: Child,
-    lines: Receiver<String>,
-    seen: Vec<String>,
-}
-
-impl Peer {
-    fn spawn(args: &[String]) -> Peer {
-        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("peers/autopilot.py");
-        let mut child = Command::new(python())
-            .arg(&script)
-            .args(args)
-            .env("MAVLINK20", "1")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn the pymavlink peer");
-        let out = child.stdout.take().expect("peer stdout");
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(out).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Peer {
-            child,
-            lines: rx,
-            seen: Vec::new(),
-        }
-    }
-
-    fn drain(&mut self) {
-        while let Ok(l) = self.lines.try_recv() {
-            println!("peer: {l}");
-            self.seen.push(l);
-        }
-    }
-
-    /// The `PORT n` line the listening peer prints first.
-    fn port(&mut self) -> u16 {
-        let deadline = Instant::now() + Duration::from_secs(20);
-        while Instant::now() < deadline {
-            if let Ok(l) = self.lines.recv_timeout(Duration::from_millis(100)) {
-                println!("peer: {l}");
-                if let Some(p) = l.strip_prefix("PORT ") {
-                    return p.trim().parse().expect("port number");
-                }
-                self.seen.push(l);
-            }
-            if let Ok(Some(st)) = self.child.try_wait() {
-                self.drain();
-                panic!("peer exited early ({st}): {:?}", self.seen);
-            }
-        }
-        panic!("peer printed no PORT line");
-    }
-
-    fn result(&self) -> Option<&str> {
-        self.seen.iter().find_map(|l| l.strip_prefix("RESULT "))
-    }
-}
-
-impl Drop for Peer {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
 fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0")
         .and_then(|s| s.local_addr())
         .expect("bind an ephemeral port")
         .port()
-}
-
-/// A number field from the peer's RESULT json (flat object, no nesting needed).
-fn json_number(json: &str, key: &str) -> Option<f64> {
-    let at = json.find(&format!("\"{key}\":"))? + key.len() + 3;
-    let rest = json[at..].trim_start();
-    let end = rest.find([',', '}']).unwrap_or(rest.len());
-    rest[..end].trim().parse().ok()
 }
 
 struct Scenario {
@@ -249,9 +126,12 @@ fn run(s: Scenario) -> Outcome {
         let port = free_udp_port();
         let bridge = Feed::open(&format!("udpin:127.0.0.1:{port}"), cfg, s.via_target_stream);
         args.extend(["--connect".into(), port.to_string()]);
-        (Peer::spawn(&args), bridge)
+        (
+            PythonPeer::spawn(&peer_script("autopilot.py"), &args),
+            bridge,
+        )
     } else {
-        let mut peer = Peer::spawn(&args);
+        let mut peer = PythonPeer::spawn(&peer_script("autopilot.py"), &args);
         let port = peer.port();
         let bridge = Feed::open(
             &format!("udpout:127.0.0.1:{port}"),
@@ -266,7 +146,7 @@ fn run(s: Scenario) -> Outcome {
     let deadline = Instant::now() + Duration::from_secs(40);
     let mut k: u64 = 0;
     let status = loop {
-        if let Some(st) = peer.child.try_wait().expect("peer wait") {
+        if let Some(st) = peer.child().try_wait().expect("peer wait") {
             break st;
         }
         assert!(Instant::now() < deadline, "peer did not finish in time");
@@ -323,7 +203,7 @@ fn run(s: Scenario) -> Outcome {
         "the pymavlink peer rejected the bridge's output ({status}): {:#?}",
         peer.seen
     );
-    let result = peer.result().expect("RESULT line").to_string();
+    let result = peer.line("RESULT ").expect("RESULT line").to_string();
     Outcome {
         stats,
         result,
@@ -370,7 +250,10 @@ fn common_checks(o: &Outcome) {
 
 #[test]
 fn ardupilot_profile_over_udpout_with_a_pitched_offset_camera() {
-    if !python_ready("ardupilot_profile_over_udpout_with_a_pitched_offset_camera") {
+    if !python_ready(
+        "ardupilot_profile_over_udpout_with_a_pitched_offset_camera",
+        "pymavlink, numpy, scipy",
+    ) {
         return;
     }
     let o = run(Scenario {
@@ -388,7 +271,10 @@ fn ardupilot_profile_over_udpout_with_a_pitched_offset_camera() {
 
 #[test]
 fn px4_profile_over_udpin_waits_for_vehicle_state() {
-    if !python_ready("px4_profile_over_udpin_waits_for_vehicle_state") {
+    if !python_ready(
+        "px4_profile_over_udpin_waits_for_vehicle_state",
+        "pymavlink, numpy, scipy",
+    ) {
         return;
     }
     let o = run(Scenario {
@@ -418,7 +304,10 @@ fn px4_profile_over_udpin_waits_for_vehicle_state() {
 
 #[test]
 fn px4_vte_profile_sends_target_relative_with_attitude_and_std() {
-    if !python_ready("px4_vte_profile_sends_target_relative_with_attitude_and_std") {
+    if !python_ready(
+        "px4_vte_profile_sends_target_relative_with_attitude_and_std",
+        "pymavlink, numpy, scipy",
+    ) {
         return;
     }
     let o = run(Scenario {
@@ -436,7 +325,10 @@ fn px4_vte_profile_sends_target_relative_with_attitude_and_std() {
 
 #[test]
 fn target_stream_replay_path_feeds_ardupilot_over_udpin() {
-    if !python_ready("target_stream_replay_path_feeds_ardupilot_over_udpin") {
+    if !python_ready(
+        "target_stream_replay_path_feeds_ardupilot_over_udpin",
+        "pymavlink, numpy, scipy",
+    ) {
         return;
     }
     let o = run(Scenario {

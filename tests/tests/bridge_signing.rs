@@ -10,11 +10,11 @@
 use crhf_bridge::{
     Bridge, BridgeConfig, BridgeError, MonotonicClock, MountConfig, Profile, TargetEstimate,
 };
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-use std::io::{BufRead, BufReader};
+use crhf_tests::{
+    json_number, peer_script, peer_tag_in_camera as tag_in_camera, python_ready, PythonPeer,
+};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::mpsc::{self, Receiver};
+use std::process::ExitStatus;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -22,44 +22,6 @@ const SYSID: u8 = 42;
 const TAG_SIZE_M: f64 = 0.3;
 const POS_STD_CAM: [f64; 3] = [0.01, 0.02, 0.03];
 const YAW_STD: f64 = 0.05;
-
-/// The tag trajectory shared with tests/peers/autopilot.py (`tag_in_camera`).
-fn tag_in_camera(t: f64) -> Isometry3<f64> {
-    let p = Translation3::new(
-        0.15 + 0.10 * (1.3 * t).sin(),
-        -0.10 + 0.08 * (0.9 * t).cos(),
-        2.50 + 0.30 * (0.5 * t).sin(),
-    );
-    let q = UnitQuaternion::from_euler_angles(-0.05, 0.1 * t.sin(), 0.4 + 0.2 * t);
-    Isometry3::from_parts(p, q)
-}
-
-fn python() -> String {
-    std::env::var("CRHF_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-fn python_ready(test: &str) -> bool {
-    let probe = Command::new(python())
-        .args(["-c", "import pymavlink, numpy, scipy"])
-        .env("MAVLINK20", "1")
-        .output();
-    let why = match probe {
-        Ok(o) if o.status.success() => return true,
-        Ok(o) => format!(
-            "python3 lacks pymavlink/numpy/scipy: {}",
-            String::from_utf8_lossy(&o.stderr).trim()
-        ),
-        Err(e) => format!("cannot run {}: {e}", python()),
-    };
-    if std::env::var("CRHF_SKIP_PY").as_deref() == Ok("1") {
-        println!("SKIPPED {test}: {why} (CRHF_SKIP_PY=1)");
-        false
-    } else {
-        panic!(
-            "{why}. Install with `bash scripts/setup.sh --python`, or set CRHF_SKIP_PY=1 to skip"
-        );
-    }
-}
 
 /// A private temporary directory holding key files, removed on drop.
 struct KeyDir(PathBuf);
@@ -98,98 +60,24 @@ fn random_key() -> Vec<u8> {
     k
 }
 
-struct Peer {
-    child: Child,
-    lines: Receiver<String>,
-    seen: Vec<String>,
-}
-
-impl Peer {
-    fn spawn(key: &Path) -> Peer {
-        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("peers/signed_autopilot.py");
-        let mut args: Vec<String> = vec![
-            script.display().to_string(),
-            "--profile".into(),
-            "px4".into(),
-            "--key-file".into(),
-            key.display().to_string(),
-            "--sysid".into(),
-            SYSID.to_string(),
-            "--tag-size".into(),
-            TAG_SIZE_M.to_string(),
-            "--yaw-std".into(),
-            YAW_STD.to_string(),
-            "--pos-std-cam".into(),
-        ];
-        args.extend(POS_STD_CAM.iter().map(|v| v.to_string()));
-        args.extend(["--mount-offset-m", "0.05", "0.02", "0.10"].map(String::from));
-        let mut child = Command::new(python())
-            .args(&args)
-            .env("MAVLINK20", "1")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn the pymavlink peer");
-        let out = child.stdout.take().expect("peer stdout");
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(out).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Peer {
-            child,
-            lines: rx,
-            seen: Vec::new(),
-        }
-    }
-
-    fn drain(&mut self) {
-        while let Ok(l) = self.lines.try_recv() {
-            println!("peer: {l}");
-            self.seen.push(l);
-        }
-    }
-
-    fn port(&mut self) -> u16 {
-        let deadline = Instant::now() + Duration::from_secs(20);
-        while Instant::now() < deadline {
-            if let Ok(l) = self.lines.recv_timeout(Duration::from_millis(100)) {
-                println!("peer: {l}");
-                if let Some(p) = l.strip_prefix("PORT ") {
-                    return p.trim().parse().expect("port number");
-                }
-                self.seen.push(l);
-            }
-            if let Ok(Some(st)) = self.child.try_wait() {
-                self.drain();
-                panic!("peer exited early ({st}): {:?}", self.seen);
-            }
-        }
-        panic!("peer printed no PORT line");
-    }
-
-    fn line(&self, prefix: &str) -> Option<&str> {
-        self.seen.iter().find_map(|l| l.strip_prefix(prefix))
-    }
-}
-
-impl Drop for Peer {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
-fn json_number(json: &str, key: &str) -> Option<f64> {
-    let at = json.find(&format!("\"{key}\":"))? + key.len() + 3;
-    let rest = json[at..].trim_start();
-    let end = rest.find([',', '}']).unwrap_or(rest.len());
-    rest[..end].trim().parse().ok()
+/// The signing pymavlink autopilot (tests/peers/signed_autopilot.py) for `key`.
+fn spawn_peer(key: &Path) -> PythonPeer {
+    let mut args: Vec<String> = vec![
+        "--profile".into(),
+        "px4".into(),
+        "--key-file".into(),
+        key.display().to_string(),
+        "--sysid".into(),
+        SYSID.to_string(),
+        "--tag-size".into(),
+        TAG_SIZE_M.to_string(),
+        "--yaw-std".into(),
+        YAW_STD.to_string(),
+        "--pos-std-cam".into(),
+    ];
+    args.extend(POS_STD_CAM.iter().map(|v| v.to_string()));
+    args.extend(["--mount-offset-m", "0.05", "0.02", "0.10"].map(String::from));
+    PythonPeer::spawn(&peer_script("signed_autopilot.py"), &args)
 }
 
 fn config(key: Option<PathBuf>) -> BridgeConfig {
@@ -208,10 +96,10 @@ fn config(key: Option<PathBuf>) -> BridgeConfig {
 }
 
 /// Feed targets until the peer exits; returns its exit status.
-fn feed(peer: &mut Peer, bridge: &Bridge, limit: Duration) -> ExitStatus {
+fn feed(peer: &mut PythonPeer, bridge: &Bridge, limit: Duration) -> ExitStatus {
     let deadline = Instant::now() + limit;
     loop {
-        if let Some(st) = peer.child.try_wait().expect("peer wait") {
+        if let Some(st) = peer.child().try_wait().expect("peer wait") {
             return st;
         }
         assert!(Instant::now() < deadline, "peer did not finish in time");
@@ -270,13 +158,15 @@ fn key_files_open_to_group_or_others_or_malformed_are_refused_with_the_reason() 
 
 #[test]
 fn signed_px4_feed_survives_unsigned_foreign_key_replayed_and_stranger_traffic() {
-    if !python_ready("signed_px4_feed_survives_unsigned_foreign_key_replayed_and_stranger_traffic")
-    {
+    if !python_ready(
+        "signed_px4_feed_survives_unsigned_foreign_key_replayed_and_stranger_traffic",
+        "pymavlink, numpy, scipy",
+    ) {
         return;
     }
     let dir = KeyDir::new("feed");
     let key = dir.write("autopilot.key", &random_key(), 0o600);
-    let mut peer = Peer::spawn(&key);
+    let mut peer = spawn_peer(&key);
     let port = peer.port();
     let bridge = Bridge::connect(
         &format!("udpout:127.0.0.1:{port}"),
@@ -344,13 +234,16 @@ fn signed_px4_feed_survives_unsigned_foreign_key_replayed_and_stranger_traffic()
 
 #[test]
 fn an_unsigned_bridge_is_rejected_by_the_signing_peer() {
-    if !python_ready("an_unsigned_bridge_is_rejected_by_the_signing_peer") {
+    if !python_ready(
+        "an_unsigned_bridge_is_rejected_by_the_signing_peer",
+        "pymavlink, numpy, scipy",
+    ) {
         return;
     }
     // The other direction of the same check: the peer really verifies what it gets.
     let dir = KeyDir::new("unsigned");
     let key = dir.write("autopilot.key", &random_key(), 0o600);
-    let mut peer = Peer::spawn(&key);
+    let mut peer = spawn_peer(&key);
     let port = peer.port();
     let bridge = Bridge::connect(
         &format!("udpout:127.0.0.1:{port}"),
@@ -362,7 +255,7 @@ fn an_unsigned_bridge_is_rejected_by_the_signing_peer() {
     // but sends unsigned ones, which the peer must refuse.
     let deadline = Instant::now() + Duration::from_secs(20);
     let status = loop {
-        if let Some(st) = peer.child.try_wait().expect("peer wait") {
+        if let Some(st) = peer.child().try_wait().expect("peer wait") {
             break st;
         }
         assert!(Instant::now() < deadline, "peer did not finish in time");

@@ -10,30 +10,13 @@ use crhf_bench::synth_camera::{write_camera_calibration_run, CameraSynthOptions}
 use crhf_estimator::camera::CameraModel;
 use crhf_estimator::chessboard::BoardRejection;
 use crhf_estimator::zhang::CalibrationOptions;
+use crhf_tests::{python, python_ready};
 use std::path::Path;
 use std::process::Command;
 
-fn python() -> String {
-    std::env::var("CRHF_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-/// True when OpenCV can run; the test fails when it cannot, unless CRHF_SKIP_PY=1 asks for an
-/// explicit skip (printed, never counted as a pass of the comparison).
+/// True when OpenCV can run (see `python_ready`: fails unless CRHF_SKIP_PY=1 skips explicitly).
 fn opencv_ready() -> bool {
-    let probe = Command::new(python())
-        .args(["-c", "import cv2, numpy"])
-        .output();
-    let why = match probe {
-        Ok(o) if o.status.success() => return true,
-        Ok(o) => String::from_utf8_lossy(&o.stderr).trim().to_string(),
-        Err(e) => format!("cannot run {}: {e}", python()),
-    };
-    if std::env::var("CRHF_SKIP_PY").as_deref() == Ok("1") {
-        println!("SKIPPED OpenCV comparison: {why} (CRHF_SKIP_PY=1)");
-        false
-    } else {
-        panic!("python3 lacks cv2/numpy ({why}); run `bash scripts/setup.sh --python`");
-    }
+    python_ready("OpenCV comparison", "cv2, numpy")
 }
 
 /// OpenCV's intrinsics and RMS on the run, from the peer script's JSON line.

@@ -8,36 +8,21 @@ use crhf_bench::replay_stream::{replay_and_stream, StreamArgs};
 use crhf_bench::rundir::{read_poses, read_truth};
 use crhf_bench::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
 use crhf_hw_mocks::world::RisingCamera;
+use crhf_tests::{json_number, python, python_ready};
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
-fn python() -> String {
-    std::env::var("CRHF_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
 fn num(line: &str, key: &str) -> f64 {
-    let k = format!("\"{key}\": ");
-    let at = line.find(&k).unwrap_or_else(|| panic!("{key} in {line}")) + k.len();
-    line[at..]
-        .split([',', '}'])
-        .next()
-        .unwrap()
-        .trim()
-        .parse()
-        .unwrap()
+    json_number(line, key).unwrap_or_else(|| panic!("{key} in {line}"))
 }
 
 #[test]
 fn replayed_flight_reaches_a_pymavlink_autopilot_as_the_daemon_would_send_it() {
-    let probe = Command::new(python())
-        .args(["-c", "import pymavlink"])
-        .output();
-    if !probe.is_ok_and(|o| o.status.success()) {
-        if std::env::var("CRHF_SKIP_PY").as_deref() == Ok("1") {
-            println!("SKIPPED: python3 lacks pymavlink (CRHF_SKIP_PY=1)");
-            return;
-        }
-        panic!("python3 lacks pymavlink; run `bash scripts/setup.sh --python`");
+    if !python_ready(
+        "replayed_flight_reaches_a_pymavlink_autopilot_as_the_daemon_would_send_it",
+        "pymavlink",
+    ) {
+        return;
     }
     let dir = tempfile::tempdir().unwrap();
     let scene = SceneArgs::default();
