@@ -23,6 +23,7 @@ pub mod sim;
 pub mod synth;
 pub mod synth_camera;
 pub mod target_stream;
+pub mod validate;
 
 /// Exit codes that mean something (sysexits.h where one fits).
 pub mod exit {
@@ -32,11 +33,16 @@ pub mod exit {
     pub const UNAVAILABLE: u8 = 69;
     /// Any other failure.
     pub const FAILURE: u8 = 1;
+    /// `crhf validate` ran and the calibration FAILED its tolerances (an axis or coverage).
+    pub const VALIDATION_FAILED: u8 = 3;
 }
 
 /// Map an error chain to a process exit code.
 pub fn exit_code_for(e: &anyhow::Error) -> u8 {
     for cause in e.chain() {
+        if cause.downcast_ref::<validate::ValidationFailed>().is_some() {
+            return exit::VALIDATION_FAILED;
+        }
         if cause.downcast_ref::<rundir::RunDirError>().is_some() {
             return exit::DATA_ERR;
         }

@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 use crhf_bench::{
     calibrate_camera, calibrate_tof, daemon, probe, profile_cmd, replay, report, sim, synth,
+    validate,
 };
 use std::process::ExitCode;
 
@@ -33,6 +34,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Accuracy table (paper's Table 5 layout) for a run with truth.
     Report(report::ReportArgs),
+    /// Fly a profile, score against FK truth, PASS/FAIL per axis against `[validate]` (exit 3 on FAIL).
+    Validate(validate::ValidateArgs),
     /// Check a device on the bench.
     #[command(subcommand)]
     Probe(probe::ProbeCmd),
@@ -63,6 +66,7 @@ fn main() -> ExitCode {
         Command::Calibrate(CalibrateCmd::Tof(a)) => calibrate_tof::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Report(a) => report::run(a),
+        Command::Validate(a) => validate::run(a),
         Command::Probe(c) => probe::run(c),
         Command::Profile(c) => profile_cmd::run(c),
         Command::Bench(c) => crhf_bench::benchmarks::run(c),

@@ -320,6 +320,22 @@ pub async fn fly_live(
     calib_path: &Path,
     flight_dir: &Path,
 ) -> anyhow::Result<(DaemonReport, Option<u64>)> {
+    fly_live_with(
+        args,
+        calib_path,
+        flight_dir,
+        crhf_estimator::frame::EstimatorOptions::default(),
+    )
+    .await
+}
+
+/// [`fly_live`] with the estimator options of a bench config (`crhf validate` on a `[sim]` bench).
+pub async fn fly_live_with(
+    args: &SimArgs,
+    calib_path: &Path,
+    flight_dir: &Path,
+    opts: crhf_estimator::frame::EstimatorOptions,
+) -> anyhow::Result<(DaemonReport, Option<u64>)> {
     let stewart = crate::probe::load_platform(None)?;
     let profile = load_profile(args.profile.as_deref())?;
     crate::motion::check_profile(&profile, &stewart, crate::motion::check::CHECK_HZ)
@@ -414,7 +430,7 @@ pub async fn fly_live(
         calib,
         calib_file: Some(calib_file),
         tag,
-        opts: crhf_estimator::frame::EstimatorOptions::default(),
+        opts,
         mavlink: Some(mav),
         profile: Some(profile),
         command_rate_hz: 50.0,

@@ -17,8 +17,9 @@ pub struct DaemonConfig {
     /// The tag to track; default: calib.toml's `[tag]`.
     #[serde(default)]
     pub tag: Option<TagSection>,
-    /// The camera.
-    pub camera: CameraConfig,
+    /// The camera (absent with `[sim]`).
+    #[serde(default)]
+    pub camera: Option<CameraConfig>,
     /// ToF sensors, in rig order (sensor 1 first).
     #[serde(default)]
     pub tof: Vec<TofEntry>,
@@ -40,6 +41,12 @@ pub struct DaemonConfig {
     /// Stop after this many seconds (default: run until Ctrl-C / SIGTERM).
     #[serde(default)]
     pub duration_s: Option<f64>,
+    /// `crhf validate` tolerances (docs/calibration.md §4).
+    #[serde(default)]
+    pub validate: Option<crate::validate::ValidateConfig>,
+    /// The mocked bench instead of `[camera]`, `[[tof]]` and `[stewart]` (docs/bench-sim.toml).
+    #[serde(default)]
+    pub sim: Option<crate::validate::SimBenchConfig>,
 }
 
 /// `[camera]`.
@@ -200,6 +207,9 @@ impl DaemonConfig {
         if let Some(d) = &mut c.record.dir {
             fix(d);
         }
+        if let Some(p) = c.sim.as_mut().and_then(|s| s.profile.as_mut()) {
+            fix(p);
+        }
         c.validate(path)?;
         Ok(c)
     }
@@ -211,7 +221,39 @@ impl DaemonConfig {
             s.parse::<Address>()
                 .map_err(|e| bad(file, key, e.to_string()))
         };
-        match addr("camera.address", &self.camera.address)? {
+        if let Some(v) = &self.validate {
+            v.check()
+                .map_err(|(k, m)| bad(file, &format!("validate.{k}"), m))?;
+        }
+        if let Some(sim) = &self.sim {
+            sim.check()
+                .map_err(|(k, m)| bad(file, &format!("sim.{k}"), m))?;
+            for (present, key) in [
+                (self.camera.is_some(), "camera"),
+                (!self.tof.is_empty(), "tof"),
+                (self.stewart.is_some(), "stewart"),
+            ] {
+                if present {
+                    return Err(bad(
+                        file,
+                        key,
+                        "not with [sim]: the mocked bench brings its own camera, ToF sensors and Stewart controller",
+                    ));
+                }
+            }
+        }
+        let camera = match (&self.camera, &self.sim) {
+            (Some(c), _) => c,
+            (None, Some(_)) => return self.validate_outputs(file),
+            (None, None) => {
+                return Err(bad(
+                    file,
+                    "camera",
+                    "missing [camera] (or a [sim] section for the mocked bench)",
+                ))
+            }
+        };
+        match addr("camera.address", &camera.address)? {
             Address::V4l2 { .. } | Address::Replay { .. } => {}
             other => {
                 return Err(bad(
@@ -221,14 +263,14 @@ impl DaemonConfig {
                 ))
             }
         }
-        if self.camera.width == 0 || self.camera.height == 0 {
+        if camera.width == 0 || camera.height == 0 {
             return Err(bad(
                 file,
                 "camera.width",
                 "width and height must be positive",
             ));
         }
-        if self.camera.rate_hz == 0 {
+        if camera.rate_hz == 0 {
             return Err(bad(file, "camera.rate_hz", "must be positive"));
         }
         if self.tof.len() > 4 {
@@ -270,6 +312,16 @@ impl DaemonConfig {
                 ));
             }
         }
+        self.validate_outputs(file)
+    }
+
+    /// Checks of the sections every bench has (real or `[sim]`): MAVLink, status, duration, estimator.
+    fn validate_outputs(&self, file: &Path) -> Result<(), RunDirError> {
+        use crhf_bridge::address::Address;
+        let addr = |key: &str, s: &str| -> Result<Address, RunDirError> {
+            s.parse::<Address>()
+                .map_err(|e| bad(file, key, e.to_string()))
+        };
         if let Some(m) = &self.mavlink {
             let a = m.address.as_deref().ok_or_else(|| {
                 bad(
@@ -333,7 +385,7 @@ dir = "runs/x"
     fn the_example_shape_loads_and_paths_resolve_next_to_it() {
         let c = load(GOOD).unwrap();
         assert!(c.calib.ends_with("calib.toml") && c.calib.is_absolute());
-        assert_eq!(c.camera.format, CameraFormat::Grey);
+        assert_eq!(c.camera.as_ref().unwrap().format, CameraFormat::Grey);
         assert_eq!(c.tof[0].unit, "mm");
         assert_eq!(c.record.frames_every, 1);
     }

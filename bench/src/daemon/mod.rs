@@ -132,7 +132,10 @@ async fn open_camera(
     cfg: &DaemonConfig,
     clock: SharedClock,
 ) -> anyhow::Result<Box<dyn crate::devices::FrameSource>> {
-    let c = &cfg.camera;
+    let c = cfg
+        .camera
+        .as_ref()
+        .context("no [camera] in the config (a [sim] bench runs under `crhf validate`)")?;
     match c.address.parse::<Address>()? {
         Address::Replay { path } => {
             let run = crate::rundir::RunDir::open(std::path::Path::new(&path))?;
@@ -166,17 +169,32 @@ async fn open_camera(
 /// Run `crhf run`.
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let cfg = DaemonConfig::load(&args.config)?;
-    runtime()?.block_on(run_config(cfg, args.duration))
+    if cfg.sim.is_some() {
+        anyhow::bail!(
+            "{}: a [sim] bench is flown by `crhf validate --config` (or use `crhf sim`)",
+            args.config.display()
+        );
+    }
+    let report = runtime()?.block_on(run_config(cfg, args.duration, false))?;
+    print!("{report}");
+    Ok(())
 }
 
-async fn run_config(cfg: DaemonConfig, duration: Option<f64>) -> anyhow::Result<()> {
+/// The daemon on the devices of `cfg` (not `[sim]`); with `end_with_profile` it stops once the
+/// profile has been flown (`crhf validate`).
+pub async fn run_config(
+    cfg: DaemonConfig,
+    duration: Option<f64>,
+    end_with_profile: bool,
+) -> anyhow::Result<pipeline::DaemonReport> {
     let calib_file = CalibFile::load(&cfg.calib)?;
     let calib = calib_file.calibration();
-    if (calib.camera.width, calib.camera.height) != (cfg.camera.width, cfg.camera.height) {
+    let camera = cfg.camera.as_ref().context("no [camera] in the config")?;
+    if (calib.camera.width, calib.camera.height) != (camera.width, camera.height) {
         anyhow::bail!(
             "camera.width/height {}x{} do not match {} ({}x{})",
-            cfg.camera.width,
-            cfg.camera.height,
+            camera.width,
+            camera.height,
             cfg.calib.display(),
             calib.camera.width,
             calib.camera.height
@@ -262,7 +280,7 @@ async fn run_config(cfg: DaemonConfig, duration: Option<f64>) -> anyhow::Result<
     let meta = run_meta(
         &calib_file,
         &tag,
-        format!("crhf run --config ({})", cfg.camera.address),
+        format!("crhf run --config ({})", camera.address),
     );
     let _ = CameraSection::from_model(&calib.camera);
     let pcfg = PipelineConfig {
@@ -278,11 +296,11 @@ async fn run_config(cfg: DaemonConfig, duration: Option<f64>) -> anyhow::Result<
         record,
         meta,
         duration_s: duration.or(cfg.duration_s),
-        end_with_profile: false,
+        end_with_profile,
         status_interval_s: cfg.status.interval_s,
         on_status: None,
     };
-    let report = pipeline::run(
+    pipeline::run(
         Devices {
             frames,
             tof,
@@ -291,7 +309,5 @@ async fn run_config(cfg: DaemonConfig, duration: Option<f64>) -> anyhow::Result<
         pcfg,
         stop,
     )
-    .await?;
-    print!("{report}");
-    Ok(())
+    .await
 }

@@ -1,0 +1,115 @@
+//! `crhf validate` on the mocked bench (issue 9 item 4): the shipped docs/bench-sim.toml flies the
+//! short validation profile through the PTY mocks; a good ToF calibration PASSes, the same
+//! calib.toml with sensor 1's u table shifted FAILs on the axis the geometry predicts.
+//!
+//! One test function: the two flights share a calibration and run one after the other (wall clock).
+
+use crhf_bench::calib::CalibFile;
+use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_bench::synth::SceneArgs;
+use crhf_bench::validate::{self, ValidateArgs, VALIDATE_TXT};
+use crhf_hw_mocks::world::RisingCamera;
+use std::path::{Path, PathBuf};
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(p)
+}
+
+fn args(calib: &Path, out: &Path) -> ValidateArgs {
+    ValidateArgs {
+        config: repo("docs/bench-sim.toml"),
+        profile: Some(repo("profiles/validate.toml")),
+        calib: Some(calib.to_path_buf()),
+        out: Some(out.to_path_buf()),
+        duration: None,
+    }
+}
+
+#[test]
+fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
+    let tmp = tempfile::tempdir().unwrap();
+
+    // A ToF calibration made with the mocks' renderer: synthetic rise, then `crhf calibrate tof`.
+    let cal = tmp.path().join("tof_calibration");
+    crhf_bench::synth::tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default())
+        .unwrap();
+    let good = calibrate(&TofCalibArgs {
+        run: cal.clone(),
+        camera: None,
+        out: None,
+        pads: None,
+        range_window_s: 0.05,
+        min_area_px: 30,
+    })
+    .unwrap();
+    let good_path = tmp.path().join("calib.toml");
+    good.save(&good_path).unwrap();
+
+    // 1. Good calibration: PASS on every axis, a run directory `crhf report` scores.
+    let o = validate::validate(&args(&good_path, &tmp.path().join("good"))).unwrap();
+    assert!(
+        o.verdict.pass(),
+        "good calibration failed:\n{}",
+        std::fs::read_to_string(o.run_dir.join(VALIDATE_TXT)).unwrap()
+    );
+    assert_eq!(o.verdict.method, "crhf");
+    let crhf = o.accuracy.iter().find(|a| a.method == "crhf").unwrap();
+    assert!(crhf.scored >= 100, "{} frames scored", crhf.scored);
+    let rescored = crhf_bench::report::report(&o.run_dir, None).unwrap();
+    assert_eq!(
+        rescored, o.accuracy,
+        "crhf report on the run gives the same table"
+    );
+    let good_x_mm = crhf.mae_t[0] * 1000.0;
+
+    // 2. Sensor 1's u table shifted by +3 px: CRHF's touch-point intrinsics (eq. 40–45) fit
+    //    u = fx·x/z + cx over four sensors at ±x, so cx moves by 3/4 px and the tag's x by
+    //    (3/4)/fx·z. Independent of the estimator: predicted from the geometry alone.
+    let mut bad = CalibFile::load(&good_path).unwrap();
+    let t = bad.tof.iter_mut().find(|t| t.sensor == 1).unwrap();
+    for u in &mut t.u_px {
+        *u += 3.0;
+    }
+    let bad_path = tmp.path().join("calib-shifted.toml");
+    bad.save(&bad_path).unwrap();
+    let a = args(&bad_path, &tmp.path().join("shifted"));
+    let o = validate::validate(&a).unwrap();
+    assert_eq!(
+        o.verdict.failing(),
+        vec!["x".to_string()],
+        "{}",
+        std::fs::read_to_string(o.run_dir.join(VALIDATE_TXT)).unwrap()
+    );
+    let x = o
+        .accuracy
+        .iter()
+        .find(|a| a.method == "crhf")
+        .unwrap()
+        .mae_t[0]
+        * 1000.0;
+    let fx = good.camera_model().fx;
+    let height_m = 1.2;
+    let predicted = 0.75 / fx * height_m * 1000.0;
+    assert!(
+        (x - predicted).abs() < 0.4 + good_x_mm,
+        "x MAE {x:.3} mm, predicted {predicted:.3} mm from the shift"
+    );
+    let text = std::fs::read_to_string(o.run_dir.join(VALIDATE_TXT)).unwrap();
+    assert!(text.contains("FAIL: x"), "{text}");
+
+    // 3. `crhf validate` itself: FAIL is an error naming the axis, with exit code 3.
+    let e = validate::run(ValidateArgs {
+        out: Some(tmp.path().join("shifted-again")),
+        ..a
+    })
+    .unwrap_err();
+    assert_eq!(
+        crhf_bench::exit_code_for(&e),
+        crhf_bench::exit::VALIDATION_FAILED
+    );
+    assert!(format!("{e:#}").contains("on x"), "{e:#}");
+
+    // 4. The run directory must be new: nothing recorded over an old run.
+    let e = validate::validate(&args(&good_path, &tmp.path().join("good"))).unwrap_err();
+    assert!(format!("{e:#}").contains("not empty"), "{e:#}");
+}
