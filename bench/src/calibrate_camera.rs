@@ -597,6 +597,34 @@ fn import(a: &CameraCalibArgs, src: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Every frame's fate as the per-view table `crhf report` draws.
+pub fn view_errors(o: &CameraCalibOutcome) -> Vec<crate::report_calib::ViewError> {
+    o.frames
+        .iter()
+        .map(|f| {
+            let (status, rms, max) = match &f.status {
+                FrameStatus::Detected { view } => {
+                    let v = &o.calibration.views[*view];
+                    (
+                        if v.used { "used" } else { "outlier" },
+                        Some(v.rms_px),
+                        Some(v.max_px),
+                    )
+                }
+                FrameStatus::Rejected(_) => ("rejected", None, None),
+                FrameStatus::Unreadable(_) => ("unread", None, None),
+            };
+            crate::report_calib::ViewError {
+                frame: f.frame,
+                file: f.file.clone(),
+                status: status.into(),
+                rms_px: rms,
+                max_px: max,
+            }
+        })
+        .collect()
+}
+
 /// Run `crhf calibrate camera`.
 pub fn run(a: CameraCalibArgs) -> anyhow::Result<()> {
     if let Some(src) = &a.import {
@@ -624,6 +652,9 @@ pub fn run(a: CameraCalibArgs) -> anyhow::Result<()> {
         )?;
         println!("wrote {}", y.display());
     }
+    let views = crate::report_calib::views_csv_for(&out);
+    crate::report_calib::write_views_csv(&views, &view_errors(&outcome))?;
+    println!("wrote {}", views.display());
     let png = a
         .residuals_png
         .clone()

@@ -17,6 +17,7 @@ pub mod progress;
 pub mod replay;
 pub mod replay_stream;
 pub mod report;
+pub mod report_calib;
 pub mod report_plots;
 pub mod rundir;
 pub mod sim;

@@ -21,6 +21,10 @@ pub struct ReportArgs {
     /// Print the table only; draw no figures.
     #[arg(long)]
     pub no_plots: bool,
+    /// For a calibration run: the calib.toml / camera.toml to draw (default RUN/calib.toml or
+    /// RUN/camera.toml).
+    #[arg(long)]
+    pub calib: Option<PathBuf>,
 }
 
 /// Per-axis accuracy of one method.
@@ -226,6 +230,20 @@ pub fn load(run: &Path, poses: Option<&Path>) -> anyhow::Result<(Vec<PoseRow>, V
 
 /// Run `crhf report`.
 pub fn run(args: ReportArgs) -> anyhow::Result<()> {
+    // Calibration runs get the calibration report (pixel tables, per-view errors).
+    let kind = crate::report_calib::run_kind(&args.run)?;
+    if kind != crate::rundir::RunKind::Flight {
+        for f in crate::report_calib::report_calibration(
+            &args.run,
+            kind,
+            args.calib.as_deref(),
+            args.plots.as_deref(),
+            args.no_plots,
+        )? {
+            println!("wrote {}", f.display());
+        }
+        return Ok(());
+    }
     let (poses, truth) = load(&args.run, args.poses.as_deref())?;
     let table = format_table(&accuracy(&poses, &truth));
     print!("{table}");

@@ -229,24 +229,24 @@ fn padded(lo: f64, hi: f64) -> std::ops::Range<f64> {
 }
 
 /// Range over every value of every line.
-fn range_of<'a>(vals: impl Iterator<Item = &'a f64>) -> std::ops::Range<f64> {
+pub(crate) fn range_of<'a>(vals: impl Iterator<Item = &'a f64>) -> std::ops::Range<f64> {
     let (lo, hi) = vals.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
         (a.min(v), b.max(v))
     });
     padded(lo, hi)
 }
 
-/// A named, styled line made of gap-separated pieces.
-struct Line<P> {
-    name: String,
-    style: ShapeStyle,
-    pieces: Vec<Vec<P>>,
+/// A named, styled line made of gap-separated pieces (a one-point piece is drawn as a dot).
+pub(crate) struct Line<P> {
+    pub(crate) name: String,
+    pub(crate) style: ShapeStyle,
+    pub(crate) pieces: Vec<Vec<P>>,
 }
 
-type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+pub(crate) type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
 /// One 2-D panel: every line over shared axes, a legend in the corner.
-fn panel(
+pub(crate) fn panel(
     area: &Area<'_>,
     title: &str,
     xdesc: &str,
@@ -455,7 +455,7 @@ fn trajectory_figure(path: &Path, d: &PlotData) -> anyhow::Result<()> {
 }
 
 /// Escape text for HTML.
-fn html_escape(s: &str) -> String {
+pub(crate) fn html_escape(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
