@@ -112,4 +112,49 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     // 4. The run directory must be new: nothing recorded over an old run.
     let e = validate::validate(&args(&good_path, &tmp.path().join("good"))).unwrap_err();
     assert!(format!("{e:#}").contains("not empty"), "{e:#}");
+
+    // 5. The real-device path (the daemon, `[camera]` / `[[tof]]` / `[stewart]` by address):
+    //    a replayed camera, simulated ToF sensors at a fixed range and a simulated controller
+    //    flying the profile. The images do not follow the platform, so the verdict is FAIL, but
+    //    the run is recorded, scored against the controller's FK truth and judged on all axes.
+    let flight = tmp.path().join("flight");
+    crhf_bench::synth::flight(
+        &flight,
+        &SceneArgs::default(),
+        Box::new(crhf_bench::synth::dynamic_deck(1.2, 1.0)),
+        3.0,
+        "validate: replayed camera".into(),
+    )
+    .unwrap();
+    let mut toml = format!(
+        "calib = {good_path:?}\n[camera]\naddress = \"replay:{}\"\nwidth = 512\nheight = 512\n",
+        flight.display()
+    );
+    for _ in 0..4 {
+        toml.push_str("[[tof]]\naddress = \"sim:benewake?d_m=1.2&unit=mm\"\nunit = \"mm\"\n");
+    }
+    toml.push_str("[stewart]\naddress = \"sim:stewart\"\ncamera_height_m = 1.2\n[status]\ninterval_s = 0.0\n[validate]\nmethod = \"crhf\"\n");
+    let cfg = tmp.path().join("bench.toml");
+    std::fs::write(&cfg, toml).unwrap();
+    let o = validate::validate(&ValidateArgs {
+        config: cfg,
+        profile: Some(repo("profiles/validate.toml")),
+        calib: None,
+        out: Some(tmp.path().join("devices")),
+        duration: Some(3.0),
+    })
+    .unwrap();
+    let truth = crhf_bench::rundir::read_truth(&o.run_dir.join("truth.csv")).unwrap();
+    assert!(
+        truth.len() > 100,
+        "{} FK truth rows from the controller",
+        truth.len()
+    );
+    let crhf = o.accuracy.iter().find(|a| a.method == "crhf").unwrap();
+    assert!(crhf.scored > 20, "{} CRHF frames scored", crhf.scored);
+    assert!(
+        o.verdict.axes.iter().all(|a| a.mae.is_finite()),
+        "{:?}",
+        o.verdict
+    );
 }
