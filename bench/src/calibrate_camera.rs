@@ -20,8 +20,30 @@ use std::path::{Path, PathBuf};
 #[derive(clap::Args, Debug)]
 pub struct CameraCalibArgs {
     /// Run directory of chessboard views (`[run] kind = "camera_calibration"`).
-    #[arg(required_unless_present = "import")]
+    #[arg(required_unless_present_any = ["import", "live"])]
     pub run: Option<PathBuf>,
+    /// Capture live instead: `sim:chessboard?seed=1` (the mocks' moving board) or
+    /// `v4l2:/dev/video0` (with --width, --height); views are auto-captured by coverage.
+    #[arg(long, conflicts_with_all = ["run", "import"])]
+    pub live: Option<String>,
+    /// Live: the board's inner corners, COLSxROWS.
+    #[arg(long, default_value = "10x7", requires = "live")]
+    pub board: String,
+    /// Live: the board's square edge (m).
+    #[arg(long, default_value_t = 0.07, requires = "live")]
+    pub square_m: f64,
+    /// Live: views needed once x, y, size and skew are covered.
+    #[arg(long, default_value_t = 15, requires = "live")]
+    pub min_views: usize,
+    /// Live: stop capturing at this many views whatever the coverage.
+    #[arg(long, default_value_t = 40, requires = "live")]
+    pub max_views: usize,
+    /// Live: give up after this long (s).
+    #[arg(long, default_value_t = 300.0, requires = "live")]
+    pub timeout_s: f64,
+    /// Live: run directory the captured views are recorded to (default camera-live-{time}).
+    #[arg(long, requires = "live")]
+    pub record: Option<PathBuf>,
     /// camera.toml to write (default RUN/camera.toml; with --import, camera.toml here).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -597,6 +619,77 @@ fn import(a: &CameraCalibArgs, src: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--live`: capture views by coverage into a run directory; returns it and a provenance note.
+fn capture_live(a: &CameraCalibArgs, address: &str) -> anyhow::Result<(PathBuf, String)> {
+    use crate::calibrate_camera_live as live;
+    let (cols, rows) = a
+        .board
+        .split_once(['x', 'X'])
+        .and_then(|(c, r)| Some((c.trim().parse::<u32>().ok()?, r.trim().parse::<u32>().ok()?)))
+        .filter(|(c, r)| *c >= 3 && *r >= 3)
+        .with_context(|| {
+            format!(
+                "--board {:?}: expected COLSxROWS inner corners, e.g. 10x7",
+                a.board
+            )
+        })?;
+    if !(a.square_m > 0.0 && a.square_m.is_finite()) {
+        anyhow::bail!("--square-m {}: must be positive", a.square_m);
+    }
+    let dir = a.record.clone().unwrap_or_else(live::default_run_dir);
+    if dir.join("run.toml").exists() {
+        anyhow::bail!(
+            "{}: already holds a run (choose another --record)",
+            dir.display()
+        );
+    }
+    let opts = live::LiveOptions {
+        min_views: a.min_views.max(3),
+        max_views: a.max_views.max(a.min_views.max(3)),
+        timeout_s: a.timeout_s,
+        ..live::LiveOptions::default()
+    };
+    let rt = crate::daemon::runtime()?;
+    let cap = rt.block_on(async {
+        let clock: crate::devices::SharedClock =
+            std::sync::Arc::new(crate::devices::MonotonicClock::new());
+        let size = a.width.zip(a.height);
+        let (mut src, truth, wh) = live::open_camera(address, size, clock)?;
+        eprintln!(
+            "live capture from {address}: show the {cols}x{rows} board at every position, size and tilt; \
+             still views that add coverage are captured"
+        );
+        let cap = live::capture(src.as_mut(), cols as usize, rows as usize, &opts).await?;
+        anyhow::Ok((cap, truth, wh))
+    })?;
+    let (cap, truth, wh) = cap;
+    live::write_run(
+        &dir,
+        &cap,
+        ChessboardSection {
+            cols,
+            rows,
+            square_m: a.square_m,
+        },
+        wh,
+        truth.as_ref(),
+        address,
+    )?;
+    let p = cap.coverage.progress();
+    let note = format!(
+        "live capture from {address}: {} views auto-captured of {} frames in {:.1} s, coverage x {:.0}% y {:.0}% size {:.0}% skew {:.0}%",
+        cap.views.len(),
+        cap.frames_seen,
+        cap.elapsed_s,
+        100.0 * p[0],
+        100.0 * p[1],
+        100.0 * p[2],
+        100.0 * p[3]
+    );
+    eprintln!("{note}; recorded {}", dir.display());
+    Ok((dir, note))
+}
+
 /// Every frame's fate as the per-view table `crhf report` draws.
 pub fn view_errors(o: &CameraCalibOutcome) -> Vec<crate::report_calib::ViewError> {
     o.frames
@@ -630,14 +723,24 @@ pub fn run(a: CameraCalibArgs) -> anyhow::Result<()> {
     if let Some(src) = &a.import {
         return import(&a, src);
     }
-    let Some(run) = a.run.clone() else {
-        anyhow::bail!("give a run directory, or --import FILE");
+    let mut live_note = None;
+    let run = match (&a.run, &a.live) {
+        (Some(r), _) => r.clone(),
+        (None, Some(addr)) => {
+            let (dir, note) = capture_live(&a, addr)?;
+            live_note = Some(note);
+            dir
+        }
+        (None, None) => anyhow::bail!("give a run directory, --live ADDRESS or --import FILE"),
     };
     let opts = options_from(&a);
     let outcome = calibrate_run(&run, &opts)?;
     print!("{}", report_text(&outcome));
     let out = a.out.clone().unwrap_or_else(|| run.join("camera.toml"));
-    let meta = meta_of(&outcome, &run, &opts);
+    let mut meta = meta_of(&outcome, &run, &opts);
+    if let (Some(n), Some(p)) = (live_note, meta.provenance.as_mut()) {
+        *p = format!("{p}; {n}");
+    }
     camera_file::write_camera_toml(&out, &outcome.calibration.camera, Some(&meta))?;
     println!("wrote {}", out.display());
     if !a.no_yaml {

@@ -6,6 +6,7 @@ pub mod bench_throughput;
 pub mod benchmarks;
 pub mod calib;
 pub mod calibrate_camera;
+pub mod calibrate_camera_live;
 pub mod calibrate_tof;
 pub mod camera;
 pub mod camera_file;
