@@ -74,8 +74,16 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     bad.save(&bad_path).unwrap();
     let a = args(&bad_path, &tmp.path().join("shifted"));
     let o = validate::validate(&a).unwrap();
+    // Coverage (frames with a valid estimate) depends on the host keeping up, not on the table:
+    // judged in the good run above, not here.
+    let axes: Vec<String> = o
+        .verdict
+        .failing()
+        .into_iter()
+        .filter(|f| f != "coverage")
+        .collect();
     assert_eq!(
-        o.verdict.failing(),
+        axes,
         vec!["x".to_string()],
         "{}",
         std::fs::read_to_string(o.run_dir.join(VALIDATE_TXT)).unwrap()
