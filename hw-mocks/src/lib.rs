@@ -3,6 +3,7 @@
 
 pub mod chessboard;
 pub mod mock_world;
+pub mod movable_rig;
 pub mod pty;
 pub mod render;
 pub mod scene;

@@ -27,6 +27,7 @@
 //! }
 //! ```
 
+use crate::movable_rig::MovableRig;
 use crate::render::{RenderError, RenderOptions, Renderer};
 use crate::scene::{
     named_colour, Colour, Pad, PadFloor, PlanarTexture, SceneError, TagBoard, TagBoardColours,
@@ -550,6 +551,34 @@ impl World {
                 return Err(WorldError::BadRate { field, value: v });
             }
         }
+        Self::pad_floor(cfg, pads, Box::new(rise), 0.5 * (rise.start_m + rise.end_m))
+    }
+
+    /// The live ToF-calibration scene: the pads of [`World::tof_calibration`] under a rig whose
+    /// height is set while the run goes on (a person or a lift moving it when asked). Pads sit
+    /// where each beam meets the floor at `pad_height_m`.
+    pub fn tof_calibration_movable(
+        cfg: &WorldConfig,
+        pads: &PadConfig,
+        rig: Arc<MovableRig>,
+        pad_height_m: f64,
+    ) -> Result<Self, WorldError> {
+        if !(pad_height_m > 0.0 && pad_height_m.is_finite()) {
+            return Err(WorldError::BadRate {
+                field: "pad_height_m",
+                value: pad_height_m,
+            });
+        }
+        let motion = move |t: f64| StaticDeck::level(rig.height(t)).0;
+        Self::pad_floor(cfg, pads, Box::new(motion), pad_height_m)
+    }
+
+    fn pad_floor(
+        cfg: &WorldConfig,
+        pads: &PadConfig,
+        motion: Box<dyn DeckMotion>,
+        pad_height_m: f64,
+    ) -> Result<Self, WorldError> {
         let n = cfg.rig.len();
         if pads.colours.len() != n {
             return Err(WorldError::PadCount {
@@ -568,7 +597,7 @@ impl World {
             }
             Some(c) => c.clone(),
             None => {
-                let mid = StaticDeck::level(0.5 * (rise.start_m + rise.end_m)).0;
+                let mid = StaticDeck::level(pad_height_m).0;
                 let mut v = Vec::with_capacity(n);
                 for (k, m) in cfg.rig.iter().enumerate() {
                     let hit = m
@@ -590,7 +619,7 @@ impl World {
             });
         }
         let floor = PadFloor::new(list, pads.floor, None)?;
-        let mut w = Self::new(cfg, SceneTexture::Pads(floor), Box::new(rise))?;
+        let mut w = Self::new(cfg, SceneTexture::Pads(floor), motion)?;
         w.pad_colours = pads.colours.clone();
         Ok(w)
     }
