@@ -55,6 +55,18 @@ pub struct Provenance {
     /// Frames in the run.
     #[serde(default)]
     pub frames: usize,
+    /// How the run was taken (`guided live` for `crhf calibrate tof --live`; empty = offline).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub mode: String,
+    /// The devices a live calibration read (camera, ToF sensors, platform), by address.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub devices: Vec<String>,
+    /// Samples captured (frames with all pads found and still) by a live calibration.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub samples: Option<usize>,
+    /// Seconds the live session took until coverage was complete.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session_s: Option<f64>,
 }
 
 /// The whole calib.toml.

@@ -2,24 +2,69 @@
 //! pair each centroid with its sensor's range at the frame time, and write calib.toml (paper §3.2).
 
 use crate::calib::{rig_sensors, CalibFile, Provenance, TofTableEntry};
-use crate::rundir::{read_toml, CameraSection, RunDir, RunDirError, RunKind};
+use crate::rundir::{read_toml, CameraSection, RigSection, RunDir, RunDirError, RunKind};
 use anyhow::Context;
 use crhf_estimator::align::RangeAligner;
-use crhf_estimator::crhf::{fit_intrinsics, TouchObservation};
-use crhf_estimator::segment::{find_pad, PadMiss, PadSpec, Region, YCbCrRange};
+use crhf_estimator::crhf::{fit_intrinsics, RigSensor, TofIntrinsics, TouchObservation};
+use crhf_estimator::segment::{find_pad, PadFound, PadMiss, PadSpec, Region, YCbCrRange};
 use crhf_estimator::tof::{TofSample, TofTable};
-use crhf_estimator::CameraModel;
+use crhf_estimator::{CameraModel, Image};
 use nalgebra::Point2;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// Arguments of `crhf calibrate tof`.
-#[derive(clap::Args, Debug)]
+/// Options of an offline `crhf calibrate tof` (what [`calibrate`] reads).
+#[derive(Debug, Clone)]
 pub struct TofCalibArgs {
     /// ToF-calibration run directory (SPEC §5, kind = "tof_calibration").
     pub run: PathBuf,
-    /// Camera intrinsics (camera.toml from `crhf calibrate camera`); default: the run's nominal ones.
+    /// Camera intrinsics (camera.toml); default: the run's nominal ones.
+    pub camera: Option<PathBuf>,
+    /// Output file (default RUN/calib.toml).
+    pub out: Option<PathBuf>,
+    /// Per-pad thresholds and regions (TOML).
+    pub pads: Option<PathBuf>,
+    /// Range readings further than this from a frame are not used (s).
+    pub range_window_s: f64,
+    /// Smallest pad blob accepted (pixels).
+    pub min_area_px: u32,
+}
+
+impl TofCalibArgs {
+    /// Offline calibration of `run` with the default options.
+    pub fn for_run(run: &Path) -> Self {
+        TofCalibArgs {
+            run: run.to_path_buf(),
+            camera: None,
+            out: None,
+            pads: None,
+            range_window_s: 0.05,
+            min_area_px: 30,
+        }
+    }
+}
+
+/// Arguments of `crhf calibrate tof`: offline over a run directory, or `--live` guided.
+#[derive(clap::Args, Debug)]
+pub struct TofCalibCli {
+    /// ToF-calibration run directory (SPEC §5, kind = "tof_calibration"); with `--live`, where
+    /// the guided session records (default: `[record] dir` of the config with `{time}`, else
+    /// `tof-calibration-{time}` beside the config).
+    #[arg(required_unless_present = "live")]
+    pub run: Option<PathBuf>,
+    /// Guided live calibration from the bench's camera and ToF sensors (needs `--config`).
+    #[arg(long, requires = "config")]
+    pub live: bool,
+    /// The bench's TOML (`[camera]`, `[[tof]]`, `[calibrate_tof]`); its `calib` file supplies
+    /// the intrinsics and the `[rig]` with each sensor's pad colour.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// With `--live`: fine heave steps of the Stewart platform under the pads between rig moves.
+    #[arg(long, requires = "live")]
+    pub use_platform: bool,
+    /// Camera intrinsics (camera.toml from `crhf calibrate camera`); default: the run's nominal
+    /// ones (offline) or the config's calib file (live).
     #[arg(long)]
     pub camera: Option<PathBuf>,
     /// Output file (default RUN/calib.toml).
@@ -28,10 +73,10 @@ pub struct TofCalibArgs {
     /// Per-pad thresholds and regions (TOML, see docs/calibration.md); default: built-in colours.
     #[arg(long)]
     pub pads: Option<PathBuf>,
-    /// Range readings further than this from a frame are not used (s).
+    /// Range readings further than this from a frame are not used (s); live: `[calibrate_tof]`.
     #[arg(long, default_value_t = 0.05)]
     pub range_window_s: f64,
-    /// Smallest pad blob accepted (pixels).
+    /// Smallest pad blob accepted (pixels); live: `[calibrate_tof]`.
     #[arg(long, default_value_t = 30)]
     pub min_area_px: u32,
 }
@@ -88,6 +133,122 @@ struct PadStats {
     misses: BTreeMap<String, usize>,
 }
 
+/// Each sensor's pad colour name and segmentation spec: thresholds by colour (overridable), the
+/// sensor's image quadrant as search region (overridable). Errors name `file` and the rig field.
+pub fn pad_specs(
+    rig_sec: &RigSection,
+    cam: &CameraModel,
+    overrides: &PadOverrides,
+    min_area_px: u32,
+    file: &Path,
+) -> Result<Vec<(String, PadSpec)>, RunDirError> {
+    let mut specs = Vec::new();
+    for (i, s) in rig_sec.sensors.iter().enumerate() {
+        let color = s.color.clone().ok_or_else(|| RunDirError {
+            file: file.to_path_buf(),
+            line: None,
+            field: Some(format!("rig.sensors[{i}].color")),
+            msg: "ToF calibration needs each sensor's pad colour".into(),
+        })?;
+        let range = overrides
+            .colors
+            .get(&color)
+            .copied()
+            .or_else(|| YCbCrRange::for_color(&color))
+            .ok_or_else(|| RunDirError {
+                file: file.to_path_buf(),
+                line: None,
+                field: Some(format!("rig.sensors[{i}].color")),
+                msg: format!("unknown colour {color:?} (built in: blue, green, yellow, red; others need --pads)"),
+            })?;
+        let region = overrides
+            .regions
+            .get(&(i + 1).to_string())
+            .copied()
+            .unwrap_or_else(|| Region::quadrant(cam.width, cam.height, s.x, s.y, cam.cx, cam.cy));
+        specs.push((
+            color,
+            PadSpec {
+                range,
+                region,
+                min_area_px,
+            },
+        ));
+    }
+    Ok(specs)
+}
+
+/// Segment every sensor's pad in one frame (eq. 11–16), in sensor order.
+pub fn segment_frame(
+    img: &Image,
+    specs: &[(String, PadSpec)],
+    cam: &CameraModel,
+) -> Vec<Result<PadFound, PadMiss>> {
+    specs
+        .iter()
+        .map(|(_, spec)| find_pad(img, spec, Some(cam)))
+        .collect()
+}
+
+/// Why a pad was not found, in a few words (the guided UI and the per-sensor miss counts).
+pub fn miss_reason(m: &PadMiss) -> &'static str {
+    match m {
+        PadMiss::EmptyRegion => "region outside the image",
+        PadMiss::WrongColor => "wrong colour (none in its region)",
+        PadMiss::TooSmall { .. } => "too small",
+        PadMiss::CutByRegionEdge => "not in its region (cut by the edge)",
+    }
+}
+
+/// Fit each sensor's table from its samples (samples at one distance are averaged): PCHIP table,
+/// robust `a/d + c` fits with residuals, and the touch-point intrinsics (eq. 36–45). A sensor
+/// without a table is warned about and left out; no table at all is an error.
+pub fn fit_tables(
+    specs: &[(String, PadSpec)],
+    rig: &[RigSensor],
+    cam: &CameraModel,
+    samples: &[Vec<TofSample>],
+    found: &[usize],
+) -> anyhow::Result<(Vec<TofTableEntry>, Option<TofIntrinsics>)> {
+    let mut entries = Vec::new();
+    let mut obs = Vec::new();
+    for (k, (color, _)) in specs.iter().enumerate() {
+        let Some(sk) = samples.get(k) else { continue };
+        match TofTable::from_samples(k as u8 + 1, sk, 1e-6) {
+            Ok(t) => {
+                if !t.is_monotone() {
+                    tracing::warn!(
+                        "sensor {} ({color}): pixel is not monotone in distance — check the pad",
+                        k + 1
+                    );
+                }
+                for s in sk {
+                    let pix = cam.undistort_pixel(Point2::new(s.u_px, s.v_px));
+                    obs.push(TouchObservation {
+                        point: rig[k].touch_point(s.d_m),
+                        pixel: pix,
+                    });
+                }
+                entries.push(TofTableEntry {
+                    sensor: k as u8 + 1,
+                    color: Some(color.clone()),
+                    fit_u: t.fit_u,
+                    fit_v: t.fit_v,
+                    d_m: t.d_m,
+                    u_px: t.u_px,
+                    v_px: t.v_px,
+                    frames_used: found.get(k).copied(),
+                });
+            }
+            Err(e) => tracing::warn!("sensor {} ({color}): no table: {e}", k + 1),
+        }
+    }
+    if entries.is_empty() {
+        anyhow::bail!("no pad found in any frame with a range");
+    }
+    Ok((entries, fit_intrinsics(&obs)))
+}
+
 /// Run the calibration and return the calib file (not yet written).
 pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
     let run = RunDir::open(&args.run)?;
@@ -105,39 +266,13 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
         Some(p) => read_toml(p)?,
         None => PadOverrides::default(),
     };
-    let mut specs = Vec::new();
-    for (i, s) in rig_sec.sensors.iter().enumerate() {
-        let color = s.color.clone().ok_or_else(|| RunDirError {
-            file: run.path.join("run.toml"),
-            line: None,
-            field: Some(format!("rig.sensors[{i}].color")),
-            msg: "ToF calibration needs each sensor's pad colour".into(),
-        })?;
-        let range = overrides
-            .colors
-            .get(&color)
-            .copied()
-            .or_else(|| YCbCrRange::for_color(&color))
-            .ok_or_else(|| RunDirError {
-                file: run.path.join("run.toml"),
-                line: None,
-                field: Some(format!("rig.sensors[{i}].color")),
-                msg: format!("unknown colour {color:?} (built in: blue, green, yellow, red; others need --pads)"),
-            })?;
-        let region = overrides
-            .regions
-            .get(&(i + 1).to_string())
-            .copied()
-            .unwrap_or_else(|| Region::quadrant(cam.width, cam.height, s.x, s.y, cam.cx, cam.cy));
-        specs.push((
-            color,
-            PadSpec {
-                range,
-                region,
-                min_area_px: args.min_area_px,
-            },
-        ));
-    }
+    let specs = pad_specs(
+        &rig_sec,
+        &cam,
+        &overrides,
+        args.min_area_px,
+        &run.path.join("run.toml"),
+    )?;
     let mut aligner = RangeAligner::new(rig.len(), args.range_window_s);
     for r in &run.ranges {
         aligner.push(r.sensor as usize - 1, r.t_s, r.d_m);
@@ -157,12 +292,13 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
             )
             .into());
         }
-        for (k, (_, spec)) in specs.iter().enumerate() {
+        let pads = segment_frame(&img, &specs, &cam);
+        for (k, pad) in pads.into_iter().enumerate() {
             let Some(d) = aligner.at(k, f.t_s) else {
                 stats[k].no_range += 1;
                 continue;
             };
-            match find_pad(&img, spec, Some(&cam)) {
+            match pad {
                 Ok(p) => {
                     stats[k].found += 1;
                     samples[k].push(TofSample {
@@ -172,69 +308,29 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
                     });
                 }
                 Err(m) => {
-                    let key = match m {
-                        PadMiss::TooSmall { .. } => "too small".to_string(),
-                        other => other.to_string(),
-                    };
-                    *stats[k].misses.entry(key).or_default() += 1;
+                    *stats[k]
+                        .misses
+                        .entry(miss_reason(&m).to_string())
+                        .or_default() += 1
                 }
             }
         }
         pb.inc(1);
     }
     pb.finish_and_clear();
-    let mut entries = Vec::new();
-    let mut obs = Vec::new();
     for (k, (color, _)) in specs.iter().enumerate() {
-        let st = &stats[k];
-        if !st.misses.is_empty() {
+        if !stats[k].misses.is_empty() || stats[k].no_range > 0 {
             tracing::info!(
-                "sensor {} ({color}): pad not found in {:?}",
+                "sensor {} ({color}): pad not found in {:?}; {} frames without a range",
                 k + 1,
-                st.misses
+                stats[k].misses,
+                stats[k].no_range
             );
         }
-        // Samples at the same distance (the rig holding still) are averaged.
-        match TofTable::from_samples(k as u8 + 1, &samples[k], 1e-6) {
-            Ok(t) => {
-                if !t.is_monotone() {
-                    tracing::warn!(
-                        "sensor {} ({color}): pixel is not monotone in distance — check the pad",
-                        k + 1
-                    );
-                }
-                for s in &samples[k] {
-                    let pix = cam.undistort_pixel(Point2::new(s.u_px, s.v_px));
-                    obs.push(TouchObservation {
-                        point: rig[k].touch_point(s.d_m),
-                        pixel: pix,
-                    });
-                }
-                entries.push(TofTableEntry {
-                    sensor: k as u8 + 1,
-                    color: Some(color.clone()),
-                    fit_u: t.fit_u,
-                    fit_v: t.fit_v,
-                    d_m: t.d_m,
-                    u_px: t.u_px,
-                    v_px: t.v_px,
-                    frames_used: Some(st.found),
-                });
-            }
-            Err(e) => tracing::warn!(
-                "sensor {} ({color}): no table: {e} ({} frames without range)",
-                k + 1,
-                st.no_range
-            ),
-        }
     }
-    if entries.is_empty() {
-        anyhow::bail!(
-            "{}: no pad found in any frame with a range: nothing to calibrate",
-            run.path.display()
-        );
-    }
-    let tof_intrinsics = fit_intrinsics(&obs);
+    let found: Vec<usize> = stats.iter().map(|s| s.found).collect();
+    let (entries, tof_intrinsics) = fit_tables(&specs, &rig, &cam, &samples, &found)
+        .with_context(|| format!("{}: nothing to calibrate", run.path.display()))?;
     Ok(CalibFile {
         camera: CameraSection::from_model(&cam),
         tag: run.meta.tag.clone(),
@@ -250,6 +346,7 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
                 .map(|d| d.as_secs())
                 .unwrap_or(0),
             frames: run.frames.len(),
+            ..Provenance::default()
         },
     })
 }
@@ -306,7 +403,22 @@ pub fn print_summary(c: &CalibFile) {
 }
 
 /// Run `crhf calibrate tof`.
-pub fn run(args: TofCalibArgs) -> anyhow::Result<()> {
+pub fn run(cli: TofCalibCli) -> anyhow::Result<()> {
+    if cli.live {
+        return crate::calibrate_tof_live::run_live(&cli);
+    }
+    let run = cli
+        .run
+        .clone()
+        .context("no run directory given (crhf calibrate tof RUN)")?;
+    let args = TofCalibArgs {
+        run,
+        camera: cli.camera,
+        out: cli.out,
+        pads: cli.pads,
+        range_window_s: cli.range_window_s,
+        min_area_px: cli.min_area_px,
+    };
     let c = calibrate(&args)?;
     let out = args
         .out

@@ -7,6 +7,7 @@ pub mod benchmarks;
 pub mod calib;
 pub mod calibrate_camera;
 pub mod calibrate_tof;
+pub mod calibrate_tof_live;
 pub mod camera;
 pub mod camera_file;
 pub mod daemon;

@@ -49,7 +49,7 @@ enum CalibrateCmd {
     /// Camera intrinsics from chessboard views → camera.toml.
     Camera(calibrate_camera::CameraCalibArgs),
     /// ToF sensor → pixel tables from colour pads → calib.toml.
-    Tof(calibrate_tof::TofCalibArgs),
+    Tof(calibrate_tof::TofCalibCli),
 }
 
 fn main() -> ExitCode {

@@ -82,6 +82,9 @@ pub struct SimArgs {
     /// Scene and sensor options (noise, blur, ToF model, seed).
     #[command(flatten)]
     pub scene: SceneArgs,
+    /// The guided live ToF calibration instead of the scripted rise (`--calibrate-live`).
+    #[command(flatten)]
+    pub live_cal: crate::calibrate_tof_live::SimLiveArgs,
 }
 
 fn parse_at(s: &str) -> Result<(u8, f64), String> {
@@ -168,7 +171,7 @@ impl Drop for LoopbackPeer {
 
 /// Four Benewake ToF mocks (mm output) on PTYs reading `world`, each with the real driver on the
 /// other end.
-async fn tof_bench(
+pub async fn tof_bench(
     args: &SimArgs,
     n: usize,
     world: &Arc<dyn MockWorld>,
@@ -204,19 +207,12 @@ async fn tof_bench(
     Ok((mocks, tof))
 }
 
-/// Record the ToF calibration run live through the same devices: the synthetic camera rising
-/// over the four pads, the PTY ToF mocks ranging the same floor (SPEC §1 step 2).
-pub async fn record_tof_calibration_live(
-    args: &SimArgs,
-    cal_dir: &Path,
-    rise: RisingCamera,
-) -> anyhow::Result<DaemonReport> {
-    let epoch = Instant::now();
-    let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
-    let wcfg = args.scene.world_config()?;
-    let pads = crhf_hw_mocks::world::PadConfig::default();
-    let world = World::tof_calibration(&wcfg, &pads, rise).context("building the pad floor")?;
-    let rig = crate::rundir::RigSection {
+/// The run.toml `[rig]` of a pad-floor world: each sensor's mount and its pad's colour.
+pub fn pad_rig_section(
+    world: &World,
+    pads: &crhf_hw_mocks::world::PadConfig,
+) -> crate::rundir::RigSection {
+    crate::rundir::RigSection {
         sensors: world
             .rig()
             .iter()
@@ -232,7 +228,22 @@ pub async fn record_tof_calibration_live(
                 }
             })
             .collect(),
-    };
+    }
+}
+
+/// Record the ToF calibration run live through the same devices: the synthetic camera rising
+/// over the four pads, the PTY ToF mocks ranging the same floor (SPEC §1 step 2).
+pub async fn record_tof_calibration_live(
+    args: &SimArgs,
+    cal_dir: &Path,
+    rise: RisingCamera,
+) -> anyhow::Result<DaemonReport> {
+    let epoch = Instant::now();
+    let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
+    let wcfg = args.scene.world_config()?;
+    let pads = crhf_hw_mocks::world::PadConfig::default();
+    let world = World::tof_calibration(&wcfg, &pads, rise).context("building the pad floor")?;
+    let rig = pad_rig_section(&world, &pads);
     let camera = *world.camera();
     let tag_cfg = TagConfig::default();
     let meta = crate::rundir::RunToml {
@@ -491,7 +502,10 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
             std::fs::remove_dir_all(d)?;
         }
     }
-    if args.offline {
+    let calib_path = cal_dir.join("calib.toml");
+    if args.live_cal.calibrate_live {
+        crate::calibrate_tof_live::sim_steps_1_2(args, &cal_dir, &calib_path)?;
+    } else if args.offline {
         eprintln!(
             "[1/4] ToF calibration run (offline): camera rising 0.3 → 2.0 m over the four pads"
         );
@@ -514,19 +528,20 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
             r.record.as_ref().map(|x| x.ranges).unwrap_or(0)
         );
     }
-    eprintln!("[2/4] calibrating ToF → pixel tables");
-    let calib_args = TofCalibArgs {
-        run: cal_dir.clone(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    };
-    let calib = calibrate(&calib_args)?;
-    let calib_path = cal_dir.join("calib.toml");
-    calib.save(&calib_path)?;
-    print_summary(&calib);
+    if !args.live_cal.calibrate_live {
+        eprintln!("[2/4] calibrating ToF → pixel tables");
+        let calib_args = TofCalibArgs {
+            run: cal_dir.clone(),
+            camera: None,
+            out: None,
+            pads: None,
+            range_window_s: 0.05,
+            min_area_px: 30,
+        };
+        let calib = calibrate(&calib_args)?;
+        calib.save(&calib_path)?;
+        print_summary(&calib);
+    }
     let poses_path = flight_dir.join("poses.csv");
     let (frames, daemon, peer) = if args.offline {
         let duration = args.duration.unwrap_or(SineDeck::BUILTIN_DURATION_S);

@@ -9,6 +9,8 @@
 //!   deck pose in the platform base frame into the camera frame);
 //! - **ToF calibration**: a [`PadFloor`] with one disc centred under each beam, the camera rising
 //!   ([`RisingCamera`], 0.3 → 2 m by default);
+//! - **live ToF calibration**: the same floor under a camera moved while the run goes on
+//!   ([`crate::movable_rig::MovableRig`]);
 //! - **custom**: any [`PlanarTexture`] (e.g. a chessboard) with any motion.
 //!
 //! Frames are stamped t = k / rate; frame k's noise is seeded by (seed, k), ToF reading k of
@@ -27,7 +29,6 @@
 //! }
 //! ```
 
-use crate::movable_rig::MovableRig;
 use crate::render::{RenderError, RenderOptions, Renderer};
 use crate::scene::{
     named_colour, Colour, Pad, PadFloor, PlanarTexture, SceneError, TagBoard, TagBoardColours,
@@ -554,13 +555,14 @@ impl World {
         Self::pad_floor(cfg, pads, Box::new(rise), 0.5 * (rise.start_m + rise.end_m))
     }
 
-    /// The live ToF-calibration scene: the pads of [`World::tof_calibration`] under a rig whose
-    /// height is set while the run goes on (a person or a lift moving it when asked). Pads sit
-    /// where each beam meets the floor at `pad_height_m`.
+    /// The live ToF-calibration scene: the pads of [`World::tof_calibration`] under a camera
+    /// whose height over them is `camera_height(t)`, set while the run goes on — e.g. a
+    /// [`crate::movable_rig::MovableRig`]'s height (a person or a lift moving the rig when asked), less the heave of
+    /// a platform carrying the pads. Pads sit where each beam meets the floor at `pad_height_m`.
     pub fn tof_calibration_movable(
         cfg: &WorldConfig,
         pads: &PadConfig,
-        rig: Arc<MovableRig>,
+        camera_height: Box<dyn Fn(f64) -> f64 + Send + Sync>,
         pad_height_m: f64,
     ) -> Result<Self, WorldError> {
         if !(pad_height_m > 0.0 && pad_height_m.is_finite()) {
@@ -569,7 +571,7 @@ impl World {
                 value: pad_height_m,
             });
         }
-        let motion = move |t: f64| StaticDeck::level(rig.height(t)).0;
+        let motion = move |t: f64| StaticDeck::level(camera_height(t)).0;
         Self::pad_floor(cfg, pads, Box::new(motion), pad_height_m)
     }
 

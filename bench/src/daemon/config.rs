@@ -40,6 +40,9 @@ pub struct DaemonConfig {
     /// Stop after this many seconds (default: run until Ctrl-C / SIGTERM).
     #[serde(default)]
     pub duration_s: Option<f64>,
+    /// The guided live ToF calibration (`crhf calibrate tof --live`).
+    #[serde(default)]
+    pub calibrate_tof: crate::calibrate_tof_live::LiveCalibConfig,
 }
 
 /// `[camera]`.
@@ -293,6 +296,7 @@ impl DaemonConfig {
         if !(self.estimator.range_window_s > 0.0 && self.estimator.range_window_s.is_finite()) {
             return Err(bad(file, "estimator.range_window_s", "must be positive"));
         }
+        self.calibrate_tof.validate(file)?;
         Ok(())
     }
 }

@@ -128,7 +128,8 @@ pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-async fn open_camera(
+/// Open the configured camera (`[camera] address`).
+pub async fn open_camera(
     cfg: &DaemonConfig,
     clock: SharedClock,
 ) -> anyhow::Result<Box<dyn crate::devices::FrameSource>> {
@@ -161,6 +162,33 @@ async fn open_camera(
         ),
         other => anyhow::bail!("camera.address {other}: not a camera"),
     }
+}
+
+/// Open the configured ToF sensors (`[[tof]]`), numbered 1.. in order.
+pub async fn open_tof(
+    cfg: &DaemonConfig,
+    clock: SharedClock,
+) -> anyhow::Result<Vec<(u8, Box<dyn crate::devices::RangeSource>)>> {
+    let mut tof: Vec<(u8, Box<dyn crate::devices::RangeSource>)> = Vec::new();
+    for (i, t) in cfg.tof.iter().enumerate() {
+        let sensor = i as u8 + 1;
+        let mut tc = TofConfig::new(sensor, t.protocol.parse().map_err(anyhow::Error::msg)?);
+        tc.unit = if t.unit == "mm" {
+            crate::devices::benewake::DistanceUnit::Mm
+        } else {
+            crate::devices::benewake::DistanceUnit::Cm
+        };
+        tc.strength_floor = t.strength_floor;
+        if let Some(m) = t.max_range_m {
+            tc.max_range_m = m;
+        }
+        let addr: Address = t.address.parse()?;
+        let d = crate::devices::sim::open_range_sensor(&addr, tc, clock.clone())
+            .await
+            .with_context(|| format!("tof[{i}] {}", t.address))?;
+        tof.push((sensor, Box::new(d)));
+    }
+    Ok(tof)
 }
 
 /// Run `crhf run`.
@@ -202,25 +230,7 @@ async fn run_config(cfg: DaemonConfig, duration: Option<f64>) -> anyhow::Result<
     let clock: SharedClock = Arc::new(MonotonicClock::new());
     let stop = stop_on_signals();
     let frames = open_camera(&cfg, clock.clone()).await?;
-    let mut tof: Vec<(u8, Box<dyn crate::devices::RangeSource>)> = Vec::new();
-    for (i, t) in cfg.tof.iter().enumerate() {
-        let sensor = i as u8 + 1;
-        let mut tc = TofConfig::new(sensor, t.protocol.parse().map_err(anyhow::Error::msg)?);
-        tc.unit = if t.unit == "mm" {
-            crate::devices::benewake::DistanceUnit::Mm
-        } else {
-            crate::devices::benewake::DistanceUnit::Cm
-        };
-        tc.strength_floor = t.strength_floor;
-        if let Some(m) = t.max_range_m {
-            tc.max_range_m = m;
-        }
-        let addr: Address = t.address.parse()?;
-        let d = crate::devices::sim::open_range_sensor(&addr, tc, clock.clone())
-            .await
-            .with_context(|| format!("tof[{i}] {}", t.address))?;
-        tof.push((sensor, Box::new(d)));
-    }
+    let tof = open_tof(&cfg, clock.clone()).await?;
     let (stewart, profile, mount, rate) = match &cfg.stewart {
         Some(s) => {
             let geom = crate::probe::load_platform(s.platform.as_deref())?;
