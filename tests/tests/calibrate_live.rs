@@ -1,0 +1,252 @@
+//! The guided live ToF calibration on the mocked bench (issue 9): `crhf sim --calibrate-live`
+//! run as a child process with its stdout and stderr on a PTY, the screen read back from the
+//! master. The guidance and the coverage bar must be drawn (ANSI redraws: it is a terminal), full
+//! coverage reached by the simulated rig moving itself; the live calib.toml must agree with the
+//! camera's projection of the beams' touch points and with an offline `crhf calibrate tof` of the
+//! recorded run to 0.05 px.
+
+use crhf_bench::calib::CalibFile;
+use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_bench::rundir::{RunDir, RunKind};
+use crhf_estimator::tof::TofTable;
+use crhf_hw_mocks::pty::Pty;
+use nalgebra::Vector3;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The `crhf` binary: `$CRHF_BIN`, else beside this test's `deps/` directory (cargo builds it
+/// for `cargo test --workspace`; on its own: `cargo build -p crhf-bench` first).
+fn crhf_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("CRHF_BIN") {
+        return PathBuf::from(p);
+    }
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().and_then(Path::parent).unwrap();
+    let bin = dir.join(format!("crhf{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.exists(),
+        "{} not built: run `cargo build -p crhf-bench` (or set CRHF_BIN)",
+        bin.display()
+    );
+    bin
+}
+
+/// A small terminal: text, `\n`, `\r`, and the CSI sequences the guided screen uses (`nF` lines
+/// up, `2K` clear line, `J` clear below); colours and other CSI are ignored.
+#[derive(Default)]
+struct Screen {
+    rows: Vec<String>,
+    row: usize,
+    col: usize,
+}
+
+impl Screen {
+    fn feed(&mut self, text: &str) {
+        let mut it = text.chars().peekable();
+        while let Some(c) = it.next() {
+            match c {
+                '\n' => {
+                    self.row += 1;
+                    self.col = 0;
+                }
+                '\r' => self.col = 0,
+                '\x1b' if it.peek() == Some(&'[') => {
+                    it.next();
+                    let mut arg = String::new();
+                    let mut fin = ' ';
+                    for d in it.by_ref() {
+                        if d.is_ascii_digit() || d == ';' || d == '?' {
+                            arg.push(d);
+                        } else {
+                            fin = d;
+                            break;
+                        }
+                    }
+                    let n: usize = arg.parse().unwrap_or(1);
+                    match fin {
+                        'F' => {
+                            self.row = self.row.saturating_sub(n);
+                            self.col = 0;
+                        }
+                        'K' => {
+                            if let Some(r) = self.rows.get_mut(self.row) {
+                                r.clear();
+                            }
+                        }
+                        'J' => {
+                            self.rows.truncate(self.row + 1);
+                            if let Some(r) = self.rows.get_mut(self.row) {
+                                *r = r.chars().take(self.col).collect();
+                            }
+                        }
+                        _ => {}
+                    }
+                }
+                c => {
+                    while self.rows.len() <= self.row {
+                        self.rows.push(String::new());
+                    }
+                    let r = &mut self.rows[self.row];
+                    let mut chars: Vec<char> = r.chars().collect();
+                    while chars.len() < self.col {
+                        chars.push(' ');
+                    }
+                    if self.col < chars.len() {
+                        chars[self.col] = c;
+                    } else {
+                        chars.push(c);
+                    }
+                    *r = chars.into_iter().collect();
+                    self.col += 1;
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("sim");
+    let mut pty = Pty::open().unwrap();
+    let slave = || {
+        std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(pty.path())
+            .unwrap()
+    };
+    let (o, e) = (slave(), slave());
+    let t0 = Instant::now();
+    let mut child = Command::new(crhf_bin())
+        .args(["sim", "--calibrate-live", "--duration", "1", "--out"])
+        .arg(&out)
+        .env("CRHF_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::from(o))
+        .stderr(Stdio::from(e))
+        .spawn()
+        .unwrap();
+    // Read the master all along (a full PTY buffer would block the child).
+    let mut raw = Vec::new();
+    let status = loop {
+        pty.read_available(&mut raw).unwrap();
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed() > Duration::from_secs(180) {
+            let _ = child.kill();
+            panic!(
+                "crhf sim --calibrate-live still running after 180 s; screen so far:\n{}",
+                String::from_utf8_lossy(&raw)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    std::thread::sleep(Duration::from_millis(50));
+    while pty.read_available(&mut raw).unwrap() > 0 {}
+    let text = String::from_utf8_lossy(&raw).into_owned();
+    assert!(status.success(), "exit {status}:\n{text}");
+
+    // On a terminal the block is redrawn in place, and the guidance is live.
+    assert!(
+        text.contains("\x1b[2K") && text.contains("F\x1b[2K"),
+        "no in-place redraw"
+    );
+    assert!(
+        text.contains("lower the rig ~") || text.contains("raise the rig ~"),
+        "no move instruction"
+    );
+    assert!(text.contains("hold the rig still"), "no hold instruction");
+    assert!(text.contains("coverage [.................] 0.30–2.00 m"));
+    assert!(
+        text.contains("pad found") && text.contains("sensor 4 red"),
+        "no per-sensor status"
+    );
+    let mut screen = Screen::default();
+    screen.feed(&text);
+    let shown = screen.rows.join("\n");
+    // The last drawn block (what the user sees at the end) shows full coverage.
+    assert!(
+        shown.contains("coverage [#################] 0.30–2.00 m"),
+        "final screen:\n{shown}"
+    );
+    assert!(shown.contains("next: coverage complete"), "{shown}");
+    assert!(shown.contains("sample  34/34"), "{shown}");
+    assert!(shown.contains("wrote "), "{shown}");
+
+    // The recorded run: kind tof_calibration, one frame per sample, every ToF reading.
+    let cal = out.join("tof_calibration");
+    let run = RunDir::open(&cal).unwrap();
+    assert_eq!(run.meta.run.kind, RunKind::TofCalibration);
+    assert_eq!(run.frames.len(), 34);
+    assert!(
+        run.ranges.len() > 4 * 100 * 5,
+        "{} ranges",
+        run.ranges.len()
+    );
+
+    let live = CalibFile::load(&cal.join("calib.toml")).unwrap();
+    assert_eq!(live.provenance.mode, "guided live");
+    assert_eq!(live.provenance.samples, Some(34));
+    assert!(
+        live.provenance.devices.len() >= 5,
+        "{:?}",
+        live.provenance.devices
+    );
+    assert_eq!(live.tof.len(), 4);
+    let cam = live.camera_model();
+    for t in &live.tof {
+        // Two samples in every 10 cm bin of 0.30–2.00 m.
+        for b in 0..17 {
+            let lo = 0.3 + 0.1 * b as f64;
+            let n = t.d_m.iter().filter(|&&d| d >= lo && d < lo + 0.1).count();
+            assert!(
+                n >= 2,
+                "sensor {} has {n} samples in [{lo:.1}, {:.1})",
+                t.sensor,
+                lo + 0.1
+            );
+        }
+        // Independent truth: the camera's projection of the beam's touch point (beams along
+        // +z from the sensor's position in the camera frame).
+        let s = &live.rig.sensors[t.sensor as usize - 1];
+        for (i, &d) in t.d_m.iter().enumerate() {
+            let p = cam.project(&Vector3::new(s.x, s.y, d)).unwrap();
+            let e = (p.x - t.u_px[i]).abs().max((p.y - t.v_px[i]).abs());
+            assert!(
+                e < 0.3,
+                "sensor {} at {d:.3} m: {e:.3} px from the projection",
+                t.sensor
+            );
+        }
+    }
+
+    // Offline `crhf calibrate tof` of the recorded run reproduces the live tables.
+    let offline = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
+    assert_eq!(offline.tof.len(), 4);
+    for (a, b) in live.tof.iter().zip(&offline.tof) {
+        assert_eq!(a.sensor, b.sensor);
+        let ta = TofTable::from_columns(a.sensor, a.d_m.clone(), a.u_px.clone(), a.v_px.clone())
+            .unwrap();
+        let tb = TofTable::from_columns(b.sensor, b.d_m.clone(), b.u_px.clone(), b.v_px.clone())
+            .unwrap();
+        let mut worst = 0.0f64;
+        for k in 0..=300 {
+            let d = 0.33 + (1.97 - 0.33) * k as f64 / 300.0;
+            let (pa, pb) = (ta.pixel_at(d), tb.pixel_at(d));
+            worst = worst.max((pa.0 - pb.0).abs()).max((pa.1 - pb.1).abs());
+        }
+        assert!(
+            worst <= 0.05,
+            "sensor {}: live vs offline {worst} px",
+            a.sensor
+        );
+    }
+    eprintln!(
+        "guided calibration under a PTY: {:.1} s in all, session {:?} s",
+        t0.elapsed().as_secs_f64(),
+        live.provenance.session_s
+    );
+}
