@@ -56,8 +56,6 @@ pub struct LiveCalibConfig {
     pub min_area_px: u32,
     /// Largest acceptable RMSE of a sensor's `a/d + c` fit (px); above it the calibration fails.
     pub max_rmse_px: f64,
-    /// Heave step of the Stewart platform between rig moves with `--use-platform` (m).
-    pub platform_step_m: f64,
 }
 
 impl Default for LiveCalibConfig {
@@ -73,7 +71,6 @@ impl Default for LiveCalibConfig {
             range_window_s: 0.05,
             min_area_px: 30,
             max_rmse_px: 0.5,
-            platform_step_m: 0.02,
         }
     }
 }
@@ -105,7 +102,6 @@ impl LiveCalibConfig {
             ("timeout_s", self.timeout_s),
             ("range_window_s", self.range_window_s),
             ("max_rmse_px", self.max_rmse_px),
-            ("platform_step_m", self.platform_step_m),
         ] {
             if !pos(v) {
                 return Err(bad(k, "must be positive"));
