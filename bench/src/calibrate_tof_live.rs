@@ -526,6 +526,15 @@ pub async fn run_session(
             loop {
                 let r = frames.next_frame().await;
                 let failed = r.is_err();
+                if let Err(e) = &r {
+                    if e.kind() == crate::devices::DeviceErrorKind::Disconnected
+                        && frames.device().starts_with("replay:")
+                    {
+                        // A replayed camera has run out of frames: the session ends with it.
+                        tracing::warn!("camera: {e}");
+                        break;
+                    }
+                }
                 // The camera does not wait for us: a frame that finds the queue full is dropped.
                 match ftx.try_send(r) {
                     Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => break,
@@ -1075,6 +1084,15 @@ impl HeaveStepper for StewartHeave {
     }
 }
 
+/// The driver settings for heave steps: a patient ACK timeout (300 ms), since nothing here is
+/// latency-critical and a loaded host must not fail a calibration on a late ACK.
+fn heave_driver_config() -> crate::devices::StewartDriverConfig {
+    crate::devices::StewartDriverConfig {
+        ack_timeout: Duration::from_millis(300),
+        ..Default::default()
+    }
+}
+
 async fn open_platform_heave(
     cfg: &DaemonConfig,
     clock: SharedClock,
@@ -1085,14 +1103,9 @@ async fn open_platform_heave(
         .context("--use-platform needs a [stewart] section in the config")?;
     let geom = crate::probe::load_platform(s.platform.as_deref())?;
     let addr: crhf_bridge::address::Address = s.address.parse()?;
-    let d = crate::devices::sim::open_stewart(
-        &addr,
-        geom,
-        crate::devices::StewartDriverConfig::default(),
-        clock.clone(),
-    )
-    .await
-    .with_context(|| format!("stewart {}", s.address))?;
+    let d = crate::devices::sim::open_stewart(&addr, geom, heave_driver_config(), clock.clone())
+        .await
+        .with_context(|| format!("stewart {}", s.address))?;
     Ok(Box::new(StewartHeave::new(d, clock).await?))
 }
 
@@ -1207,7 +1220,7 @@ pub async fn guided_on_mocks(
         let driver = crate::devices::StewartDriver::open(
             &addr,
             stewart,
-            crate::devices::StewartDriverConfig::default(),
+            heave_driver_config(),
             clock.clone(),
         )
         .await?;
@@ -1458,5 +1471,53 @@ mod tests {
             c.validate(f).unwrap_err().field.as_deref(),
             Some("calibrate_tof.still_px")
         );
+    }
+
+    #[test]
+    fn live_needs_the_calib_file_and_never_overwrites_a_run() {
+        let d = tempfile::tempdir().unwrap();
+        let cfgp = d.path().join("bench.toml");
+        std::fs::write(
+            &cfgp,
+            "calib = \"missing.toml\"\n[camera]\naddress = \"v4l2:/dev/video0\"\nwidth = 512\nheight = 512\n[calibrate_tof]\nstep_m = 0.05\n",
+        )
+        .unwrap();
+        let cli = TofCalibCli {
+            run: None,
+            live: true,
+            config: Some(cfgp.clone()),
+            use_platform: false,
+            camera: None,
+            out: None,
+            pads: None,
+            range_window_s: 0.05,
+            min_area_px: 30,
+        };
+        let e = format!("{:#}", run_live(&cli).unwrap_err());
+        assert!(e.contains("missing.toml") && e.contains("[rig]"), "{e}");
+        let cfg = DaemonConfig::load(&cfgp).unwrap();
+        assert_eq!(cfg.calibrate_tof.step_m, 0.05);
+        let run = d.path().join("run");
+        std::fs::create_dir_all(&run).unwrap();
+        assert_eq!(
+            live_run_dir(Some(&run), &cfg, &cfgp).unwrap(),
+            run,
+            "empty: fine"
+        );
+        std::fs::write(run.join("frames.csv"), "").unwrap();
+        let e = live_run_dir(Some(&run), &cfg, &cfgp)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not empty"), "{e}");
+        let auto = live_run_dir(None, &cfg, &cfgp).unwrap();
+        assert!(auto.starts_with(d.path()) && auto.to_string_lossy().contains("tof-calibration-"));
+        // A bad [calibrate_tof] value is named by its key.
+        std::fs::write(
+            &cfgp,
+            "calib = \"c.toml\"\n[camera]\naddress = \"v4l2:/dev/video0\"\nwidth = 512\nheight = 512\n[calibrate_tof]\nrange_m = [1.0, 0.5]\n",
+        )
+        .unwrap();
+        let e = DaemonConfig::load(&cfgp).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("calibrate_tof.range_m"));
     }
 }

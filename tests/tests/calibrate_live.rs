@@ -105,10 +105,11 @@ impl Screen {
     }
 }
 
-#[test]
-fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("sim");
+/// One sim run at a time: two at once on a small CI host would starve the serial mocks.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Run `crhf ARGS` with stdout and stderr on a PTY; returns everything the master read.
+fn run_on_pty(args: &[&str]) -> String {
     let mut pty = Pty::open().unwrap();
     let slave = || {
         std::fs::OpenOptions::new()
@@ -120,8 +121,7 @@ fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
     let (o, e) = (slave(), slave());
     let t0 = Instant::now();
     let mut child = Command::new(crhf_bin())
-        .args(["sim", "--calibrate-live", "--duration", "1", "--out"])
-        .arg(&out)
+        .args(args)
         .env("CRHF_LOG", "warn")
         .stdin(Stdio::null())
         .stdout(Stdio::from(o))
@@ -138,7 +138,7 @@ fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
         if t0.elapsed() > Duration::from_secs(180) {
             let _ = child.kill();
             panic!(
-                "crhf sim --calibrate-live still running after 180 s; screen so far:\n{}",
+                "crhf {args:?} still running after 180 s; screen so far:\n{}",
                 String::from_utf8_lossy(&raw)
             );
         }
@@ -148,6 +148,61 @@ fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
     while pty.read_available(&mut raw).unwrap() > 0 {}
     let text = String::from_utf8_lossy(&raw).into_owned();
     assert!(status.success(), "exit {status}:\n{text}");
+    text
+}
+
+/// Every table point within `tol_px` of the camera's projection of the beam's touch point
+/// (beams along +z from the sensor's position in the camera frame): independent truth.
+fn tables_match_projection(c: &CalibFile, tol_px: f64) {
+    let cam = c.camera_model();
+    for t in &c.tof {
+        let s = &c.rig.sensors[t.sensor as usize - 1];
+        for (i, &d) in t.d_m.iter().enumerate() {
+            let p = cam.project(&Vector3::new(s.x, s.y, d)).unwrap();
+            let e = (p.x - t.u_px[i]).abs().max((p.y - t.v_px[i]).abs());
+            assert!(
+                e < tol_px,
+                "sensor {} at {d:.3} m: {e:.3} px from the projection",
+                t.sensor
+            );
+        }
+    }
+}
+
+/// Largest live − offline table difference (px), PCHIP evaluated over [lo, hi].
+fn live_vs_offline_px(live: &CalibFile, cal: &Path, lo: f64, hi: f64) -> f64 {
+    let offline = calibrate(&TofCalibArgs::for_run(cal)).unwrap();
+    assert_eq!(offline.tof.len(), live.tof.len());
+    let mut worst = 0.0f64;
+    for (a, b) in live.tof.iter().zip(&offline.tof) {
+        assert_eq!(a.sensor, b.sensor);
+        let ta = TofTable::from_columns(a.sensor, a.d_m.clone(), a.u_px.clone(), a.v_px.clone())
+            .unwrap();
+        let tb = TofTable::from_columns(b.sensor, b.d_m.clone(), b.u_px.clone(), b.v_px.clone())
+            .unwrap();
+        for k in 0..=300 {
+            let d = lo + (hi - lo) * k as f64 / 300.0;
+            let (pa, pb) = (ta.pixel_at(d), tb.pixel_at(d));
+            worst = worst.max((pa.0 - pb.0).abs()).max((pa.1 - pb.1).abs());
+        }
+    }
+    worst
+}
+
+#[test]
+fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("sim");
+    let t0 = Instant::now();
+    let text = run_on_pty(&[
+        "sim",
+        "--calibrate-live",
+        "--duration",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
 
     // On a terminal the block is redrawn in place, and the guidance is live.
     assert!(
@@ -196,7 +251,6 @@ fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
         live.provenance.devices
     );
     assert_eq!(live.tof.len(), 4);
-    let cam = live.camera_model();
     for t in &live.tof {
         // Two samples in every 10 cm bin of 0.30–2.00 m.
         for b in 0..17 {
@@ -209,44 +263,56 @@ fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
                 lo + 0.1
             );
         }
-        // Independent truth: the camera's projection of the beam's touch point (beams along
-        // +z from the sensor's position in the camera frame).
-        let s = &live.rig.sensors[t.sensor as usize - 1];
-        for (i, &d) in t.d_m.iter().enumerate() {
-            let p = cam.project(&Vector3::new(s.x, s.y, d)).unwrap();
-            let e = (p.x - t.u_px[i]).abs().max((p.y - t.v_px[i]).abs());
-            assert!(
-                e < 0.3,
-                "sensor {} at {d:.3} m: {e:.3} px from the projection",
-                t.sensor
-            );
-        }
     }
-
+    tables_match_projection(&live, 0.3);
     // Offline `crhf calibrate tof` of the recorded run reproduces the live tables.
-    let offline = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
-    assert_eq!(offline.tof.len(), 4);
-    for (a, b) in live.tof.iter().zip(&offline.tof) {
-        assert_eq!(a.sensor, b.sensor);
-        let ta = TofTable::from_columns(a.sensor, a.d_m.clone(), a.u_px.clone(), a.v_px.clone())
-            .unwrap();
-        let tb = TofTable::from_columns(b.sensor, b.d_m.clone(), b.u_px.clone(), b.v_px.clone())
-            .unwrap();
-        let mut worst = 0.0f64;
-        for k in 0..=300 {
-            let d = 0.33 + (1.97 - 0.33) * k as f64 / 300.0;
-            let (pa, pb) = (ta.pixel_at(d), tb.pixel_at(d));
-            worst = worst.max((pa.0 - pb.0).abs()).max((pa.1 - pb.1).abs());
-        }
-        assert!(
-            worst <= 0.05,
-            "sensor {}: live vs offline {worst} px",
-            a.sensor
-        );
-    }
+    let worst = live_vs_offline_px(&live, &cal, 0.33, 1.97);
+    assert!(worst <= 0.05, "live vs offline {worst} px");
     eprintln!(
         "guided calibration under a PTY: {:.1} s in all, session {:?} s",
         t0.elapsed().as_secs_f64(),
         live.provenance.session_s
     );
+}
+
+#[test]
+fn platform_heave_adds_the_fine_steps() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("sim");
+    let conf = tmp.path().join("cal.toml");
+    std::fs::write(
+        &conf,
+        "[calibrate_tof]\nrange_m = [0.5, 0.9]\nstep_m = 0.1\nsamples_per_bin = 2\n",
+    )
+    .unwrap();
+    let text = run_on_pty(&[
+        "sim",
+        "--calibrate-live",
+        "--use-platform",
+        "--calibrate-config",
+        conf.to_str().unwrap(),
+        "--duration",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let heaves = text.matches(": heave ").count();
+    assert!(heaves >= 2, "{heaves} heave steps:\n{text}");
+    assert!(text.contains("coverage [####] 0.50–0.90 m"), "{text}");
+    let cal = out.join("tof_calibration");
+    let live = CalibFile::load(&cal.join("calib.toml")).unwrap();
+    assert_eq!(live.provenance.samples, Some(8));
+    assert!(
+        live.provenance
+            .devices
+            .iter()
+            .any(|d| d.contains("stewart")),
+        "{:?}",
+        live.provenance.devices
+    );
+    // Samples taken on heave steps are where the camera saw the pads and the sensors ranged them.
+    tables_match_projection(&live, 0.3);
+    let worst = live_vs_offline_px(&live, &cal, 0.53, 0.87);
+    assert!(worst <= 0.05, "live vs offline {worst} px");
 }
