@@ -623,7 +623,10 @@ pub async fn run_session(
                     tracing::warn!("camera: {e}");
                     None
                 }
-                None => break Err(anyhow::anyhow!("the camera stopped")),
+                None => break Err(anyhow::anyhow!(
+                    "the camera stopped with {}/{} samples, coverage {}; the run so far is in {}",
+                    coverage.len(), coverage.needed(), coverage.bar(), setup.run_dir.display()
+                )),
             },
             _ = tick.tick() => None,
         };

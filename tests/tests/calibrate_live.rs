@@ -316,3 +316,64 @@ fn platform_heave_adds_the_fine_steps() {
     let worst = live_vs_offline_px(&live, &cal, 0.53, 0.87);
     assert!(worst <= 0.05, "live vs offline {worst} px");
 }
+
+/// `crhf calibrate tof --live --config bench.toml`, the real bench's entry, on stand-in devices
+/// (a replayed camera rising over the pads, simulated ToF sensors at a fixed 0.8 m): the devices
+/// open, the pads are found, stdout is not a terminal so the screen is plain lines, and since the
+/// ranges never agree with a still camera nothing is captured; the replay running out ends the
+/// session with an error saying how far coverage got, the ranges recorded.
+#[test]
+fn live_cli_on_stand_in_devices_reports_plainly_and_stops_with_the_camera() {
+    let tmp = tempfile::tempdir().unwrap();
+    let syn = tmp.path().join("syn");
+    let st = Command::new(crhf_bin())
+        .args(["synth", "tof-calibration"])
+        .arg(&syn)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let calib = calibrate(&TofCalibArgs::for_run(&syn)).unwrap();
+    calib.save(&tmp.path().join("calib.toml")).unwrap();
+    let tof = "[[tof]]\naddress = \"sim:benewake?d_m=0.8&unit=mm\"\nunit = \"mm\"\n".repeat(4);
+    std::fs::write(
+        tmp.path().join("bench.toml"),
+        format!(
+            "calib = \"calib.toml\"\n[camera]\naddress = \"replay:{}\"\nwidth = 512\nheight = 512\n{tof}",
+            syn.display()
+        ),
+    )
+    .unwrap();
+    let run = tmp.path().join("live");
+    let out = Command::new(crhf_bin())
+        .args(["calibrate", "tof", "--live", "--config"])
+        .arg(tmp.path().join("bench.toml"))
+        .arg(&run)
+        .env("CRHF_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("the camera stopped with 0/34 samples"),
+        "{err}"
+    );
+    assert!(!err.contains("\x1b[2K"), "ANSI redraws on a pipe:\n{err}");
+    assert!(
+        err.contains("coverage [.................] 0.30–2.00 m"),
+        "{err}"
+    );
+    assert!(err.contains("next: "), "{err}");
+    let r = RunDir::open(&run).unwrap();
+    assert_eq!(r.meta.run.kind, RunKind::TofCalibration);
+    assert!(r.frames.is_empty());
+    assert!(r.ranges.len() > 100, "{} ranges", r.ranges.len());
+    assert!(
+        r.ranges.iter().all(|x| x.d_m == Some(0.8)),
+        "ranges as the sensors sent them"
+    );
+    assert!(!run.join("calib.toml").exists());
+}
