@@ -92,6 +92,13 @@ impl LiveCalibConfig {
         if !(pos(self.step_m) && self.step_m <= far - near) {
             return Err(bad("step_m", "must be positive and at most far − near"));
         }
+        let bins = (far - near) / self.step_m;
+        if (bins - bins.round()).abs() > 1e-6 {
+            return Err(bad(
+                "step_m",
+                "range_m must span a whole number of steps (e.g. 0.3–2.0 m in 0.1 m steps)",
+            ));
+        }
         if self.samples_per_bin == 0 {
             return Err(bad("samples_per_bin", "must be at least 1"));
         }
@@ -1462,6 +1469,13 @@ mod tests {
             c.validate(f).unwrap_err().field.as_deref(),
             Some("calibrate_tof.range_m")
         );
+        let mut c = cfg();
+        c.step_m = 0.15;
+        let e = c.validate(f).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("calibrate_tof.step_m"));
+        assert!(e.msg.contains("whole number"), "{e}");
+        c.step_m = 0.05;
+        c.validate(f).unwrap();
         let mut c = cfg();
         c.samples_per_bin = 0;
         assert_eq!(
