@@ -8,6 +8,7 @@ pub mod calib;
 pub mod calibrate_camera;
 pub mod calibrate_camera_live;
 pub mod calibrate_tof;
+pub mod calibrate_tof_live;
 pub mod camera;
 pub mod camera_file;
 pub mod daemon;

@@ -421,6 +421,7 @@ pub fn validate(args: &ValidateArgs) -> anyhow::Result<ValidateOutcome> {
             kill_stewart: None,
             status_every: cfg.status.interval_s,
             scene: sim.scene(),
+            live_cal: Default::default(),
         };
         eprintln!(
             "validate: flying {} on the mocked bench (camera {} m above home), recording {}",

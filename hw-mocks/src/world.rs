@@ -9,6 +9,8 @@
 //!   deck pose in the platform base frame into the camera frame);
 //! - **ToF calibration**: a [`PadFloor`] with one disc centred under each beam, the camera rising
 //!   ([`RisingCamera`], 0.3 → 2 m by default);
+//! - **live ToF calibration**: the same floor under a camera moved while the run goes on
+//!   ([`crate::movable_rig::MovableRig`]);
 //! - **custom**: any [`PlanarTexture`] (e.g. a chessboard) with any motion.
 //!
 //! Frames are stamped t = k / rate; frame k's noise is seeded by (seed, k), ToF reading k of
@@ -550,6 +552,35 @@ impl World {
                 return Err(WorldError::BadRate { field, value: v });
             }
         }
+        Self::pad_floor(cfg, pads, Box::new(rise), 0.5 * (rise.start_m + rise.end_m))
+    }
+
+    /// The live ToF-calibration scene: the pads of [`World::tof_calibration`] under a camera
+    /// whose height over them is `camera_height(t)`, set while the run goes on — e.g. a
+    /// [`crate::movable_rig::MovableRig`]'s height (a person or a lift moving the rig when asked), less the heave of
+    /// a platform carrying the pads. Pads sit where each beam meets the floor at `pad_height_m`.
+    pub fn tof_calibration_movable(
+        cfg: &WorldConfig,
+        pads: &PadConfig,
+        camera_height: Box<dyn Fn(f64) -> f64 + Send + Sync>,
+        pad_height_m: f64,
+    ) -> Result<Self, WorldError> {
+        if !(pad_height_m > 0.0 && pad_height_m.is_finite()) {
+            return Err(WorldError::BadRate {
+                field: "pad_height_m",
+                value: pad_height_m,
+            });
+        }
+        let motion = move |t: f64| StaticDeck::level(camera_height(t)).0;
+        Self::pad_floor(cfg, pads, Box::new(motion), pad_height_m)
+    }
+
+    fn pad_floor(
+        cfg: &WorldConfig,
+        pads: &PadConfig,
+        motion: Box<dyn DeckMotion>,
+        pad_height_m: f64,
+    ) -> Result<Self, WorldError> {
         let n = cfg.rig.len();
         if pads.colours.len() != n {
             return Err(WorldError::PadCount {
@@ -568,7 +599,7 @@ impl World {
             }
             Some(c) => c.clone(),
             None => {
-                let mid = StaticDeck::level(0.5 * (rise.start_m + rise.end_m)).0;
+                let mid = StaticDeck::level(pad_height_m).0;
                 let mut v = Vec::with_capacity(n);
                 for (k, m) in cfg.rig.iter().enumerate() {
                     let hit = m
@@ -590,7 +621,7 @@ impl World {
             });
         }
         let floor = PadFloor::new(list, pads.floor, None)?;
-        let mut w = Self::new(cfg, SceneTexture::Pads(floor), Box::new(rise))?;
+        let mut w = Self::new(cfg, SceneTexture::Pads(floor), motion)?;
         w.pad_colours = pads.colours.clone();
         Ok(w)
     }

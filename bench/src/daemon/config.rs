@@ -47,6 +47,9 @@ pub struct DaemonConfig {
     /// The mocked bench instead of `[camera]`, `[[tof]]` and `[stewart]` (docs/bench-sim.toml).
     #[serde(default)]
     pub sim: Option<crate::validate::SimBenchConfig>,
+    /// The guided live ToF calibration (`crhf calibrate tof --live`).
+    #[serde(default)]
+    pub calibrate_tof: crate::calibrate_tof_live::LiveCalibConfig,
 }
 
 /// `[camera]`.
@@ -345,6 +348,7 @@ impl DaemonConfig {
         if !(self.estimator.range_window_s > 0.0 && self.estimator.range_window_s.is_finite()) {
             return Err(bad(file, "estimator.range_window_s", "must be positive"));
         }
+        self.calibrate_tof.validate(file)?;
         Ok(())
     }
 }
