@@ -75,6 +75,9 @@ pub enum StewartFault {
     CorruptAcks(usize),
     /// Close the port for good.
     Disconnect,
+    /// Answer the next this-many `$LEGS` with `$NAK,<seq>,CHECKSUM` instead of taking them (line
+    /// noise on the host → controller direction, as the controller sees it).
+    NakLegs(usize),
 }
 
 /// The controller's state, as it reports it.
@@ -109,6 +112,9 @@ pub struct StewartMockStats {
     pub received: Vec<String>,
     /// When each of `received` was taken, in µs of controller uptime (the `$FB` clock).
     pub received_us: Vec<u64>,
+    /// When each of `received` was taken, on the mock's world clock (s): the run clock when the
+    /// mock and the host share an epoch.
+    pub received_t_s: Vec<f64>,
     /// Lines received with a bad checksum.
     pub bad_checksum: u64,
     /// ACKs sent.
@@ -227,6 +233,7 @@ struct Controller {
     started: Instant,
     corrupt_left: usize,
     corrupt_acks: usize,
+    nak_legs: usize,
     rng: StdRng,
 }
 
@@ -251,6 +258,7 @@ impl Controller {
             started: Instant::now(),
             corrupt_left: 0,
             corrupt_acks: 0,
+            nak_legs: 0,
             rng,
         }
     }
@@ -308,10 +316,12 @@ impl Controller {
             return;
         }
         let at_us = self.started.elapsed().as_micros() as u64;
+        let at_s = self.clock.now_s();
         {
             let mut st = self.stats();
             st.received.push(text.clone());
             st.received_us.push(at_us);
+            st.received_t_s.push(at_s);
         }
         let Some(seq) = seq else { return };
         match (fields[0], fields.len()) {
@@ -337,6 +347,10 @@ impl Controller {
                     .collect();
                 if legs.iter().any(Option::is_none) {
                     return self.nak(tx, seq, "SYNTAX");
+                }
+                if self.nak_legs > 0 {
+                    self.nak_legs -= 1;
+                    return self.nak(tx, seq, "CHECKSUM");
                 }
                 self.last_command = Instant::now();
                 if self.state == MockState::Fault {
@@ -409,6 +423,7 @@ impl Controller {
                     StewartFault::CorruptOutput(n) => self.corrupt_left += n,
                     StewartFault::CorruptAcks(n) => self.corrupt_acks += n,
                     StewartFault::Disconnect => return,
+                    StewartFault::NakLegs(n) => self.nak_legs += n,
                 }
             }
             let frozen = frozen_until.is_some_and(|t| now < t);

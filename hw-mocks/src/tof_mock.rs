@@ -97,6 +97,10 @@ pub enum TofFault {
     Resume,
     /// Close the port for good (cable pulled).
     Disconnect,
+    /// Unplug for this long, then plug back in: the PTY is closed (the driver's port hangs up),
+    /// the stable link (if any) removed, and after the pause a fresh PTY is opened and the link
+    /// re-pointed at it, as udev does for a USB adapter that comes back.
+    Replug(Duration),
 }
 
 /// What the sensor has sent, for tests to compare with what the driver counted.
@@ -124,11 +128,16 @@ pub struct TofMockStats {
     pub silent: bool,
     /// True once disconnected.
     pub disconnected: bool,
+    /// True while unplugged by [`TofFault::Replug`].
+    pub unplugged: bool,
+    /// Times plugged back in.
+    pub replugs: u64,
 }
 
 /// A running simulated sensor. Dropping it stops the thread and closes the PTY.
 pub struct TofMock {
     path: String,
+    link: Option<std::path::PathBuf>,
     faults: mpsc::Sender<TofFault>,
     stats: Arc<Mutex<TofMockStats>>,
     stop: Arc<AtomicBool>,
@@ -148,6 +157,18 @@ impl TofMock {
         world: Arc<dyn MockWorld>,
         clock: MockClock,
     ) -> io::Result<TofMock> {
+        TofMock::spawn_at(cfg, world, clock, None)
+    }
+
+    /// Start a sensor on a fresh PTY reachable at the stable path `link` (a symlink to the PTY
+    /// slave, replaced if it exists), so a driver can reopen the same path after a
+    /// [`TofFault::Replug`]. `None`: the bare `/dev/pts/N` path, as [`TofMock::spawn`].
+    pub fn spawn_at(
+        cfg: TofMockConfig,
+        world: Arc<dyn MockWorld>,
+        clock: MockClock,
+        link: Option<std::path::PathBuf>,
+    ) -> io::Result<TofMock> {
         if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
             return Err(io::Error::new(
                 io::ErrorKind::InvalidInput,
@@ -155,7 +176,13 @@ impl TofMock {
             ));
         }
         let pty = Pty::open()?;
-        let path = pty.path().to_string();
+        let path = match &link {
+            Some(l) => {
+                point_link(l, pty.path())?;
+                l.to_string_lossy().into_owned()
+            }
+            None => pty.path().to_string(),
+        };
         let (tx, rx) = mpsc::channel();
         let stats = Arc::new(Mutex::new(TofMockStats {
             rate_hz: cfg.rate_hz,
@@ -164,13 +191,14 @@ impl TofMock {
         }));
         let stop = Arc::new(AtomicBool::new(false));
         let thread = {
-            let (stats, stop) = (stats.clone(), stop.clone());
+            let (stats, stop, link) = (stats.clone(), stop.clone(), link.clone());
             std::thread::Builder::new()
                 .name(format!("tof-mock-{}", cfg.sensor))
-                .spawn(move || run(cfg, pty, world, clock, rx, stats, stop))?
+                .spawn(move || run(cfg, pty, link, world, clock, rx, stats, stop))?
         };
         Ok(TofMock {
             path,
+            link,
             faults: tx,
             stats,
             stop,
@@ -178,7 +206,7 @@ impl TofMock {
         })
     }
 
-    /// The port to open: `serial:{path}:115200`.
+    /// The port to open: `serial:{path}:115200` (the stable link when spawned with one).
     pub fn path(&self) -> &str {
         &self.path
     }
@@ -200,7 +228,20 @@ impl Drop for TofMock {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+        if let Some(l) = &self.link {
+            let _ = std::fs::remove_file(l);
+        }
     }
+}
+
+/// Point the symlink `link` at `target`, replacing whatever is there.
+fn point_link(link: &std::path::Path, target: &str) -> io::Result<()> {
+    match std::fs::remove_file(link) {
+        Ok(()) => {}
+        Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e),
+    }
+    std::os::unix::fs::symlink(target, link)
 }
 
 fn benewake_bytes(dist: u16, strength: u16, temp: u16, corrupt: bool) -> [u8; 9] {
@@ -284,7 +325,8 @@ fn garbage_byte(rng: &mut StdRng, wire: &TofWire) -> u8 {
 #[allow(clippy::too_many_arguments)]
 fn run(
     cfg: TofMockConfig,
-    mut pty: Pty,
+    pty: Pty,
+    link: Option<std::path::PathBuf>,
     world: Arc<dyn MockWorld>,
     clock: MockClock,
     faults: mpsc::Receiver<TofFault>,
@@ -304,8 +346,33 @@ fn run(
     let st = |f: &mut dyn FnMut(&mut TofMockStats)| {
         f(&mut stats.lock().unwrap_or_else(|p| p.into_inner()))
     };
+    let mut pty = Some(pty);
+    let mut unplugged_until: Option<Instant> = None;
     while !stop.load(Ordering::SeqCst) {
         let now = Instant::now();
+        if let Some(back) = unplugged_until {
+            if now < back {
+                std::thread::sleep(Duration::from_millis(1));
+                continue;
+            }
+            // Plugged back in: a new PTY behind the same stable path.
+            let Ok(p) = Pty::open() else { return };
+            if let Some(l) = &link {
+                if point_link(l, p.path()).is_err() {
+                    return;
+                }
+            }
+            pty = Some(p);
+            unplugged_until = None;
+            tx.clear();
+            input.clear();
+            next_frame = now;
+            st(&mut |s| {
+                s.unplugged = false;
+                s.replugs += 1;
+            });
+        }
+        let Some(port) = pty.as_mut() else { return };
         while let Ok(f) = faults.try_recv() {
             match f {
                 TofFault::GarbageBurst(n) => {
@@ -329,9 +396,21 @@ fn run(
                     st(&mut |s| s.disconnected = true);
                     return; // dropping the PTY hangs up the driver's side
                 }
+                TofFault::Replug(d) => {
+                    // The link goes first (udev removes the node), then the line hangs up.
+                    if let Some(l) = &link {
+                        let _ = std::fs::remove_file(l);
+                    }
+                    unplugged_until = Some(now + d);
+                    st(&mut |s| s.unplugged = true);
+                }
             }
         }
-        if let Ok(n) = pty.read_available(&mut input) {
+        if unplugged_until.is_some() {
+            pty = None;
+            continue;
+        }
+        if let Ok(n) = port.read_available(&mut input) {
             if n > 0 && matches!(cfg.wire, TofWire::Benewake { .. }) {
                 for cmd in take_commands(&mut input) {
                     if let Some(reply) = answer_command(&cmd, &mut rate_hz, &mut mm) {
@@ -376,7 +455,7 @@ fn run(
                 );
             }
         }
-        if tx.pump(&mut pty).is_err() {
+        if tx.pump(port).is_err() {
             return; // the PTY itself failed: nothing more to simulate
         }
         std::thread::sleep(Duration::from_micros(500));

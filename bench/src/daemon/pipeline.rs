@@ -9,7 +9,7 @@ use super::recorder::{FrameRecording, Record, RecordSummary, Recorder};
 use super::sim_world::tag_in_camera;
 use crate::calib::CalibFile;
 use crate::devices::{
-    CapturedFrame, FrameSource, RangeSource, RangeStatus, SharedClock, StewartDriver,
+    CapturedFrame, FrameSource, RangeSource, RangeStatus, SharedClock, StewartDriver, StopTiming,
 };
 use crate::motion::Profile;
 use crate::rundir::{pose_fields, FrameRow, RangeRow, RunToml};
@@ -75,6 +75,83 @@ pub struct PipelineConfig {
     pub on_status: Option<StatusSink>,
 }
 
+/// What kind of health change the daemon noticed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HealthKind {
+    /// Still working, with less (a sensor silent, bytes dropped, a command re-sent, reduced output).
+    Degraded,
+    /// A device is gone (port closed, controller fault).
+    Lost,
+    /// The output is invalid (nothing sent).
+    Invalid,
+    /// Back to normal (or, for the platform, safe).
+    Recovered,
+}
+
+impl HealthKind {
+    /// Lower-case name, as logs and tables print it.
+    pub fn name(self) -> &'static str {
+        match self {
+            HealthKind::Degraded => "degraded",
+            HealthKind::Lost => "lost",
+            HealthKind::Invalid => "invalid",
+            HealthKind::Recovered => "recovered",
+        }
+    }
+}
+
+/// One health change, stamped on the run clock when the daemon itself noticed it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HealthEvent {
+    /// Run time (s).
+    pub t_s: f64,
+    /// What changed: `tof1`..`tof4`, `camera`, `platform`, `output`.
+    pub source: String,
+    /// The change.
+    pub kind: HealthKind,
+    /// Human-readable detail.
+    pub detail: String,
+}
+
+/// Where health events go while the run lasts (also logged).
+#[derive(Debug, Default)]
+pub struct HealthLog {
+    events: Mutex<Vec<HealthEvent>>,
+}
+
+impl HealthLog {
+    /// Record an event now.
+    pub fn push(&self, clock: &SharedClock, source: &str, kind: HealthKind, detail: String) {
+        self.push_at(clock.now_s(), source, kind, detail);
+    }
+
+    /// Record an event that happened at `t_s`.
+    pub fn push_at(&self, t_s: f64, source: &str, kind: HealthKind, detail: String) {
+        match kind {
+            HealthKind::Recovered => tracing::info!("{source} {}: {detail}", kind.name()),
+            _ => tracing::warn!("{source} {}: {detail}", kind.name()),
+        }
+        let mut v = self.events.lock().unwrap_or_else(|p| p.into_inner());
+        // Bounded: a flapping device must not grow memory in a long run.
+        if v.len() < 100_000 {
+            v.push(HealthEvent {
+                t_s,
+                source: source.to_string(),
+                kind,
+                detail,
+            });
+        }
+    }
+
+    /// Everything so far, in the order recorded.
+    pub fn events(&self) -> Vec<HealthEvent> {
+        self.events
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+}
+
 /// What a run did.
 #[derive(Debug, Clone, Default)]
 pub struct DaemonReport {
@@ -120,6 +197,10 @@ pub struct DaemonReport {
     pub homed: Option<bool>,
     /// What was recorded.
     pub record: Option<RecordSummary>,
+    /// Health changes the daemon noticed, in time order.
+    pub health: Vec<HealthEvent>,
+    /// Every `$STOP` the Stewart driver sent on a fault, with detection and write times.
+    pub platform_stops: Vec<StopTiming>,
 }
 
 /// The tracked tag in one image: best decision margin among detections with its id (as replay).
@@ -138,6 +219,9 @@ pub fn detect_tag(
 pub fn q6(v: f64) -> f64 {
     format!("{v:.6}").parse().unwrap_or(v)
 }
+
+/// No frame for this long is a camera stall (health event), s.
+const CAMERA_STALL_S: f64 = 0.25;
 
 /// Slack after the alignment window before a frame is estimated without a sensor's next reading.
 const ALIGN_SLACK_S: f64 = 0.03;
@@ -207,6 +291,7 @@ struct Stats {
     latencies: Mutex<LatencyHistogram>,
     max_sent_age: Mutex<f64>,
     platform: Mutex<String>,
+    health: HealthLog,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -308,6 +393,116 @@ fn crhf_or_atda(e: &FrameEstimate) -> Option<(Pose, Degradation)> {
 enum RangeMsg {
     Reading(crate::devices::RangeReading),
     Lost(u8),
+    Back(u8),
+}
+
+/// First and longest pause between attempts to reopen a lost ToF port.
+const REOPEN_BACKOFF: (Duration, Duration) =
+    (Duration::from_millis(50), Duration::from_millis(800));
+
+/// One ToF sensor: readings to the aligner, health events (silent, resynchronising, lost,
+/// back), and a lost port reopened at its configured path with exponential backoff.
+async fn tof_task(
+    sensor: u8,
+    mut src: Box<dyn RangeSource>,
+    rtx: tokio::sync::mpsc::UnboundedSender<RangeMsg>,
+    mut stop: watch::Receiver<bool>,
+    stats: Arc<Stats>,
+    clock: SharedClock,
+) {
+    let name = format!("tof{sensor}");
+    let health = &stats.health;
+    let mut degraded = false;
+    let mut resync = src.resync_count().unwrap_or(0);
+    loop {
+        let r = tokio::select! {
+            biased;
+            _ = stop.changed() => return,
+            r = src.next_reading() => r,
+        };
+        match r {
+            Ok(r) => {
+                let n = src.resync_count().unwrap_or(0);
+                if n > resync {
+                    health.push(
+                        &clock,
+                        &name,
+                        HealthKind::Degraded,
+                        format!("{} bytes/frames dropped resynchronising", n - resync),
+                    );
+                    degraded = true;
+                    resync = n;
+                }
+                match r.status {
+                    RangeStatus::Valid if degraded => {
+                        health.push(
+                            &clock,
+                            &name,
+                            HealthKind::Recovered,
+                            "valid readings again".into(),
+                        );
+                        degraded = false;
+                    }
+                    RangeStatus::NoData if !degraded => {
+                        health.push(
+                            &clock,
+                            &name,
+                            HealthKind::Degraded,
+                            "no valid reading within the no-data timeout".into(),
+                        );
+                        degraded = true;
+                    }
+                    _ => {}
+                }
+                if rtx.send(RangeMsg::Reading(r)).is_err() {
+                    return;
+                }
+            }
+            Err(e) => {
+                health.push(
+                    &clock,
+                    &name,
+                    HealthKind::Lost,
+                    format!("{e}; degrading to the remaining sensors"),
+                );
+                let _ = rtx.send(RangeMsg::Lost(sensor));
+                let Some(_) = src.reopen() else { return };
+                let mut wait = REOPEN_BACKOFF.0;
+                let mut tries = 0u32;
+                loop {
+                    tokio::select! {
+                        biased;
+                        _ = stop.changed() => return,
+                        _ = tokio::time::sleep(wait) => {}
+                    }
+                    tries += 1;
+                    let Some(f) = src.reopen() else { return };
+                    match f.await {
+                        Ok(s) => {
+                            src = s;
+                            break;
+                        }
+                        Err(e) => {
+                            if tries == 1 || tries.is_multiple_of(20) {
+                                tracing::debug!("ToF sensor {sensor}: reopen attempt {tries}: {e}");
+                            }
+                            wait = (wait * 2).min(REOPEN_BACKOFF.1);
+                        }
+                    }
+                }
+                resync = src.resync_count().unwrap_or(0);
+                // Back once a valid reading comes (the port alone proves nothing).
+                degraded = true;
+                health.push(
+                    &clock,
+                    &name,
+                    HealthKind::Degraded,
+                    format!("port reopened after {tries} attempts"),
+                );
+                let _ = rtx.send(RangeMsg::Back(sensor));
+            }
+        }
+    }
 }
 
 struct BridgeMsg {
@@ -436,25 +631,11 @@ pub async fn run(
     // ToF sensors → aligner task.
     let (rtx, mut rrx) = tokio::sync::mpsc::unbounded_channel::<RangeMsg>();
     let mut tof_tasks = Vec::new();
-    for (sensor, mut src) in devices.tof {
+    for (sensor, src) in devices.tof {
         let rtx = rtx.clone();
-        let mut stop = stop_dev.clone();
-        tof_tasks.push(tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    biased;
-                    _ = stop.changed() => break,
-                    r = src.next_reading() => match r {
-                        Ok(r) => { if rtx.send(RangeMsg::Reading(r)).is_err() { break; } }
-                        Err(e) => {
-                            tracing::error!("ToF sensor {sensor} lost: {e}; degrading to the remaining sensors");
-                            let _ = rtx.send(RangeMsg::Lost(sensor));
-                            break;
-                        }
-                    }
-                }
-            }
-        }));
+        let stop = stop_dev.clone();
+        let (stats, clock) = (stats.clone(), clock.clone());
+        tof_tasks.push(tokio::spawn(tof_task(sensor, src, rtx, stop, stats, clock)));
     }
     drop(rtx);
     let aligner_task = {
@@ -507,13 +688,14 @@ pub async fn run(
                             }));
                         }
                     }
-                    RangeMsg::Lost(s) => {
+                    RangeMsg::Lost(s) | RangeMsg::Back(s) => {
+                        let back = matches!(m, RangeMsg::Back(_));
                         let idx = (s as usize).wrapping_sub(1);
                         if let Some(d) = lock(&align).dead.get_mut(idx) {
-                            *d = true;
+                            *d = !back;
                         }
                         if idx < 4 {
-                            stats.tof_lost[idx].store(true, Ordering::Relaxed);
+                            stats.tof_lost[idx].store(!back, Ordering::Relaxed);
                         }
                     }
                 }
@@ -672,6 +854,7 @@ pub async fn run(
                 // Judged before encoding and writing: keep a margin so the age *on the wire* stays
                 // within max_age_s too (a starved host can take milliseconds to write).
                 let send_margin = (0.1 * max_age).max(0.002);
+                let mut output: Option<Option<Degradation>> = None;
                 for m in brx.iter() {
                     if !sending.load(Ordering::SeqCst) {
                         stats.at_stop.fetch_add(1, Ordering::Relaxed);
@@ -681,6 +864,29 @@ pub async fn run(
                     let e = &m.est;
                     let target = target_with_std(e);
                     let valid = target.is_some();
+                    let state = target.as_ref().map(|t| t.1);
+                    if output != Some(state) {
+                        let (kind, detail) = match state {
+                            None => (
+                                HealthKind::Invalid,
+                                "no valid pose: nothing sent".to_string(),
+                            ),
+                            Some(Degradation::Nominal) => {
+                                (HealthKind::Recovered, "nominal".to_string())
+                            }
+                            Some(d) => (HealthKind::Degraded, d.name().to_string()),
+                        };
+                        // The first state of the run is only news when it is not nominal.
+                        if output.is_some() || kind != HealthKind::Recovered {
+                            stats.health.push_at(
+                                now,
+                                "output",
+                                kind,
+                                format!("frame {}: {detail}", m.frame),
+                            );
+                        }
+                        output = Some(state);
+                    }
                     if valid && now - e.t_s > max_age - send_margin {
                         stats.stale.fetch_add(1, Ordering::Relaxed);
                         continue;
@@ -734,6 +940,42 @@ pub async fn run(
         let mount = cfg.camera_from_home;
         let end_with_profile = cfg.end_with_profile;
         tokio::spawn(async move {
+            let mut faults = d.fault_watch();
+            let mut stop_faults = stop.clone();
+            let (fault_stats, fault_clock) = (stats.clone(), clock.clone());
+            let fault_events = tokio::spawn(async move {
+                let mut was = false;
+                loop {
+                    tokio::select! {
+                        biased;
+                        _ = stop_faults.changed() => break,
+                        r = faults.changed() => if r.is_err() { break },
+                    }
+                    let f = faults.borrow_and_update().clone();
+                    match f {
+                        Some(f) if !was => {
+                            let kind = match f {
+                                crate::devices::DriverFault::Stopped => HealthKind::Degraded,
+                                _ => HealthKind::Lost,
+                            };
+                            fault_stats
+                                .health
+                                .push(&fault_clock, "platform", kind, f.to_string());
+                            was = true;
+                        }
+                        None if was => {
+                            fault_stats.health.push(
+                                &fault_clock,
+                                "platform",
+                                HealthKind::Recovered,
+                                "fault cleared by $HOME".into(),
+                            );
+                            was = false;
+                        }
+                        _ => {}
+                    }
+                }
+            });
             let mut fbw = d.feedback_watch();
             let mut stop_truth = stop.clone();
             let truth_stats = stats.clone();
@@ -768,6 +1010,7 @@ pub async fn run(
                         let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
                         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
                         let t_start = clock.now_s();
+                        let (mut resent, mut resending) = (d.counters().resent, false);
                         loop {
                             tokio::select! {
                                 biased;
@@ -781,6 +1024,28 @@ pub async fn run(
                                 let _ = d.stop_platform().await;
                                 fault = Some(e.to_string());
                                 break;
+                            }
+                            let n = d.counters().resent;
+                            if n > resent {
+                                stats.health.push(
+                                    &clock,
+                                    "platform",
+                                    HealthKind::Degraded,
+                                    format!(
+                                        "{} command re-send(s) (NAK CHECKSUM or no ACK)",
+                                        n - resent
+                                    ),
+                                );
+                                resent = n;
+                                resending = true;
+                            } else if resending {
+                                stats.health.push(
+                                    &clock,
+                                    "platform",
+                                    HealthKind::Recovered,
+                                    "commands acknowledged first time again".into(),
+                                );
+                                resending = false;
                             }
                             if t >= p.duration() {
                                 completed = Some(true);
@@ -808,13 +1073,61 @@ pub async fn run(
                     false
                 }
             };
+            if fault.is_some() {
+                // The profile stopped on a fault and nothing more is commanded: the platform is
+                // safe (held by $STOP and homed, or its controller gone); the estimator goes on.
+                let detail = if homed {
+                    "profile abandoned, platform stopped and homed"
+                } else {
+                    "profile abandoned, nothing more commanded (controller unreachable)"
+                };
+                stats
+                    .health
+                    .push(&clock, "platform", HealthKind::Recovered, detail.into());
+            }
+            let stops = d.stop_timings();
             if let Err(e) = d.shutdown().await {
                 tracing::debug!("platform shutdown: {e}");
             }
+            fault_events.abort();
             let _ = truth.await;
-            (completed, fault, homed)
+            (completed, fault, homed, stops)
         })
     });
+
+    // Camera watch: a stalled or failing camera is a health event (frames simply stop coming).
+    let camera_watch = {
+        let (stats, clock) = (stats.clone(), clock.clone());
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(20));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            let (mut last_n, mut last_t, mut stalled) = (0u64, clock.now_s(), false);
+            loop {
+                tick.tick().await;
+                let (n, now) = (stats.captured.load(Ordering::Relaxed), clock.now_s());
+                if n != last_n {
+                    if stalled {
+                        stats.health.push(
+                            &clock,
+                            "camera",
+                            HealthKind::Recovered,
+                            "frames again".into(),
+                        );
+                        stalled = false;
+                    }
+                    (last_n, last_t) = (n, now);
+                } else if !stalled && n > 0 && now - last_t > CAMERA_STALL_S {
+                    stats.health.push(
+                        &clock,
+                        "camera",
+                        HealthKind::Degraded,
+                        format!("no frame for {:.0} ms", CAMERA_STALL_S * 1e3),
+                    );
+                    stalled = true;
+                }
+            }
+        })
+    };
 
     // Status line.
     let status_task = (cfg.status_interval_s > 0.0).then(|| {
@@ -864,16 +1177,22 @@ pub async fn run(
         let _ = t.await;
     }
     let _ = aligner_task.await;
-    let (profile_completed, platform_fault, homed) = match stewart_task {
+    let (profile_completed, platform_fault, homed, platform_stops) = match stewart_task {
         Some(t) => match t.await {
-            Ok((c, f, h)) => (c, f, Some(h)),
-            Err(e) => (None, Some(format!("platform task: {e}")), Some(false)),
+            Ok((c, f, h, s)) => (c, f, Some(h), s),
+            Err(e) => (
+                None,
+                Some(format!("platform task: {e}")),
+                Some(false),
+                Vec::new(),
+            ),
         },
-        None => (None, None, None),
+        None => (None, None, None, Vec::new()),
     };
     if let Some(t) = status_task {
         t.abort();
     }
+    camera_watch.abort();
     // 4. Flush and close the recording.
     drop(rec_tx);
     drop(end_tx);
@@ -913,6 +1232,8 @@ pub async fn run(
         platform_fault,
         homed,
         record,
+        health: stats.health.events(),
+        platform_stops,
     };
     Ok(report)
 }

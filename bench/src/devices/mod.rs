@@ -16,7 +16,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-pub use stewart_driver::{DriverFault, PlatformFeedback, StewartDriver, StewartDriverConfig};
+pub use stewart_driver::{
+    DriverFault, PlatformFeedback, StewartDriver, StewartDriverConfig, StopTiming,
+};
 pub use stewart_proto::ControllerState;
 pub use tof::{TofConfig, TofCounters, TofDriver, TofProtocol};
 /// The serial port type the drivers own (re-exported so callers need no tokio-serial dependency).
@@ -236,6 +238,14 @@ pub trait RangeSource: Send {
     fn device(&self) -> &str;
     /// The next reading, valid or not; `NoData` readings come after the no-data timeout.
     fn next_reading(&mut self) -> BoxFuture<'_, Result<RangeReading, DeviceError>>;
+    /// Bytes dropped and frames refused so far while resynchronising (`None`: not counted).
+    fn resync_count(&self) -> Option<u64> {
+        None
+    }
+    /// Open the same device again after it was lost (`None`: this source cannot be reopened).
+    fn reopen(&self) -> Option<BoxFuture<'static, Result<Box<dyn RangeSource>, DeviceError>>> {
+        None
+    }
 }
 
 /// One camera frame with its capture time.

@@ -112,6 +112,18 @@ pub struct StewartCounters {
     pub unmatched_replies: u64,
 }
 
+/// One host-side `$STOP` on a fault: when the fault was detected and when the line was written,
+/// on the driver's clock (s).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StopTiming {
+    /// The fault that caused it.
+    pub reason: String,
+    /// When the driver detected the fault.
+    pub detected_s: f64,
+    /// When `$STOP` was handed to the port (`None`: the write failed).
+    pub written_s: Option<f64>,
+}
+
 #[derive(Debug)]
 enum Reply {
     Ack,
@@ -125,6 +137,7 @@ struct Shared {
     last_fb: Instant,
     last_pose: Pose6,
     counters: StewartCounters,
+    stops: Vec<StopTiming>,
 }
 
 type Writer = Arc<tokio::sync::Mutex<FramedWrite<Box<dyn AsyncWrite + Send + Unpin>, HostCodec>>>;
@@ -185,11 +198,31 @@ fn next_seq(shared: &Mutex<Shared>) -> u16 {
     seq
 }
 
-/// Fire-and-forget `$STOP` (on a fault we do not wait for anyone).
-async fn send_stop(shared: &Mutex<Shared>, writer: &Writer, device: &str) {
+/// Fire-and-forget `$STOP` (on a fault we do not wait for anyone), timed from `detected_s`. The
+/// write comes first: logging (a terminal, a progress bar) must not delay it.
+async fn send_stop(
+    shared: &Mutex<Shared>,
+    writer: &Writer,
+    device: &str,
+    clock: &SharedClock,
+    detected_s: f64,
+    reason: &DriverFault,
+) {
     let seq = next_seq(shared);
-    if let Err(e) = send_line(writer, HostCommand::Stop { seq }).await {
-        tracing::error!(device, "could not send $STOP: {e}");
+    let r = send_line(writer, HostCommand::Stop { seq }).await;
+    let written_s = r.is_ok().then(|| clock.now_s());
+    lock(shared).stops.push(StopTiming {
+        reason: reason.to_string(),
+        detected_s,
+        written_s,
+    });
+    match r {
+        Ok(()) => tracing::error!(
+            device,
+            "{reason}: $STOP written {:.1} ms after detection",
+            (written_s.unwrap_or(detected_s) - detected_s) * 1e3
+        ),
+        Err(e) => tracing::error!(device, "{reason}: could not send $STOP: {e}"),
     }
 }
 
@@ -227,6 +260,7 @@ impl StewartDriver {
             last_fb: Instant::now(),
             last_pose: Pose6::ZERO,
             counters: StewartCounters::default(),
+            stops: Vec::new(),
         }));
         let (fb_tx, mut fb_rx) = watch::channel(None);
         let (fault_tx, _) = watch::channel(None);
@@ -271,6 +305,7 @@ impl StewartDriver {
             writer.clone(),
             cfg.watchdog,
             device.clone(),
+            clock.clone(),
         )));
         let mut guard = SafetyGuard::new(stewart);
         guard.reset(clock.now_s(), first_pose.unwrap_or(Pose6::ZERO));
@@ -320,6 +355,11 @@ impl StewartDriver {
     /// Counters so far.
     pub fn counters(&self) -> StewartCounters {
         lock(&self.shared).counters
+    }
+
+    /// Every `$STOP` the driver sent on a fault it detected (watchdog, `$FAULT`), with its timing.
+    pub fn stop_timings(&self) -> Vec<StopTiming> {
+        lock(&self.shared).stops.clone()
     }
 
     fn err(&self, kind: DeviceErrorKind, detail: impl Into<String>) -> DeviceError {
@@ -554,9 +594,10 @@ async fn reader_task(
                     }));
                 }
                 ControllerMessage::Fault { code } => {
-                    tracing::error!(device = %device, "controller fault {}", code.word());
-                    latch(&shared, &fault_tx, DriverFault::Controller(code));
-                    send_stop(&shared, &writer, &device).await;
+                    let detected_s = clock.now_s();
+                    let f = DriverFault::Controller(code);
+                    latch(&shared, &fault_tx, f.clone());
+                    send_stop(&shared, &writer, &device, &clock, detected_s, &f).await;
                 }
             },
         }
@@ -572,18 +613,21 @@ async fn watchdog_task(
     writer: Writer,
     limit: Duration,
     device: String,
+    clock: SharedClock,
 ) {
-    let mut tick = tokio::time::interval(Duration::from_millis(10));
+    // A 2 ms tick: the watchdog's own detection lag stays a small part of the 20 ms budget.
+    let mut tick = tokio::time::interval(Duration::from_millis(2));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
         tick.tick().await;
         let silent = lock(&shared).last_fb.elapsed();
         if silent > limit {
+            let detected_s = clock.now_s();
             let f = DriverFault::Watchdog {
                 silent_ms: silent.as_millis() as u64,
             };
-            if latch(&shared, &fault_tx, f) {
-                tracing::error!(device = %device, "no $FB for {} ms: stopping", silent.as_millis());
-                send_stop(&shared, &writer, &device).await;
+            if latch(&shared, &fault_tx, f.clone()) {
+                send_stop(&shared, &writer, &device, &clock, detected_s, &f).await;
             }
         }
     }

@@ -148,6 +148,8 @@ pub struct TofDriver<S> {
     responses: VecDeque<CommandFrame>,
     last_valid: Instant,
     counters: TofCounters,
+    /// The `serial:` address it was opened by, so a lost port can be reopened.
+    address: Option<Address>,
     _keep: Option<Box<dyn std::any::Any + Send>>,
 }
 
@@ -169,7 +171,9 @@ impl TofDriver<tokio_serial::SerialStream> {
         clock: SharedClock,
     ) -> Result<Self, DeviceError> {
         let port = open_serial(addr)?;
-        TofDriver::new(port, addr.to_string(), cfg, clock).await
+        let mut d = TofDriver::new(port, addr.to_string(), cfg, clock).await?;
+        d.address = Some(addr.clone());
+        Ok(d)
     }
 }
 
@@ -215,6 +219,7 @@ impl<S: AsyncRead + AsyncWrite + Unpin + Send> TofDriver<S> {
             responses: VecDeque::new(),
             last_valid: Instant::now(),
             counters: TofCounters::default(),
+            address: None,
             _keep: None,
         };
         let startup = d.cfg.startup.clone();
@@ -400,5 +405,19 @@ impl<S: AsyncRead + AsyncWrite + Unpin + Send> RangeSource for TofDriver<S> {
 
     fn next_reading(&mut self) -> BoxFuture<'_, Result<RangeReading, DeviceError>> {
         Box::pin(self.read())
+    }
+
+    fn resync_count(&self) -> Option<u64> {
+        let c = self.counters();
+        Some(c.dropped_bytes + c.bad_checksum + c.bad_lines)
+    }
+
+    fn reopen(&self) -> Option<BoxFuture<'static, Result<Box<dyn RangeSource>, DeviceError>>> {
+        let addr = self.address.clone()?;
+        let (cfg, clock) = (self.cfg.clone(), self.clock.clone());
+        Some(Box::pin(async move {
+            let d = TofDriver::open(&addr, cfg, clock).await?;
+            Ok(Box::new(d) as Box<dyn RangeSource>)
+        }))
     }
 }
