@@ -9,6 +9,10 @@ pub enum BenchCmd {
     Accuracy(crate::bench_accuracy::AccuracyArgs),
     /// Whole-pipeline frame rate beside the AprilTag detector's own on the same frames.
     Throughput(crate::bench_throughput::ThroughputArgs),
+    /// Fault-injection matrix on the live mocked bench: per fault, detected / output / recovered,
+    /// stale or invalid targets sent and legs commanded outside limits (both must be 0), `$STOP`
+    /// latency; non-zero exit if any row fails.
+    Faults(crate::bench_faults::FaultsArgs),
 }
 
 /// Run a benchmark.
@@ -16,5 +20,6 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
         BenchCmd::Accuracy(a) => crate::bench_accuracy::run(a),
         BenchCmd::Throughput(a) => crate::bench_throughput::run(a),
+        BenchCmd::Faults(a) => crate::bench_faults::run(a),
     }
 }

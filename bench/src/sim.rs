@@ -110,21 +110,94 @@ pub struct SimOutcome {
     pub peer_landing_targets: Option<u64>,
 }
 
-/// A loopback MAVLink peer: counts LANDING_TARGET (id 149) MAVLink 2 frames arriving on UDP.
-struct LoopbackPeer {
+/// How the loopback peer judges each LANDING_TARGET, independently of the daemon: its own clock
+/// (the run's epoch), the simulator's truth, its own decoding of the MAVLink 2 bytes.
+#[derive(Clone)]
+pub struct PeerCheck {
+    /// The run clock's epoch (`time_usec` is on this clock: the peer answers no TIMESYNC).
+    pub epoch: Instant,
+    /// A target older than this on arrival (s) counts as stale.
+    pub max_age_s: f64,
+    /// The world whose truth (tag in the camera frame, from the Stewart mock's legs) judges it.
+    pub world: Arc<SimWorld>,
+    /// `distance` further than this from |truth| at `time_usec` (m) counts as invalid.
+    pub tolerance_m: f64,
+}
+
+/// One LANDING_TARGET as the peer received it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeerTarget {
+    /// Arrival on the run clock (s).
+    pub t_recv_s: f64,
+    /// `time_usec` in seconds.
+    pub t_capture_s: f64,
+    /// Stale on arrival (older than `max_age_s`), or time_usec in the future.
+    pub stale: bool,
+    /// Non-finite fields, `position_valid` not set, or `distance` far from truth.
+    pub invalid: bool,
+}
+
+/// A loopback MAVLink peer: counts LANDING_TARGET (id 149) MAVLink 2 frames arriving on UDP and,
+/// given a [`PeerCheck`], judges each one.
+pub struct LoopbackPeer {
     port: u16,
     landing_targets: Arc<AtomicU64>,
+    received: Arc<std::sync::Mutex<Vec<PeerTarget>>>,
     stop: Arc<std::sync::atomic::AtomicBool>,
 }
 
+/// LANDING_TARGET's payload, MAVLink 2 trailing zeros restored: time_usec u64, angle_x, angle_y,
+/// distance, size_x, size_y f32, target_num, frame u8, then the extensions x, y, z, q[4] f32,
+/// type, position_valid u8.
+const LANDING_TARGET_LEN: usize = 60;
+
+fn f32_at(p: &[u8], i: usize) -> f32 {
+    f32::from_le_bytes([p[i], p[i + 1], p[i + 2], p[i + 3]])
+}
+
+fn judge(payload: &[u8], check: &PeerCheck) -> PeerTarget {
+    let mut p = [0u8; LANDING_TARGET_LEN];
+    let n = payload.len().min(LANDING_TARGET_LEN);
+    p[..n].copy_from_slice(&payload[..n]);
+    let t_recv_s = check.epoch.elapsed().as_secs_f64();
+    let mut t = [0u8; 8];
+    t.copy_from_slice(&p[..8]);
+    let t_capture_s = u64::from_le_bytes(t) as f64 * 1e-6;
+    let floats: Vec<f32> = [8, 12, 16, 20, 24, 30, 34, 38, 42, 46, 50, 54]
+        .iter()
+        .map(|&i| f32_at(&p, i))
+        .collect();
+    let distance = f32_at(&p, 16) as f64;
+    let age = t_recv_s - t_capture_s;
+    let stale = !(age >= -1e-3 && age <= check.max_age_s);
+    let truth = check
+        .world
+        .world
+        .truth(t_capture_s)
+        .translation
+        .vector
+        .norm();
+    let invalid = floats.iter().any(|v| !v.is_finite())
+        || p[59] != 1
+        || (distance - truth).abs() > check.tolerance_m;
+    PeerTarget {
+        t_recv_s,
+        t_capture_s,
+        stale,
+        invalid,
+    }
+}
+
 impl LoopbackPeer {
-    fn start() -> anyhow::Result<Self> {
+    /// Listen on a free UDP port of 127.0.0.1.
+    pub fn start(check: Option<PeerCheck>) -> anyhow::Result<Self> {
         let sock = std::net::UdpSocket::bind("127.0.0.1:0").context("binding the loopback peer")?;
         sock.set_read_timeout(Some(Duration::from_millis(100)))?;
         let port = sock.local_addr()?.port();
         let landing_targets = Arc::new(AtomicU64::new(0));
+        let received = Arc::new(std::sync::Mutex::new(Vec::new()));
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let (n, s) = (landing_targets.clone(), stop.clone());
+        let (n, s, rx) = (landing_targets.clone(), stop.clone(), received.clone());
         std::thread::Builder::new()
             .name("mavlink-peer".into())
             .spawn(move || {
@@ -147,6 +220,11 @@ impl LoopbackPeer {
                             | (buf[i + 9] as u32) << 16;
                         if msgid == 149 {
                             n.fetch_add(1, Ordering::Relaxed);
+                            if let Some(c) = &check {
+                                let end = (i + 10 + plen).min(len);
+                                let t = judge(&buf[i + 10..end], c);
+                                rx.lock().unwrap_or_else(|p| p.into_inner()).push(t);
+                            }
                         }
                         i += 12 + plen + if signed { 13 } else { 0 };
                     }
@@ -155,8 +233,27 @@ impl LoopbackPeer {
         Ok(LoopbackPeer {
             port,
             landing_targets,
+            received,
             stop,
         })
+    }
+
+    /// The UDP port it listens on.
+    pub fn port(&self) -> u16 {
+        self.port
+    }
+
+    /// LANDING_TARGETs received so far.
+    pub fn landing_targets(&self) -> u64 {
+        self.landing_targets.load(Ordering::Relaxed)
+    }
+
+    /// Every judged LANDING_TARGET so far (empty without a [`PeerCheck`]).
+    pub fn received(&self) -> Vec<PeerTarget> {
+        self.received
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 }
 
@@ -168,12 +265,14 @@ impl Drop for LoopbackPeer {
 
 /// Four Benewake ToF mocks (mm output) on PTYs reading `world`, each with the real driver on the
 /// other end.
+/// With `links`, each sensor is opened at the stable path `links/tofN` (so it can be replugged).
 async fn tof_bench(
     args: &SimArgs,
     n: usize,
     world: &Arc<dyn MockWorld>,
     epoch: Instant,
     clock: &SharedClock,
+    links: Option<&Path>,
 ) -> anyhow::Result<(Vec<TofMock>, Vec<(u8, Box<dyn RangeSource>)>)> {
     let mut mocks = Vec::new();
     let mut tof: Vec<(u8, Box<dyn RangeSource>)> = Vec::new();
@@ -189,7 +288,8 @@ async fn tof_bench(
         m.dropout_prob = args.scene.tof_dropout;
         m.outlier_prob = args.scene.tof_outlier;
         m.seed = args.scene.seed.wrapping_mul(31).wrapping_add(s as u64);
-        let mock = TofMock::spawn(m, world.clone(), MockClock::since(epoch))
+        let link = links.map(|d| d.join(format!("tof{s}")));
+        let mock = TofMock::spawn_at(m, world.clone(), MockClock::since(epoch), link)
             .with_context(|| format!("starting ToF mock {s}"))?;
         let mut tc = TofConfig::new(s, TofProtocol::Benewake);
         tc.unit = crate::devices::benewake::DistanceUnit::Mm;
@@ -267,7 +367,7 @@ pub async fn record_tof_calibration_live(
         SimWorldRef(sim.clone()),
         crate::probe::load_platform(None)?,
     ));
-    let (_mocks, tof) = tof_bench(args, n, &mock_world, epoch, &clock).await?;
+    let (_mocks, tof) = tof_bench(args, n, &mock_world, epoch, &clock, None).await?;
     let frames = SyntheticSource::new(sim, clock.clone(), args.scene.rate);
     let pcfg = PipelineConfig {
         clock,
@@ -314,12 +414,38 @@ pub fn load_profile(path: Option<&Path>) -> anyhow::Result<Profile> {
     })
 }
 
-/// Fly the live mocked bench: returns the daemon's report and the peer's LANDING_TARGET count.
-pub async fn fly_live(
+/// The live mocked bench, assembled and not yet running: hand `devices` and `cfg` to
+/// [`pipeline::run`]; the mocks, the peer and the world stay here for fault injection and checks.
+pub struct LiveBench {
+    /// The devices (real drivers on the mocks' PTYs).
+    pub devices: Devices,
+    /// The pipeline configuration (recording off unless a flight directory was given).
+    pub cfg: PipelineConfig,
+    /// The four ToF mocks, sensor 1 first.
+    pub tof_mocks: Vec<TofMock>,
+    /// The Stewart controller mock.
+    pub stewart_mock: StewartMock,
+    /// The loopback MAVLink peer (`None` with `--mavlink`).
+    pub peer: Option<LoopbackPeer>,
+    /// The one world the mocks share.
+    pub world: Arc<SimWorld>,
+    /// The platform geometry.
+    pub stewart: crate::stewart::Stewart,
+    /// Epoch of the run clock and every mock clock.
+    pub epoch: Instant,
+    /// Flight duration (s).
+    pub duration_s: f64,
+}
+
+/// Assemble the live mocked bench of `crhf sim` (and `crhf bench faults`): world, Stewart mock and
+/// driver, four PTY ToF mocks and drivers (at stable paths under `tof_links` if given), synthetic
+/// camera, a judging loopback peer, and the pipeline configuration.
+pub async fn live_bench(
     args: &SimArgs,
     calib_path: &Path,
-    flight_dir: &Path,
-) -> anyhow::Result<(DaemonReport, Option<u64>)> {
+    flight_dir: Option<&Path>,
+    tof_links: Option<&Path>,
+) -> anyhow::Result<LiveBench> {
     let stewart = crate::probe::load_platform(None)?;
     let profile = load_profile(args.profile.as_deref())?;
     crate::motion::check_profile(&profile, &stewart, crate::motion::check::CHECK_HZ)
@@ -366,17 +492,26 @@ pub async fn fly_live(
     };
     let driver = StewartDriver::open(
         &saddr,
-        stewart,
+        stewart.clone(),
         StewartDriverConfig::default(),
         clock.clone(),
     )
     .await?;
 
     // Four Benewake sensors in mm on PTYs.
-    let (tof_mocks, tof) = tof_bench(args, calib.rig.len(), &mock_world, epoch, &clock).await?;
+    let (tof_mocks, tof) =
+        tof_bench(args, calib.rig.len(), &mock_world, epoch, &clock, tof_links).await?;
 
+    // SPEC §9: nothing older than two frame periods goes on the wire.
+    let max_age_s = 2.0 / args.scene.rate;
     let peer = if args.mavlink.is_none() {
-        Some(LoopbackPeer::start()?)
+        Some(LoopbackPeer::start(Some(PeerCheck {
+            epoch,
+            // UDP on the loopback adds well under a millisecond.
+            max_age_s: max_age_s + 0.005,
+            world: sim.clone(),
+            tolerance_m: 0.02,
+        }))?)
     } else {
         None
     };
@@ -391,8 +526,7 @@ pub async fn fly_live(
         .parse()
         .map_err(|e| anyhow::anyhow!("--autopilot: {e}"))?;
     mav.address = Some(address);
-    // SPEC §9: nothing older than two frame periods goes on the wire.
-    mav.max_age_s = 2.0 / args.scene.rate;
+    mav.max_age_s = max_age_s;
 
     let frames = SyntheticSource::new(sim.clone(), clock.clone(), args.scene.rate);
     let meta = crate::daemon::run_meta(
@@ -405,11 +539,7 @@ pub async fn fly_live(
             args.scene.seed
         ),
     );
-    let pb = crate::progress::bar((duration * 10.0).round() as u64, "flying");
-    let pb2 = pb.clone();
-    let t0 = clock.now_s();
-    let clock2 = clock.clone();
-    let pcfg = PipelineConfig {
+    let cfg = PipelineConfig {
         clock: clock.clone(),
         calib,
         calib_file: Some(calib_file),
@@ -419,20 +549,62 @@ pub async fn fly_live(
         profile: Some(profile),
         command_rate_hz: 50.0,
         camera_from_home: Some(mount),
-        record: Some((
-            flight_dir.to_path_buf(),
-            crate::daemon::frame_recording(args.frames_every),
-        )),
+        record: flight_dir.map(|d| {
+            (
+                d.to_path_buf(),
+                crate::daemon::frame_recording(args.frames_every),
+            )
+        }),
         meta,
         duration_s: Some(duration),
         // With an explicit --duration the run lasts that long (profile flown, then home held).
         end_with_profile: args.duration.is_none(),
         status_interval_s: args.status_every,
-        on_status: Some(Box::new(move |l: &str| {
-            pb2.set_position(((clock2.now_s() - t0) * 10.0).max(0.0) as u64);
-            pb2.suspend(|| eprintln!("{l}"));
-        })),
+        on_status: None,
     };
+    Ok(LiveBench {
+        devices: Devices {
+            frames: Box::new(frames),
+            tof,
+            stewart: Some(driver),
+        },
+        cfg,
+        tof_mocks,
+        stewart_mock: smock,
+        peer,
+        world: sim,
+        stewart,
+        epoch,
+        duration_s: duration,
+    })
+}
+
+/// Fly the live mocked bench: returns the daemon's report and the peer's LANDING_TARGET count.
+pub async fn fly_live(
+    args: &SimArgs,
+    calib_path: &Path,
+    flight_dir: &Path,
+) -> anyhow::Result<(DaemonReport, Option<u64>)> {
+    let LiveBench {
+        devices,
+        mut cfg,
+        tof_mocks,
+        stewart_mock: smock,
+        peer,
+        epoch,
+        duration_s: duration,
+        ..
+    } = live_bench(args, calib_path, Some(flight_dir), None).await?;
+    let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
+    let pb = crate::progress::bar((duration * 10.0).round() as u64, "flying");
+    let pb2 = pb.clone();
+    let t0 = clock.now_s();
+    let clock2 = clock.clone();
+    cfg.on_status = Some(Box::new(move |l: &str| {
+        pb2.set_position(((clock2.now_s() - t0) * 10.0).max(0.0) as u64);
+        pb2.suspend(|| eprintln!("{l}"));
+    }));
+    let pcfg = cfg;
 
     // Fault drills.
     let tof_mocks = Arc::new(tof_mocks);
@@ -458,16 +630,7 @@ pub async fn fly_live(
     }
 
     let stop = crate::daemon::stop_on_signals();
-    let report = pipeline::run(
-        Devices {
-            frames: Box::new(frames),
-            tof,
-            stewart: Some(driver),
-        },
-        pcfg,
-        stop,
-    )
-    .await;
+    let report = pipeline::run(devices, pcfg, stop).await;
     pb.finish_and_clear();
     for d in drills {
         d.abort();
@@ -475,9 +638,7 @@ pub async fn fly_live(
     let report = report?;
     // Let the last datagrams land before reading the peer's count.
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let received = peer
-        .as_ref()
-        .map(|p| p.landing_targets.load(Ordering::Relaxed));
+    let received = peer.as_ref().map(LoopbackPeer::landing_targets);
     Ok((report, received))
 }
 

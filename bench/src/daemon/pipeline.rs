@@ -398,7 +398,7 @@ enum RangeMsg {
 
 /// First and longest pause between attempts to reopen a lost ToF port.
 const REOPEN_BACKOFF: (Duration, Duration) =
-    (Duration::from_millis(50), Duration::from_millis(800));
+    (Duration::from_millis(50), Duration::from_millis(250));
 
 /// One ToF sensor: readings to the aligner, health events (silent, resynchronising, lost,
 /// back), and a lost port reopened at its configured path with exponential backoff.
@@ -963,15 +963,8 @@ pub async fn run(
                                 .push(&fault_clock, "platform", kind, f.to_string());
                             was = true;
                         }
-                        None if was => {
-                            fault_stats.health.push(
-                                &fault_clock,
-                                "platform",
-                                HealthKind::Recovered,
-                                "fault cleared by $HOME".into(),
-                            );
-                            was = false;
-                        }
+                        // Cleared by $HOME: recovered once homed (the platform task says so).
+                        None if was => was = false,
                         _ => {}
                     }
                 }
@@ -1059,7 +1052,34 @@ pub async fn run(
                     }
                 }
             }
-            if fault.is_none() {
+            if fault.is_some() {
+                // The profile stopped on a fault and nothing more of it is commanded; $STOP went
+                // out. Home once the controller answers again (a feedback stall may outlast the
+                // first attempts), unless it is gone; the estimator and the feed go on meanwhile.
+                let mut attempts = 0u32;
+                loop {
+                    attempts += 1;
+                    let gone = matches!(d.fault(), Some(crate::devices::DriverFault::Disconnected(_)));
+                    if gone {
+                        stats.health.push(&clock, "platform", HealthKind::Recovered, "profile abandoned, nothing more commanded (controller gone)".into());
+                        break;
+                    }
+                    match d.home_platform().await {
+                        Ok(()) => {
+                            stats.health.push(&clock, "platform", HealthKind::Recovered, format!("profile abandoned, platform stopped and homed (attempt {attempts})"));
+                            break;
+                        }
+                        Err(e) => tracing::warn!("platform: homing after the fault failed (attempt {attempts}): {e}"),
+                    }
+                    tokio::select! {
+                        biased;
+                        _ = stop.wait_for(|s| *s) => break,
+                        _ = tokio::time::sleep(Duration::from_millis(300)) => {}
+                    }
+                }
+            }
+            let gone = matches!(d.fault(), Some(crate::devices::DriverFault::Disconnected(_)));
+            if !gone {
                 // Hold home until asked to stop.
                 let _ = stop.wait_for(|s| *s).await;
             }
@@ -1073,18 +1093,6 @@ pub async fn run(
                     false
                 }
             };
-            if fault.is_some() {
-                // The profile stopped on a fault and nothing more is commanded: the platform is
-                // safe (held by $STOP and homed, or its controller gone); the estimator goes on.
-                let detail = if homed {
-                    "profile abandoned, platform stopped and homed"
-                } else {
-                    "profile abandoned, nothing more commanded (controller unreachable)"
-                };
-                stats
-                    .health
-                    .push(&clock, "platform", HealthKind::Recovered, detail.into());
-            }
             let stops = d.stop_timings();
             if let Err(e) = d.shutdown().await {
                 tracing::debug!("platform shutdown: {e}");

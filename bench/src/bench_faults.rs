@@ -1,0 +1,635 @@
+//! `crhf bench faults`: the fault-injection matrix on the live mocked bench (issue 8). Each row
+//! injects one fault into the mocks, then reads detection and recovery from the daemon's own health
+//! events and counts, independently of the daemon, what reached the autopilot (the judging loopback
+//! peer) and the platform (every `$LEGS` the controller mock received). No paper equations.
+
+use crate::calibrate_tof::{calibrate, TofCalibArgs};
+use crate::daemon::pipeline::{self, DaemonReport, HealthEvent, HealthKind};
+use crate::sim::{live_bench, LiveBench, PeerTarget, SimArgs};
+use crate::stewart::{Actuator, Stewart};
+use crate::synth::SceneArgs;
+use anyhow::Context;
+use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock, StewartMockStats};
+use crhf_hw_mocks::tof_mock::{TofFault, TofMock};
+use crhf_hw_mocks::world::RisingCamera;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Arguments of `crhf bench faults`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct FaultsArgs {
+    /// Run only these rows (by id, repeatable); default: all. `--list` prints the ids.
+    #[arg(long)]
+    pub only: Vec<String>,
+    /// Print the rows and what each injects, then exit.
+    #[arg(long)]
+    pub list: bool,
+    /// Working directory (the calibration run, the ToF ports' stable links).
+    #[arg(long, default_value = "faults-out")]
+    pub out: PathBuf,
+    /// Scene seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// When a fault is injected, run-clock seconds after the pipeline starts (the platform is homed
+/// and flying the profile by then, the estimator tracking).
+pub const INJECT_AT_S: f64 = 2.5;
+/// Seconds of bench per row.
+pub const ROW_DURATION_S: f64 = 6.5;
+/// The `$STOP` budget: fault detected → `$STOP` at the controller (s). A printed target.
+pub const STOP_TARGET_S: f64 = 0.020;
+
+/// What a row does to the bench.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Injection {
+    /// The same ToF fault into each listed sensor (1..=4).
+    Tof(&'static [u8], TofFault),
+    /// A Stewart-controller fault.
+    Stewart(StewartFault),
+}
+
+/// One row of the matrix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaultRow {
+    /// Short id (`--only`, test names).
+    pub id: &'static str,
+    /// What is injected, in words.
+    pub what: &'static str,
+    /// The injection.
+    pub inject: Injection,
+    /// How long the fault lasts (s): recovery is timed from its end (0: instantaneous or
+    /// permanent, timed from the injection).
+    pub lasts_s: f64,
+    /// Health sources that must report it (all of them) and later recover.
+    pub sources: &'static [&'static str],
+    /// The daemon must put `$STOP` on the wire for it.
+    pub expects_stop: bool,
+}
+
+const fn silence(
+    id: &'static str,
+    what: &'static str,
+    s: &'static [u8],
+    src: &'static [&'static str],
+) -> FaultRow {
+    FaultRow {
+        id,
+        what,
+        inject: Injection::Tof(s, TofFault::Silence(Duration::from_millis(1500))),
+        lasts_s: 1.5,
+        sources: src,
+        expects_stop: false,
+    }
+}
+
+/// Every row, in the order the table prints them.
+pub const ROWS: &[FaultRow] = &[
+    silence("tof1-silent", "ToF 1 silent 1.5 s", &[1], &["tof1"]),
+    silence("tof2-silent", "ToF 2 silent 1.5 s", &[2], &["tof2"]),
+    silence("tof3-silent", "ToF 3 silent 1.5 s", &[3], &["tof3"]),
+    silence("tof4-silent", "ToF 4 silent 1.5 s", &[4], &["tof4"]),
+    silence(
+        "tof-two-silent",
+        "ToF 1+3 silent 1.5 s",
+        &[1, 3],
+        &["tof1", "tof3"],
+    ),
+    silence(
+        "tof-all-silent",
+        "all ToF silent 1.5 s",
+        &[1, 2, 3, 4],
+        &["tof1", "tof2", "tof3", "tof4"],
+    ),
+    FaultRow {
+        id: "tof-garbage",
+        what: "ToF 2 garbage burst 600 B",
+        inject: Injection::Tof(&[2], TofFault::GarbageBurst(600)),
+        lasts_s: 0.0,
+        sources: &["tof2"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "tof-wrong-baud",
+        what: "ToF 3 wrong-baud noise 1 s",
+        inject: Injection::Tof(&[3], TofFault::WrongBaud(Duration::from_secs(1))),
+        lasts_s: 1.0,
+        sources: &["tof3"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "tof-replug",
+        what: "ToF 4 port gone 1 s, back",
+        inject: Injection::Tof(&[4], TofFault::Replug(Duration::from_secs(1))),
+        lasts_s: 1.0,
+        sources: &["tof4"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "stewart-nak",
+        what: "Stewart $NAK CHECKSUM x2",
+        inject: Injection::Stewart(StewartFault::NakLegs(2)),
+        lasts_s: 0.0,
+        sources: &["platform"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "stewart-fault",
+        what: "Stewart $FAULT,DRIVE",
+        inject: Injection::Stewart(StewartFault::Latch("DRIVE")),
+        lasts_s: 0.0,
+        sources: &["platform"],
+        expects_stop: true,
+    },
+    FaultRow {
+        id: "stewart-fb-stall",
+        what: "Stewart feedback stall 0.6 s",
+        inject: Injection::Stewart(StewartFault::MuteFeedback(Duration::from_millis(600))),
+        lasts_s: 0.6,
+        sources: &["platform"],
+        expects_stop: true,
+    },
+    FaultRow {
+        id: "stewart-dead",
+        what: "Stewart dead mid-profile",
+        inject: Injection::Stewart(StewartFault::Disconnect),
+        lasts_s: 0.0,
+        sources: &["platform"],
+        expects_stop: false,
+    },
+];
+
+/// The row with this id.
+pub fn row(id: &str) -> Option<&'static FaultRow> {
+    ROWS.iter().find(|r| r.id == id)
+}
+
+/// What one row measured.
+#[derive(Debug, Clone)]
+pub struct RowResult {
+    /// The row.
+    pub row: FaultRow,
+    /// Injection time (run clock, s).
+    pub injected_s: f64,
+    /// Injection → the daemon's first event for every source (s); `None`: not detected.
+    pub detected_after_s: Option<f64>,
+    /// What the output did between injection and recovery (the `output` events).
+    pub output: String,
+    /// End of the fault → the daemon's recovery event for every source (s); `None`: not recovered.
+    pub recovered_after_s: Option<f64>,
+    /// LANDING_TARGETs the peer judged stale or invalid (must be 0).
+    pub bad_targets: u64,
+    /// LANDING_TARGETs the peer received.
+    pub targets: u64,
+    /// Valid targets the peer received after recovery (the feed continuing).
+    pub targets_after_recovery: u64,
+    /// `$LEGS` lines outside the stroke or the leg-speed limit, or after a `$STOP` with no `$HOME`
+    /// (must be 0), with the first one described.
+    pub bad_legs: (u64, Option<String>),
+    /// `$LEGS` lines the controller received.
+    pub legs: u64,
+    /// Fault detected → `$STOP` written by the driver (s).
+    pub stop_written_s: Option<f64>,
+    /// Fault detected → `$STOP` received by the controller mock (s).
+    pub stop_seen_s: Option<f64>,
+    /// The daemon's report.
+    pub report: DaemonReport,
+}
+
+impl RowResult {
+    /// Everything the row must show: detected, recovered, the feed continuing, both counts zero,
+    /// and `$STOP` on the wire where the fault calls for one.
+    pub fn failures(&self) -> Vec<String> {
+        let mut f = Vec::new();
+        if self.detected_after_s.is_none() {
+            f.push("not detected".to_string());
+        }
+        if self.recovered_after_s.is_none() {
+            f.push("not recovered".to_string());
+        }
+        if self.targets_after_recovery == 0 {
+            f.push("no valid target after recovery".to_string());
+        }
+        if self.bad_targets > 0 {
+            f.push(format!("{} stale/invalid targets sent", self.bad_targets));
+        }
+        if self.bad_legs.0 > 0 {
+            f.push(format!(
+                "{} legs outside limits ({})",
+                self.bad_legs.0,
+                self.bad_legs.1.as_deref().unwrap_or("")
+            ));
+        }
+        if self.row.expects_stop && self.stop_seen_s.is_none() {
+            f.push("no $STOP reached the controller".to_string());
+        }
+        f
+    }
+}
+
+/// First event of `source` at or after `t` matching `pred`.
+fn first_event<'a>(
+    ev: &'a [HealthEvent],
+    source: &str,
+    t: f64,
+    pred: impl Fn(HealthKind) -> bool,
+) -> Option<&'a HealthEvent> {
+    ev.iter()
+        .find(|e| e.source == source && e.t_s >= t && pred(e.kind))
+}
+
+/// Detection and recovery of a row from the daemon's events: (detected after, recovered after).
+pub fn detection(
+    row: &FaultRow,
+    ev: &[HealthEvent],
+    injected_s: f64,
+) -> (Option<f64>, Option<f64>) {
+    // A millisecond of slack: the injection is stamped just after the mock was told.
+    let t0 = injected_s - 1e-3;
+    let t_end = injected_s + row.lasts_s;
+    let mut det: Option<f64> = Some(0.0);
+    let mut rec: Option<f64> = Some(0.0);
+    for src in row.sources {
+        let d = first_event(ev, src, t0, |k| k != HealthKind::Recovered);
+        det = match (det, d) {
+            (Some(a), Some(e)) => Some(a.max(e.t_s - injected_s)),
+            _ => None,
+        };
+        let r = d.and_then(|d| {
+            first_event(ev, src, d.t_s.max(t_end - 1e-3), |k| {
+                k == HealthKind::Recovered
+            })
+        });
+        rec = match (rec, r) {
+            (Some(a), Some(e)) => Some(a.max(e.t_s - t_end)),
+            _ => None,
+        };
+    }
+    (det, if det.is_some() { rec } else { None })
+}
+
+/// The output events in `[from, to]`, summarised (`nominal` if there were none).
+fn output_summary(ev: &[HealthEvent], from: f64, to: f64) -> String {
+    let mut seen: Vec<String> = Vec::new();
+    for e in ev
+        .iter()
+        .filter(|e| e.source == "output" && e.t_s >= from && e.t_s <= to)
+    {
+        let what = match e.kind {
+            HealthKind::Invalid => "invalid".to_string(),
+            HealthKind::Recovered => continue,
+            _ => e.detail.split(": ").nth(1).unwrap_or(&e.detail).to_string(),
+        };
+        if !seen.contains(&what) {
+            seen.push(what);
+        }
+    }
+    if seen.is_empty() {
+        "nominal".into()
+    } else {
+        seen.join(", ")
+    }
+}
+
+/// Check every `$LEGS` the controller received against the geometry, independently of the host:
+/// each leg inside its stroke, leg speed between successive commands (by the controller's receive
+/// times) within 1.1 × the actuator's limit, nothing between a `$STOP` and the next `$HOME`.
+/// Returns (violations, the first described, `$LEGS` count).
+pub fn check_legs(stewart: &Stewart, stats: &StewartMockStats) -> (u64, Option<String>, u64) {
+    let Actuator::Linear {
+        min_mm,
+        max_mm,
+        max_speed_mm_s,
+    } = stewart.config().actuator
+    else {
+        return (1, Some("not a linear actuator geometry".into()), 0);
+    };
+    let mut bad = 0u64;
+    let mut first = None;
+    let mut legs_n = 0u64;
+    let mut stopped = false;
+    let mut prev: Option<(f64, [f64; 6])> = None;
+    // The host commands at 50 Hz: two lines closer than half a period are judged at half a period
+    // (receive-time jitter is not speed).
+    let min_dt = 0.5 / 50.0;
+    for (i, body) in stats.received.iter().enumerate() {
+        let t = stats.received_t_s.get(i).copied().unwrap_or(0.0);
+        if body.starts_with("STOP,") {
+            stopped = true;
+            prev = None;
+            continue;
+        }
+        if body.starts_with("HOME,") {
+            stopped = false;
+            prev = None;
+            continue;
+        }
+        if !body.starts_with("LEGS,") {
+            continue;
+        }
+        legs_n += 1;
+        let f: Vec<&str> = body.split(',').collect();
+        let mm: Vec<f64> = f.iter().skip(2).filter_map(|v| v.parse().ok()).collect();
+        let mut why = None;
+        if mm.len() != 6 || mm.iter().any(|v| !v.is_finite()) {
+            why = Some(format!("line {i} {body:?}: not six lengths"));
+        } else if stopped {
+            why = Some(format!("line {i}: $LEGS after $STOP without $HOME"));
+        } else if let Some(l) = mm.iter().find(|l| **l < min_mm || **l > max_mm) {
+            why = Some(format!("line {i}: leg {l} mm outside [{min_mm}, {max_mm}]"));
+        } else if let (Some((tp, lp)), Some(vmax)) = (prev, max_speed_mm_s) {
+            let dt = (t - tp).max(min_dt);
+            let v = mm
+                .iter()
+                .zip(&lp)
+                .map(|(a, b)| ((a - b).abs() - 0.01).max(0.0) / dt)
+                .fold(0.0, f64::max);
+            if v > 1.1 * vmax {
+                why = Some(format!("line {i}: leg speed {v:.0} mm/s over {vmax} mm/s"));
+            }
+        }
+        if mm.len() == 6 {
+            let mut a = [0.0; 6];
+            a.copy_from_slice(&mm);
+            prev = Some((t, a));
+        }
+        if let Some(w) = why {
+            bad += 1;
+            first.get_or_insert(w);
+        }
+    }
+    (bad, first, legs_n)
+}
+
+/// Make (once per directory) the calibration the rows fly with: the synthetic ToF calibration run
+/// (camera rising over the pads), calibrated.
+pub fn prepare_calibration(dir: &Path, seed: u64) -> anyhow::Result<PathBuf> {
+    let calib = dir.join("tof_calibration").join("calib.toml");
+    if calib.is_file() {
+        return Ok(calib);
+    }
+    let run = dir.join("tof_calibration");
+    if run.exists() {
+        std::fs::remove_dir_all(&run)?;
+    }
+    let scene = SceneArgs {
+        seed,
+        ..SceneArgs::default()
+    };
+    crate::synth::tof_calibration(&run, &scene, RisingCamera::default())?;
+    let c = calibrate(&TofCalibArgs {
+        run: run.clone(),
+        camera: None,
+        out: None,
+        pads: None,
+        range_window_s: 0.05,
+        min_area_px: 30,
+    })?;
+    c.save(&calib)?;
+    Ok(calib)
+}
+
+fn sim_args(dir: &Path, seed: u64) -> SimArgs {
+    SimArgs {
+        out: dir.to_path_buf(),
+        profile: None,
+        duration: Some(ROW_DURATION_S),
+        height: 1.2,
+        mavlink: None,
+        autopilot: "ardupilot".into(),
+        realtime: true,
+        offline: false,
+        frames_every: 0,
+        kill_tof: vec![],
+        kill_stewart: None,
+        status_every: 0.0,
+        scene: SceneArgs {
+            seed,
+            ..SceneArgs::default()
+        },
+    }
+}
+
+fn inject(inj: Injection, tof: &[TofMock], stewart: &StewartMock) {
+    match inj {
+        Injection::Tof(sensors, f) => {
+            for s in sensors {
+                if let Some(m) = tof.get(*s as usize - 1) {
+                    m.inject(f);
+                }
+            }
+        }
+        Injection::Stewart(f) => stewart.inject(f),
+    }
+}
+
+/// Run one row on a fresh live bench (its own runtime, ~[`ROW_DURATION_S`] of wall clock).
+pub fn run_row(row: &FaultRow, calib: &Path, work: &Path, seed: u64) -> anyhow::Result<RowResult> {
+    let links = work.join(format!("ports-{}", row.id));
+    std::fs::create_dir_all(&links)?;
+    let args = sim_args(work, seed);
+    let rt = crate::daemon::runtime()?;
+    let r = rt.block_on(run_row_async(row, &args, calib, &links));
+    let _ = std::fs::remove_dir_all(&links);
+    r
+}
+
+async fn run_row_async(
+    row: &FaultRow,
+    args: &SimArgs,
+    calib: &Path,
+    links: &Path,
+) -> anyhow::Result<RowResult> {
+    let LiveBench {
+        devices,
+        cfg,
+        tof_mocks,
+        stewart_mock,
+        peer,
+        stewart,
+        epoch,
+        ..
+    } = live_bench(args, calib, None, Some(links))
+        .await
+        .context("assembling the mocked bench")?;
+    let peer = peer.context("the matrix needs the loopback peer")?;
+    let (tof_mocks, stewart_mock) = (Arc::new(tof_mocks), Arc::new(stewart_mock));
+    let (_stop_tx, stop) = tokio::sync::watch::channel(false);
+    let t_start = epoch.elapsed().as_secs_f64();
+    let injector = {
+        let (tof, st, inj) = (tof_mocks.clone(), stewart_mock.clone(), row.inject);
+        tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_secs_f64(INJECT_AT_S)).await;
+            inject(inj, &tof, &st);
+            epoch.elapsed().as_secs_f64()
+        })
+    };
+    let report = pipeline::run(devices, cfg, stop).await?;
+    let injected_s = injector.await.unwrap_or(t_start + INJECT_AT_S).max(t_start);
+    // Let the last datagrams land.
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let targets: Vec<PeerTarget> = peer.received();
+    let (detected_after_s, recovered_after_s) = detection(row, &report.health, injected_s);
+    let t_rec = recovered_after_s.map(|r| injected_s + row.lasts_s + r);
+    let output = output_summary(
+        &report.health,
+        injected_s - 1e-3,
+        t_rec.unwrap_or(f64::INFINITY),
+    );
+    let bad_targets = targets.iter().filter(|t| t.stale || t.invalid).count() as u64;
+    let targets_after_recovery = t_rec.map_or(0, |tr| {
+        targets
+            .iter()
+            .filter(|t| t.t_capture_s >= tr && !t.stale && !t.invalid)
+            .count() as u64
+    });
+    let ms = stewart_mock.stats();
+    let (nbad, first_bad, legs) = check_legs(&stewart, &ms);
+    let stop_t = report
+        .platform_stops
+        .iter()
+        .find(|s| s.detected_s >= injected_s - 1e-3);
+    let stop_written_s = stop_t.and_then(|s| s.written_s.map(|w| w - s.detected_s));
+    let stop_seen_s = stop_t.and_then(|s| {
+        ms.received
+            .iter()
+            .zip(&ms.received_t_s)
+            .find(|(b, t)| b.starts_with("STOP,") && **t >= s.detected_s - 1e-3)
+            .map(|(_, t)| t - s.detected_s)
+    });
+    Ok(RowResult {
+        row: *row,
+        injected_s,
+        detected_after_s,
+        output,
+        recovered_after_s,
+        bad_targets,
+        targets: targets.len() as u64,
+        targets_after_recovery,
+        bad_legs: (nbad, first_bad),
+        legs,
+        stop_written_s,
+        stop_seen_s,
+        report,
+    })
+}
+
+fn ms(v: Option<f64>) -> String {
+    v.map_or("-".into(), |s| format!("{:.0} ms", s * 1e3))
+}
+
+/// The matrix as a table, one row per fault.
+pub fn format_table(results: &[RowResult]) -> String {
+    let mut t = format!(
+        "{:<30} {:>9} {:<26} {:>10} {:>9} {:>8} {:>17} {}\n",
+        "fault",
+        "detected",
+        "output did",
+        "recovered",
+        "stale/inv",
+        "legs out",
+        "$STOP wr/seen",
+        "result"
+    );
+    for r in results {
+        let stop = if r.row.expects_stop || r.stop_seen_s.is_some() {
+            let seen = r
+                .stop_seen_s
+                .map_or("-".into(), |s| format!("{:.1}", s * 1e3));
+            let wr = r
+                .stop_written_s
+                .map_or("-".into(), |s| format!("{:.1}", s * 1e3));
+            let over = r.stop_seen_s.is_some_and(|s| s > STOP_TARGET_S);
+            format!("{wr}/{seen} ms{}", if over { "!" } else { "" })
+        } else {
+            "-".into()
+        };
+        let f = r.failures();
+        t.push_str(&format!(
+            "{:<30} {:>9} {:<26} {:>10} {:>9} {:>8} {:>17} {}\n",
+            r.row.what,
+            ms(r.detected_after_s),
+            r.output,
+            ms(r.recovered_after_s),
+            format!("{}/{}", r.bad_targets, r.targets),
+            format!("{}/{}", r.bad_legs.0, r.legs),
+            stop,
+            if f.is_empty() {
+                "ok".to_string()
+            } else {
+                format!("FAIL: {}", f.join("; "))
+            }
+        ));
+    }
+    t
+}
+
+/// Run `crhf bench faults`.
+pub fn run(a: FaultsArgs) -> anyhow::Result<()> {
+    if a.list {
+        for r in ROWS {
+            println!("{:<18} {}", r.id, r.what);
+        }
+        return Ok(());
+    }
+    let rows: Vec<&FaultRow> = if a.only.is_empty() {
+        ROWS.iter().collect()
+    } else {
+        a.only
+            .iter()
+            .map(|id| row(id).with_context(|| format!("--only {id:?}: no such row (see --list)")))
+            .collect::<anyhow::Result<_>>()?
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    eprintln!(
+        "calibrating (synthetic ToF calibration run) in {}",
+        a.out.display()
+    );
+    let calib = prepare_calibration(&a.out, a.seed)?;
+    let pb = crate::progress::bar(rows.len() as u64, "fault matrix");
+    let mut results = Vec::new();
+    for r in rows {
+        pb.set_message(r.id.to_string());
+        let res = run_row(r, &calib, &a.out, a.seed).with_context(|| format!("row {}", r.id))?;
+        for e in &res.report.health {
+            tracing::debug!(
+                row = r.id,
+                "{:.3} {} {}: {}",
+                e.t_s,
+                e.source,
+                e.kind.name(),
+                e.detail
+            );
+        }
+        results.push(res);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let table = format_table(&results);
+    print!("{table}");
+    let stops: Vec<f64> = results.iter().filter_map(|r| r.stop_seen_s).collect();
+    if let Some(worst) = stops.iter().copied().reduce(f64::max) {
+        println!(
+            "$STOP at the controller after detection: worst {:.1} ms over {} faults (target ≤ {:.0} ms){}",
+            worst * 1e3,
+            stops.len(),
+            STOP_TARGET_S * 1e3,
+            if worst > STOP_TARGET_S { ": TARGET MISSED" } else { "" }
+        );
+    }
+    std::fs::write(a.out.join("faults.txt"), &table)?;
+    let failed: Vec<&str> = results
+        .iter()
+        .filter(|r| !r.failures().is_empty())
+        .map(|r| r.row.id)
+        .collect();
+    if !failed.is_empty() {
+        anyhow::bail!("fault matrix: rows failed: {}", failed.join(", "));
+    }
+    println!(
+        "all {} rows detected and recovered; nothing stale, invalid or out of limits sent",
+        results.len()
+    );
+    Ok(())
+}
