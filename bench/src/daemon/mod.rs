@@ -2,6 +2,7 @@
 //! `crhf sim` on the mocks (SPEC §2, §4, §5, §8). See docs/daemon.md.
 
 pub mod config;
+pub mod fault_sources;
 pub mod latest;
 pub mod pipeline;
 pub mod recorder;
