@@ -4,8 +4,9 @@
 //! peer) and the platform (every `$LEGS` the controller mock received). No paper equations.
 
 use crate::calibrate_tof::{calibrate, TofCalibArgs};
+use crate::daemon::fault_sources::{CameraFault, CameraFaults};
 use crate::daemon::pipeline::{self, DaemonReport, HealthEvent, HealthKind};
-use crate::sim::{live_bench, LiveBench, PeerTarget, SimArgs};
+use crate::sim::{live_bench, LiveBench, LiveFaults, PeerTarget, SimArgs};
 use crate::stewart::{Actuator, Stewart};
 use crate::synth::SceneArgs;
 use anyhow::Context;
@@ -48,6 +49,8 @@ pub enum Injection {
     Tof(&'static [u8], TofFault),
     /// A Stewart-controller fault.
     Stewart(StewartFault),
+    /// A camera fault (the frame source wrapper).
+    Camera(CameraFault),
 }
 
 /// One row of the matrix.
@@ -124,6 +127,54 @@ pub const ROWS: &[FaultRow] = &[
         inject: Injection::Tof(&[4], TofFault::Replug(Duration::from_secs(1))),
         lasts_s: 1.0,
         sources: &["tof4"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "camera-stall",
+        what: "camera stall 2 s",
+        inject: Injection::Camera(CameraFault::Stall(Duration::from_secs(2))),
+        lasts_s: 2.0,
+        sources: &["camera"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "camera-black",
+        what: "black frames 1 s",
+        inject: Injection::Camera(CameraFault::Black(Duration::from_secs(1))),
+        lasts_s: 1.0,
+        sources: &["camera"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "camera-saturated",
+        what: "saturated frames 1 s",
+        inject: Injection::Camera(CameraFault::Saturated(Duration::from_secs(1))),
+        lasts_s: 1.0,
+        sources: &["camera"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "camera-torn",
+        what: "torn frames 1 s",
+        inject: Injection::Camera(CameraFault::Torn(Duration::from_secs(1))),
+        lasts_s: 1.0,
+        sources: &["output"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "tag-occluded-short",
+        what: "tag occluded 0.2 s",
+        inject: Injection::Camera(CameraFault::Occlude(Duration::from_millis(200))),
+        lasts_s: 0.2,
+        sources: &["output"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "tag-occluded-long",
+        what: "tag occluded 3 s",
+        inject: Injection::Camera(CameraFault::Occlude(Duration::from_secs(3))),
+        lasts_s: 3.0,
+        sources: &["output"],
         expects_stop: false,
     },
     FaultRow {
@@ -411,7 +462,7 @@ fn sim_args(dir: &Path, seed: u64) -> SimArgs {
     }
 }
 
-fn inject(inj: Injection, tof: &[TofMock], stewart: &StewartMock) {
+fn inject(inj: Injection, tof: &[TofMock], stewart: &StewartMock, camera: Option<&CameraFaults>) {
     match inj {
         Injection::Tof(sensors, f) => {
             for s in sensors {
@@ -421,6 +472,11 @@ fn inject(inj: Injection, tof: &[TofMock], stewart: &StewartMock) {
             }
         }
         Injection::Stewart(f) => stewart.inject(f),
+        Injection::Camera(f) => {
+            if let Some(c) = camera {
+                c.inject(f);
+            }
+        }
     }
 }
 
@@ -449,19 +505,29 @@ async fn run_row_async(
         peer,
         stewart,
         epoch,
+        camera_faults,
         ..
-    } = live_bench(args, calib, None, Some(links))
-        .await
-        .context("assembling the mocked bench")?;
+    } = live_bench(
+        args,
+        calib,
+        None,
+        LiveFaults {
+            tof_links: Some(links),
+            camera_and_clock: true,
+        },
+    )
+    .await
+    .context("assembling the mocked bench")?;
     let peer = peer.context("the matrix needs the loopback peer")?;
     let (tof_mocks, stewart_mock) = (Arc::new(tof_mocks), Arc::new(stewart_mock));
     let (_stop_tx, stop) = tokio::sync::watch::channel(false);
     let t_start = epoch.elapsed().as_secs_f64();
     let injector = {
         let (tof, st, inj) = (tof_mocks.clone(), stewart_mock.clone(), row.inject);
+        let cam = camera_faults.clone();
         tokio::spawn(async move {
             tokio::time::sleep(Duration::from_secs_f64(INJECT_AT_S)).await;
-            inject(inj, &tof, &st);
+            inject(inj, &tof, &st, cam.as_ref());
             epoch.elapsed().as_secs_f64()
         })
     };
@@ -472,11 +538,26 @@ async fn run_row_async(
     let targets: Vec<PeerTarget> = peer.received();
     let (detected_after_s, recovered_after_s) = detection(row, &report.health, injected_s);
     let t_rec = recovered_after_s.map(|r| injected_s + row.lasts_s + r);
-    let output = output_summary(
+    let mut output = output_summary(
         &report.health,
         injected_s - 1e-3,
         t_rec.unwrap_or(f64::INFINITY),
     );
+    // Nothing captured in the fault's middle reached the autopilot: say so (a stall sends nothing
+    // and so leaves no output event).
+    if row.lasts_s >= 0.5 {
+        let (a, b) = (injected_s + 0.3, injected_s + row.lasts_s);
+        if !targets
+            .iter()
+            .any(|t| t.t_capture_s >= a && t.t_capture_s <= b)
+        {
+            output = if output == "nominal" {
+                "none sent".into()
+            } else {
+                format!("{output}, none sent")
+            };
+        }
+    }
     let bad_targets = targets.iter().filter(|t| t.stale || t.invalid).count() as u64;
     let targets_after_recovery = t_rec.map_or(0, |tr| {
         targets

@@ -6,6 +6,9 @@
 
 use crate::calib::CalibFile;
 use crate::calibrate_tof::{calibrate, print_summary, TofCalibArgs};
+use crate::daemon::fault_sources::{
+    tag_region_from_world, CameraFaults, FaultyFrames, SteppableClock,
+};
 use crate::daemon::pipeline::{self, DaemonReport, Devices, PipelineConfig};
 use crate::daemon::recorder::FrameRecording;
 use crate::daemon::sim_world::{
@@ -435,6 +438,20 @@ pub struct LiveBench {
     pub epoch: Instant,
     /// Flight duration (s).
     pub duration_s: f64,
+    /// The camera's fault handle (when assembled with `faults`).
+    pub camera_faults: Option<CameraFaults>,
+    /// The steppable run clock every device and the pipeline read (when assembled with `faults`).
+    pub clock: Option<Arc<SteppableClock>>,
+}
+
+/// What [`live_bench`] adds for fault injection.
+#[derive(Debug, Clone, Default)]
+pub struct LiveFaults<'a> {
+    /// Open each ToF sensor at the stable path `DIR/tofN` (so it can be replugged).
+    pub tof_links: Option<&'a Path>,
+    /// Wrap the camera in [`FaultyFrames`] (tag occlusion placed from the world's truth) and run
+    /// every device on a [`SteppableClock`].
+    pub camera_and_clock: bool,
 }
 
 /// Assemble the live mocked bench of `crhf sim` (and `crhf bench faults`): world, Stewart mock and
@@ -444,8 +461,9 @@ pub async fn live_bench(
     args: &SimArgs,
     calib_path: &Path,
     flight_dir: Option<&Path>,
-    tof_links: Option<&Path>,
+    faults: LiveFaults<'_>,
 ) -> anyhow::Result<LiveBench> {
+    let tof_links = faults.tof_links;
     let stewart = crate::probe::load_platform(None)?;
     let profile = load_profile(args.profile.as_deref())?;
     crate::motion::check_profile(&profile, &stewart, crate::motion::check::CHECK_HZ)
@@ -462,7 +480,14 @@ pub async fn live_bench(
 
     // One epoch for the host clock and every mock: world time = run time.
     let epoch = Instant::now();
-    let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
+    let base: SharedClock = Arc::new(MonotonicClock::since(epoch));
+    let steppable = faults
+        .camera_and_clock
+        .then(|| SteppableClock::new(base.clone()));
+    let clock: SharedClock = match &steppable {
+        Some(c) => c.clone(),
+        None => base,
+    };
     let mount = camera_from_home(args.height);
     let track = Arc::new(PlatformTrack::default());
     let wcfg = args.scene.world_config()?;
@@ -528,7 +553,15 @@ pub async fn live_bench(
     mav.address = Some(address);
     mav.max_age_s = max_age_s;
 
-    let frames = SyntheticSource::new(sim.clone(), clock.clone(), args.scene.rate);
+    let synthetic = SyntheticSource::new(sim.clone(), clock.clone(), args.scene.rate);
+    let (frames, camera_faults): (Box<dyn crate::devices::FrameSource>, _) =
+        if faults.camera_and_clock {
+            let (f, h) = FaultyFrames::new(synthetic, clock.clone());
+            let f = f.with_tag_region(tag_region_from_world(sim.clone(), tag.size_m, 1.3));
+            (Box::new(f), Some(h))
+        } else {
+            (Box::new(synthetic), None)
+        };
     let meta = crate::daemon::run_meta(
         &calib_file,
         &tag,
@@ -564,7 +597,7 @@ pub async fn live_bench(
     };
     Ok(LiveBench {
         devices: Devices {
-            frames: Box::new(frames),
+            frames,
             tof,
             stewart: Some(driver),
         },
@@ -576,6 +609,8 @@ pub async fn live_bench(
         stewart,
         epoch,
         duration_s: duration,
+        camera_faults,
+        clock: steppable,
     })
 }
 
@@ -594,7 +629,7 @@ pub async fn fly_live(
         epoch,
         duration_s: duration,
         ..
-    } = live_bench(args, calib_path, Some(flight_dir), None).await?;
+    } = live_bench(args, calib_path, Some(flight_dir), LiveFaults::default()).await?;
     let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
     let pb = crate::progress::bar((duration * 10.0).round() as u64, "flying");
     let pb2 = pb.clone();

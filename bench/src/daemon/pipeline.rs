@@ -220,6 +220,32 @@ pub fn q6(v: f64) -> f64 {
     format!("{v:.6}").parse().unwrap_or(v)
 }
 
+/// A frame whose sampled luma spans less than this is featureless (black, saturated, lens cap).
+const FLAT_SPAN: u8 = 6;
+
+/// The mean luma of a featureless frame (a 64 × 64 sample spans under [`FLAT_SPAN`]); `None` for a
+/// frame with content.
+pub fn flat_frame(img: &crhf_estimator::Image) -> Option<u8> {
+    if img.width == 0 || img.height == 0 {
+        return Some(0);
+    }
+    if img.data.len() < img.format.row_bytes(img.width) * img.height as usize {
+        return None; // malformed: the estimator reports it, not this check
+    }
+    let (sx, sy) = ((img.width / 64).max(1), (img.height / 64).max(1));
+    let (mut lo, mut hi, mut sum, mut n) = (u8::MAX, 0u8, 0u64, 0u64);
+    for y in (0..img.height).step_by(sy as usize) {
+        for x in (0..img.width).step_by(sx as usize) {
+            let l = img.luma(x, y);
+            lo = lo.min(l);
+            hi = hi.max(l);
+            sum += l as u64;
+            n += 1;
+        }
+    }
+    (hi - lo < FLAT_SPAN).then(|| (sum / n.max(1)) as u8)
+}
+
 /// No frame for this long is a camera stall (health event), s.
 const CAMERA_STALL_S: f64 = 0.25;
 
@@ -706,9 +732,11 @@ pub async fn run(
     // Camera task → latest-value slot.
     let frame_task = {
         let (latest, stats, end_tx) = (latest.clone(), stats.clone(), end_tx.clone());
+        let clock = clock.clone();
         let mut frames = devices.frames;
         let mut stop = stop_cam;
         tokio::spawn(async move {
+            let mut flat: Option<u8> = None;
             let mut n = 0u64;
             let mut errors_in_row = 0u32;
             loop {
@@ -717,6 +745,13 @@ pub async fn run(
                     _ = stop.changed() => break,
                     r = frames.next_frame() => match r {
                         Ok(f) => {
+                            let was_flat = flat;
+                            flat = flat_frame(&f.image);
+                            match (was_flat, flat) {
+                                (None, Some(m)) => stats.health.push(&clock, "camera", HealthKind::Degraded, format!("featureless frame (luma {m}: black, saturated or no image)")),
+                                (Some(_), None) => stats.health.push(&clock, "camera", HealthKind::Recovered, "frames with content again".into()),
+                                _ => {}
+                            }
                             errors_in_row = 0;
                             stats.captured.fetch_add(1, Ordering::Relaxed);
                             latest.put((n, f));

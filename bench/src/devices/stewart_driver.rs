@@ -384,7 +384,21 @@ impl StewartDriver {
                 seq
             };
             let cmd = make(seq);
-            if let Err(e) = send_line(&self.writer, cmd).await {
+            // A fault latched while waiting (watchdog, $FAULT, the port): the $STOP is out and no
+            // motion may follow it, not even a re-send of the command it interrupted. Checked
+            // under the writer's lock, which a fault's $STOP takes after latching: a $LEGS either
+            // goes out before that $STOP or not at all.
+            let mut w = self.writer.lock().await;
+            if matches!(cmd, HostCommand::Legs { .. }) {
+                if let Some(f) = lock(&self.shared).fault.clone() {
+                    drop(w);
+                    lock(&self.shared).pending.remove(&seq);
+                    return Err(self.err(DeviceErrorKind::Fault, f.to_string()));
+                }
+            }
+            let sent = w.send(cmd).await;
+            drop(w);
+            if let Err(e) = sent {
                 lock(&self.shared).pending.remove(&seq);
                 return Err(DeviceError::from_io(&self.device, &e));
             }
