@@ -4,7 +4,7 @@
 //! peer) and the platform (every `$LEGS` the controller mock received). No paper equations.
 
 use crate::calibrate_tof::{calibrate, TofCalibArgs};
-use crate::daemon::fault_sources::{CameraFault, CameraFaults};
+use crate::daemon::fault_sources::{CameraFault, CameraFaults, SteppableClock};
 use crate::daemon::pipeline::{self, DaemonReport, HealthEvent, HealthKind};
 use crate::sim::{live_bench, LiveBench, LiveFaults, PeerTarget, SimArgs};
 use crate::stewart::{Actuator, Stewart};
@@ -51,6 +51,8 @@ pub enum Injection {
     Stewart(StewartFault),
     /// A camera fault (the frame source wrapper).
     Camera(CameraFault),
+    /// Step the run clock every device and the daemon read by this much (s).
+    ClockStep(f64),
 }
 
 /// One row of the matrix.
@@ -175,6 +177,22 @@ pub const ROWS: &[FaultRow] = &[
         inject: Injection::Camera(CameraFault::Occlude(Duration::from_secs(3))),
         lasts_s: 3.0,
         sources: &["output"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "clock-step-forward",
+        what: "our clock steps +0.5 s",
+        inject: Injection::ClockStep(0.5),
+        lasts_s: 0.0,
+        sources: &["clock"],
+        expects_stop: false,
+    },
+    FaultRow {
+        id: "clock-step-back",
+        what: "our clock steps -0.5 s",
+        inject: Injection::ClockStep(-0.5),
+        lasts_s: 0.0,
+        sources: &["clock"],
         expects_stop: false,
     },
     FaultRow {
@@ -462,7 +480,13 @@ fn sim_args(dir: &Path, seed: u64) -> SimArgs {
     }
 }
 
-fn inject(inj: Injection, tof: &[TofMock], stewart: &StewartMock, camera: Option<&CameraFaults>) {
+fn inject(
+    inj: Injection,
+    tof: &[TofMock],
+    stewart: &StewartMock,
+    camera: Option<&CameraFaults>,
+    clock: Option<&SteppableClock>,
+) {
     match inj {
         Injection::Tof(sensors, f) => {
             for s in sensors {
@@ -475,6 +499,11 @@ fn inject(inj: Injection, tof: &[TofMock], stewart: &StewartMock, camera: Option
         Injection::Camera(f) => {
             if let Some(c) = camera {
                 c.inject(f);
+            }
+        }
+        Injection::ClockStep(d) => {
+            if let Some(c) = clock {
+                c.step(d);
             }
         }
     }
@@ -506,6 +535,7 @@ async fn run_row_async(
         stewart,
         epoch,
         camera_faults,
+        clock,
         ..
     } = live_bench(
         args,
@@ -521,23 +551,35 @@ async fn run_row_async(
     let peer = peer.context("the matrix needs the loopback peer")?;
     let (tof_mocks, stewart_mock) = (Arc::new(tof_mocks), Arc::new(stewart_mock));
     let (_stop_tx, stop) = tokio::sync::watch::channel(false);
-    let t_start = epoch.elapsed().as_secs_f64();
+    // Injection and the daemon's events on the run clock (stepped in the clock rows); the peer's
+    // capture times and the mocks' on the world clock (the epoch): world = run - step offset.
+    let run_now = {
+        let c = clock.clone();
+        move || match &c {
+            Some(c) => crate::devices::Clock::now_s(c.as_ref()),
+            None => epoch.elapsed().as_secs_f64(),
+        }
+    };
+    let t_start = run_now();
     let injector = {
+        let run_now = run_now.clone();
         let (tof, st, inj) = (tof_mocks.clone(), stewart_mock.clone(), row.inject);
-        let cam = camera_faults.clone();
+        let (cam, clk) = (camera_faults.clone(), clock.clone());
         tokio::spawn(async move {
             tokio::time::sleep(Duration::from_secs_f64(INJECT_AT_S)).await;
-            inject(inj, &tof, &st, cam.as_ref());
-            epoch.elapsed().as_secs_f64()
+            inject(inj, &tof, &st, cam.as_ref(), clk.as_deref());
+            run_now()
         })
     };
     let report = pipeline::run(devices, cfg, stop).await?;
     let injected_s = injector.await.unwrap_or(t_start + INJECT_AT_S).max(t_start);
     // Let the last datagrams land.
     tokio::time::sleep(Duration::from_millis(100)).await;
+    let offset = clock.as_ref().map_or(0.0, |c| c.offset_s());
     let targets: Vec<PeerTarget> = peer.received();
     let (detected_after_s, recovered_after_s) = detection(row, &report.health, injected_s);
     let t_rec = recovered_after_s.map(|r| injected_s + row.lasts_s + r);
+    let t_rec_world = t_rec.map(|t| t - offset);
     let mut output = output_summary(
         &report.health,
         injected_s - 1e-3,
@@ -546,7 +588,7 @@ async fn run_row_async(
     // Nothing captured in the fault's middle reached the autopilot: say so (a stall sends nothing
     // and so leaves no output event).
     if row.lasts_s >= 0.5 {
-        let (a, b) = (injected_s + 0.3, injected_s + row.lasts_s);
+        let (a, b) = (injected_s + 0.3, injected_s + row.lasts_s - 0.15);
         if !targets
             .iter()
             .any(|t| t.t_capture_s >= a && t.t_capture_s <= b)
@@ -559,7 +601,7 @@ async fn run_row_async(
         }
     }
     let bad_targets = targets.iter().filter(|t| t.stale || t.invalid).count() as u64;
-    let targets_after_recovery = t_rec.map_or(0, |tr| {
+    let targets_after_recovery = t_rec_world.map_or(0, |tr| {
         targets
             .iter()
             .filter(|t| t.t_capture_s >= tr && !t.stale && !t.invalid)
@@ -576,8 +618,8 @@ async fn run_row_async(
         ms.received
             .iter()
             .zip(&ms.received_t_s)
-            .find(|(b, t)| b.starts_with("STOP,") && **t >= s.detected_s - 1e-3)
-            .map(|(_, t)| t - s.detected_s)
+            .find(|(b, t)| b.starts_with("STOP,") && **t >= s.detected_s - offset - 1e-3)
+            .map(|(_, t)| t - (s.detected_s - offset))
     });
     Ok(RowResult {
         row: *row,

@@ -132,7 +132,7 @@ pub struct PeerCheck {
 pub struct PeerTarget {
     /// Arrival on the run clock (s).
     pub t_recv_s: f64,
-    /// `time_usec` in seconds.
+    /// `time_usec` in seconds, mapped to the world's clock through our last TIMESYNC request.
     pub t_capture_s: f64,
     /// Stale on arrival (older than `max_age_s`), or time_usec in the future.
     pub stale: bool,
@@ -158,7 +158,18 @@ fn f32_at(p: &[u8], i: usize) -> f32 {
     f32::from_le_bytes([p[i], p[i + 1], p[i + 2], p[i + 3]])
 }
 
-fn judge(payload: &[u8], check: &PeerCheck) -> PeerTarget {
+/// Our clock minus the peer's (s), as the last TIMESYNC request of ours said (`ts1` = our clock, in
+/// ns): what an autopilot maps `time_usec` through. Zero until one arrives (same epoch).
+fn timesync_offset(payload: &[u8], t_recv_s: f64) -> Option<f64> {
+    let mut p = [0u8; 16];
+    let n = payload.len().min(16);
+    p[..n].copy_from_slice(&payload[..n]);
+    let tc1 = i64::from_le_bytes(p[..8].try_into().ok()?);
+    let ts1 = i64::from_le_bytes(p[8..16].try_into().ok()?);
+    (tc1 == 0 && ts1 > 0).then(|| ts1 as f64 * 1e-9 - t_recv_s)
+}
+
+fn judge(payload: &[u8], check: &PeerCheck, ours_minus_peer_s: f64) -> PeerTarget {
     let mut p = [0u8; LANDING_TARGET_LEN];
     let n = payload.len().min(LANDING_TARGET_LEN);
     p[..n].copy_from_slice(&payload[..n]);
@@ -171,21 +182,24 @@ fn judge(payload: &[u8], check: &PeerCheck) -> PeerTarget {
         .map(|&i| f32_at(&p, i))
         .collect();
     let distance = f32_at(&p, 16) as f64;
-    let age = t_recv_s - t_capture_s;
+    let age = t_recv_s + ours_minus_peer_s - t_capture_s;
     let stale = !(age >= -1e-3 && age <= check.max_age_s);
-    let truth = check
-        .world
-        .world
-        .truth(t_capture_s)
-        .translation
-        .vector
-        .norm();
+    // Truth at the capture time on the world's clock, in body axes as the ardupilot profile sends.
+    let t_world = t_capture_s - ours_minus_peer_s;
+    let truth = check.world.world.truth(t_world).translation.vector;
+    let want = crhf_bridge::frames::Mount::default().body_from_camera * truth;
+    let got = nalgebra::Vector3::new(
+        f32_at(&p, 30) as f64,
+        f32_at(&p, 34) as f64,
+        f32_at(&p, 38) as f64,
+    );
     let invalid = floats.iter().any(|v| !v.is_finite())
         || p[59] != 1
-        || (distance - truth).abs() > check.tolerance_m;
+        || (distance - truth.norm()).abs() > check.tolerance_m
+        || (got - want).norm() > check.tolerance_m;
     PeerTarget {
         t_recv_s,
-        t_capture_s,
+        t_capture_s: t_world,
         stale,
         invalid,
     }
@@ -205,6 +219,7 @@ impl LoopbackPeer {
             .name("mavlink-peer".into())
             .spawn(move || {
                 let mut buf = [0u8; 2048];
+                let mut ours_minus_peer = 0.0;
                 while !s.load(Ordering::SeqCst) {
                     let Ok(len) = sock.recv(&mut buf) else {
                         continue;
@@ -221,11 +236,17 @@ impl LoopbackPeer {
                         let msgid = buf[i + 7] as u32
                             | (buf[i + 8] as u32) << 8
                             | (buf[i + 9] as u32) << 16;
+                        let end = (i + 10 + plen).min(len);
+                        if let (111, Some(c)) = (msgid, &check) {
+                            let t = c.epoch.elapsed().as_secs_f64();
+                            if let Some(o) = timesync_offset(&buf[i + 10..end], t) {
+                                ours_minus_peer = o;
+                            }
+                        }
                         if msgid == 149 {
                             n.fetch_add(1, Ordering::Relaxed);
                             if let Some(c) = &check {
-                                let end = (i + 10 + plen).min(len);
-                                let t = judge(&buf[i + 10..end], c);
+                                let t = judge(&buf[i + 10..end], c, ours_minus_peer);
                                 rx.lock().unwrap_or_else(|p| p.into_inner()).push(t);
                             }
                         }

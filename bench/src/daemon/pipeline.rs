@@ -422,6 +422,61 @@ enum RangeMsg {
     Back(u8),
 }
 
+/// A run-clock reading this far (s) from the monotonic timer's is a clock step.
+const CLOCK_STEP_S: f64 = 0.02;
+/// After a clock step no target goes out for this long (s): capture times on either side of the
+/// step do not compare, and the autopilot's TIMESYNC mapping has to follow our new clock.
+pub const CLOCK_HOLD_S: f64 = 1.0;
+
+/// What [`ClockStepGuard::check`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum ClockCheck {
+    Steady,
+    /// Stepped by this much (s); holding.
+    Stepped(f64),
+    /// The hold after a step just ended.
+    Released,
+}
+
+/// Watches the run clock against the monotonic timer (what the run clock should be, give or take
+/// a constant) and holds the output after a step.
+struct ClockStepGuard {
+    mono: Instant,
+    offset_s: f64,
+    hold_until: Option<Instant>,
+}
+
+impl ClockStepGuard {
+    fn new(now_s: f64) -> Self {
+        ClockStepGuard {
+            mono: Instant::now(),
+            offset_s: now_s,
+            hold_until: None,
+        }
+    }
+
+    fn check(&mut self, now_s: f64) -> ClockCheck {
+        let off = now_s - self.mono.elapsed().as_secs_f64();
+        let d = off - self.offset_s;
+        if d.abs() > CLOCK_STEP_S {
+            self.offset_s = off;
+            self.hold_until = Some(Instant::now() + Duration::from_secs_f64(CLOCK_HOLD_S));
+            return ClockCheck::Stepped(d);
+        }
+        match self.hold_until {
+            Some(t) if Instant::now() >= t => {
+                self.hold_until = None;
+                ClockCheck::Released
+            }
+            _ => ClockCheck::Steady,
+        }
+    }
+
+    fn holding(&self) -> bool {
+        self.hold_until.is_some()
+    }
+}
+
 /// First and longest pause between attempts to reopen a lost ToF port.
 const REOPEN_BACKOFF: (Duration, Duration) =
     (Duration::from_millis(50), Duration::from_millis(250));
@@ -890,12 +945,26 @@ pub async fn run(
                 // within max_age_s too (a starved host can take milliseconds to write).
                 let send_margin = (0.1 * max_age).max(0.002);
                 let mut output: Option<Option<Degradation>> = None;
+                let mut step = ClockStepGuard::new(clock.now_s());
                 for m in brx.iter() {
                     if !sending.load(Ordering::SeqCst) {
                         stats.at_stop.fetch_add(1, Ordering::Relaxed);
                         continue;
                     }
                     let now = clock.now_s();
+                    match step.check(now) {
+                        ClockCheck::Steady => {}
+                        ClockCheck::Stepped(d) => {
+                            stats.health.push_at(now, "clock", HealthKind::Invalid, format!("run clock stepped by {d:+.3} s: no target for {CLOCK_HOLD_S} s"));
+                        }
+                        ClockCheck::Released => {
+                            stats.health.push_at(now, "clock", HealthKind::Recovered, "targets again after the clock step".into());
+                        }
+                    }
+                    if step.holding() {
+                        stats.suppressed.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
                     let e = &m.est;
                     let target = target_with_std(e);
                     let valid = target.is_some();
@@ -1037,7 +1106,7 @@ pub async fn run(
                         tracing::info!("flying profile {:?} ({:.1} s)", p.name(), p.duration());
                         let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
                         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-                        let t_start = clock.now_s();
+                        let t_mono = tokio::time::Instant::now();
                         let (mut resent, mut resending) = (d.counters().resent, false);
                         loop {
                             tokio::select! {
@@ -1046,7 +1115,10 @@ pub async fn run(
                                 _ = tick.tick() => {}
                             }
                             let now = clock.now_s();
-                            let t = (now - t_start).min(p.duration());
+                            // Profile time runs on the monotonic timer, not the run clock: a step
+                            // of the run clock must not make the platform jump along the profile
+                            // (the guard still judges each command at its run-clock time).
+                            let t = t_mono.elapsed().as_secs_f64().min(p.duration());
                             if let Err(e) = d.command_pose(now, &p.sample(t)).await {
                                 tracing::error!("platform: profile stopped at t = {t:.2} s: {e}");
                                 let _ = d.stop_platform().await;
