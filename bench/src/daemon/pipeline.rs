@@ -318,6 +318,32 @@ struct Stats {
     max_sent_age: Mutex<f64>,
     platform: Mutex<String>,
     health: HealthLog,
+    clock_guard: Mutex<Option<ClockStepGuard>>,
+}
+
+impl Stats {
+    /// Check the run clock (`now_s`) for a step, logging the step and the end of its hold; true
+    /// while targets are held.
+    fn clock_holding(&self, now_s: f64) -> bool {
+        let mut g = lock(&self.clock_guard);
+        let g = g.get_or_insert_with(|| ClockStepGuard::new(now_s));
+        match g.check(now_s) {
+            ClockCheck::Steady => {}
+            ClockCheck::Stepped(d) => self.health.push_at(
+                now_s,
+                "clock",
+                HealthKind::Invalid,
+                format!("run clock stepped by {d:+.3} s: no target for {CLOCK_HOLD_S} s"),
+            ),
+            ClockCheck::Released => self.health.push_at(
+                now_s,
+                "clock",
+                HealthKind::Recovered,
+                "targets again after the clock step".into(),
+            ),
+        }
+        g.holding()
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -945,23 +971,15 @@ pub async fn run(
                 // within max_age_s too (a starved host can take milliseconds to write).
                 let send_margin = (0.1 * max_age).max(0.002);
                 let mut output: Option<Option<Degradation>> = None;
-                let mut step = ClockStepGuard::new(clock.now_s());
                 for m in brx.iter() {
                     if !sending.load(Ordering::SeqCst) {
                         stats.at_stop.fetch_add(1, Ordering::Relaxed);
                         continue;
                     }
                     let now = clock.now_s();
-                    match step.check(now) {
-                        ClockCheck::Steady => {}
-                        ClockCheck::Stepped(d) => {
-                            stats.health.push_at(now, "clock", HealthKind::Invalid, format!("run clock stepped by {d:+.3} s: no target for {CLOCK_HOLD_S} s"));
-                        }
-                        ClockCheck::Released => {
-                            stats.health.push_at(now, "clock", HealthKind::Recovered, "targets again after the clock step".into());
-                        }
-                    }
-                    if step.holding() {
+                    // Checked here too (not only by the watch task): a target stamped after a
+                    // step must not slip out before the watch's next tick.
+                    if stats.clock_holding(now) {
                         stats.suppressed.fetch_add(1, Ordering::Relaxed);
                         continue;
                     }
@@ -1216,10 +1234,16 @@ pub async fn run(
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_millis(20));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-            let (mut last_n, mut last_t, mut stalled) = (0u64, clock.now_s(), false);
+            // The monotonic timer: a step of the run clock must not hide (or fake) a stall.
+            let mono = Instant::now();
+            let (mut last_n, mut last_t, mut stalled) = (0u64, 0.0, false);
             loop {
                 tick.tick().await;
-                let (n, now) = (stats.captured.load(Ordering::Relaxed), clock.now_s());
+                stats.clock_holding(clock.now_s());
+                let (n, now) = (
+                    stats.captured.load(Ordering::Relaxed),
+                    mono.elapsed().as_secs_f64(),
+                );
                 if n != last_n {
                     if stalled {
                         stats.health.push(
