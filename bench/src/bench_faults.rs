@@ -160,7 +160,7 @@ pub const ROWS: &[FaultRow] = &[
         what: "torn frames 1 s",
         inject: Injection::Camera(CameraFault::Torn(Duration::from_secs(1))),
         lasts_s: 1.0,
-        sources: &["output"],
+        sources: &["camera"],
         expects_stop: false,
     },
     FaultRow {
@@ -251,6 +251,8 @@ pub struct RowResult {
     pub bad_targets: u64,
     /// LANDING_TARGETs the peer received.
     pub targets: u64,
+    /// The first stale or invalid one, if any.
+    pub first_bad_target: Option<PeerTarget>,
     /// Valid targets the peer received after recovery (the feed continuing).
     pub targets_after_recovery: u64,
     /// `$LEGS` lines outside the stroke or the leg-speed limit, or after a `$STOP` with no `$HOME`
@@ -281,7 +283,18 @@ impl RowResult {
             f.push("no valid target after recovery".to_string());
         }
         if self.bad_targets > 0 {
-            f.push(format!("{} stale/invalid targets sent", self.bad_targets));
+            let first = self.first_bad_target.map_or(String::new(), |t| {
+                format!(
+                    " (first: captured {:.3} s, age {:.1} ms, {:.1} cm off truth)",
+                    t.t_capture_s,
+                    t.age_s * 1e3,
+                    t.error_m * 1e2
+                )
+            });
+            f.push(format!(
+                "{} stale/invalid targets sent{first}",
+                self.bad_targets
+            ));
         }
         if self.bad_legs.0 > 0 {
             f.push(format!(
@@ -309,10 +322,15 @@ fn first_event<'a>(
 }
 
 /// Detection and recovery of a row from the daemon's events: (detected after, recovered after).
+/// Detected: every source's first non-recovered event at or after the injection, timed from it.
+/// Recovered: every source's final recovery (a recovered event after its last trouble event
+/// before `t_stop`, the end of the run), timed from the end of the fault; 0 when an intermittent
+/// fault's last effect had already cleared before the fault ended.
 pub fn detection(
     row: &FaultRow,
     ev: &[HealthEvent],
     injected_s: f64,
+    t_stop: f64,
 ) -> (Option<f64>, Option<f64>) {
     // A millisecond of slack: the injection is stamped just after the mock was told.
     let t0 = injected_s - 1e-3;
@@ -325,13 +343,14 @@ pub fn detection(
             (Some(a), Some(e)) => Some(a.max(e.t_s - injected_s)),
             _ => None,
         };
-        let r = d.and_then(|d| {
-            first_event(ev, src, d.t_s.max(t_end - 1e-3), |k| {
-                k == HealthKind::Recovered
-            })
-        });
-        rec = match (rec, r) {
-            (Some(a), Some(e)) => Some(a.max(e.t_s - t_end)),
+        let mine: Vec<&HealthEvent> = ev
+            .iter()
+            .filter(|e| e.source == *src && e.t_s >= t0 && e.t_s <= t_stop)
+            .collect();
+        let last_trouble = mine.iter().rposition(|e| e.kind != HealthKind::Recovered);
+        let r = last_trouble.and_then(|i| mine[i + 1..].first().copied());
+        rec = match (rec, d.and(r)) {
+            (Some(a), Some(e)) => Some(a.max((e.t_s - t_end).max(0.0))),
             _ => None,
         };
     }
@@ -421,7 +440,10 @@ pub fn check_legs(stewart: &Stewart, stats: &StewartMockStats) -> (u64, Option<S
         if mm.len() == 6 {
             let mut a = [0.0; 6];
             a.copy_from_slice(&mm);
-            prev = Some((t, a));
+            // A re-send repeats the legs: the command's time is its first arrival.
+            if prev.is_none_or(|(_, p)| p != a) {
+                prev = Some((t, a));
+            }
         }
         if let Some(w) = why {
             bad += 1;
@@ -577,7 +599,9 @@ async fn run_row_async(
     tokio::time::sleep(Duration::from_millis(100)).await;
     let offset = clock.as_ref().map_or(0.0, |c| c.offset_s());
     let targets: Vec<PeerTarget> = peer.received();
-    let (detected_after_s, recovered_after_s) = detection(row, &report.health, injected_s);
+    // The run's own shutdown (camera off, platform homing) is not part of the row.
+    let t_stop = t_start + ROW_DURATION_S - 0.05;
+    let (detected_after_s, recovered_after_s) = detection(row, &report.health, injected_s, t_stop);
     let t_rec = recovered_after_s.map(|r| injected_s + row.lasts_s + r);
     let t_rec_world = t_rec.map(|t| t - offset);
     let mut output = output_summary(
@@ -629,6 +653,7 @@ async fn run_row_async(
         recovered_after_s,
         bad_targets,
         targets: targets.len() as u64,
+        first_bad_target: targets.iter().find(|t| t.stale || t.invalid).copied(),
         targets_after_recovery,
         bad_legs: (nbad, first_bad),
         legs,

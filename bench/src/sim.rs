@@ -136,8 +136,12 @@ pub struct PeerTarget {
     pub t_capture_s: f64,
     /// Stale on arrival (older than `max_age_s`), or time_usec in the future.
     pub stale: bool,
-    /// Non-finite fields, `position_valid` not set, or `distance` far from truth.
+    /// Non-finite fields, `position_valid` not set, or the position or `distance` far from truth.
     pub invalid: bool,
+    /// Arrival − capture on the peer's reading of our clock (s).
+    pub age_s: f64,
+    /// |x y z − truth| (m).
+    pub error_m: f64,
 }
 
 /// A loopback MAVLink peer: counts LANDING_TARGET (id 149) MAVLink 2 frames arriving on UDP and,
@@ -193,13 +197,17 @@ fn judge(payload: &[u8], check: &PeerCheck, ours_minus_peer_s: f64) -> PeerTarge
         f32_at(&p, 34) as f64,
         f32_at(&p, 38) as f64,
     );
+    let error_m = (got - want).norm();
     let invalid = floats.iter().any(|v| !v.is_finite())
         || p[59] != 1
         || (distance - truth.norm()).abs() > check.tolerance_m
-        || (got - want).norm() > check.tolerance_m;
+        || error_m.is_nan()
+        || error_m > check.tolerance_m;
     PeerTarget {
         t_recv_s,
         t_capture_s: t_world,
+        age_s: age,
+        error_m,
         stale,
         invalid,
     }

@@ -53,8 +53,10 @@ fn run(id: &str) -> RowResult {
     );
     let f = res.failures();
     assert!(f.is_empty(), "row {id}: {}", f.join("; "));
-    // The bench really ran: the peer heard the feed, the controller heard the profile.
-    assert!(res.targets > 40, "row {id}: only {} targets", res.targets);
+    // The bench really ran: the peer heard the feed (even around a 3 s occlusion), the
+    // controller heard the profile.
+    assert!(res.targets > 25, "row {id}: only {} targets", res.targets);
+    assert!(res.legs > 50, "row {id}: only {} $LEGS", res.legs);
     res
 }
 

@@ -448,6 +448,83 @@ enum RangeMsg {
     Back(u8),
 }
 
+/// The largest relative acceleration between camera and tag believed (m/s²): a landing drone
+/// over a deck stays well under half a g. Tag corners jumping beyond it came from a corrupt image (a
+/// torn frame puts the previous exposure, shifted, under the tear).
+const JUMP_ACCEL_M_S2: f64 = 3.0;
+/// Corner noise and model slack allowed on top of the acceleration bound (px).
+const JUMP_FLOOR_PX: f64 = 3.0;
+/// A track older than this (s) is not extrapolated: the next detection starts a new one.
+const JUMP_TRACK_S: f64 = 0.3;
+/// After this many refusals in a row the track itself is presumed wrong and re-anchored.
+const JUMP_MAX_REFUSED: u32 = 3;
+
+/// What [`CornerGate::check`] decided.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum JumpVerdict {
+    Accepted,
+    Refused {
+        off_px: f64,
+        gate_px: f64,
+    },
+    /// Accepted as the start of a new track after this many refusals.
+    Reanchored(u32),
+}
+
+/// Drops a detection whose corners jump off the constant-velocity extrapolation of the last two
+/// accepted detections by more than [`JUMP_ACCEL_M_S2`] allows at the tag's image scale (plus
+/// [`JUMP_FLOOR_PX`]), before the estimator (and its tracker) sees it.
+#[derive(Debug, Default)]
+struct CornerGate {
+    track: Vec<(f64, [nalgebra::Point2<f64>; 4])>,
+    refused: u32,
+}
+
+impl CornerGate {
+    fn check(&mut self, t: f64, c: &[nalgebra::Point2<f64>; 4], tag_size_m: f64) -> JumpVerdict {
+        self.track
+            .retain(|(ti, _)| t - ti <= JUMP_TRACK_S && *ti < t);
+        let verdict = match self.track.as_slice() {
+            [.., (ta, ca), (tb, cb)] => {
+                let (span, dt) = (tb - ta, t - tb);
+                let off_px = (0..4)
+                    .map(|i| {
+                        let pred = cb[i] + (cb[i] - ca[i]) * (dt / span);
+                        (c[i] - pred).norm()
+                    })
+                    .fold(0.0, f64::max);
+                // Pixels per metre at the tag: its mean edge in the image over its size.
+                let edge_px = (0..4).map(|i| (c[(i + 1) % 4] - c[i]).norm()).sum::<f64>() / 4.0;
+                let px_per_m = edge_px / tag_size_m.max(1e-6);
+                let gate_px = JUMP_FLOOR_PX + 0.5 * JUMP_ACCEL_M_S2 * px_per_m * dt * (dt + span);
+                if off_px <= gate_px {
+                    JumpVerdict::Accepted
+                } else if self.refused + 1 >= JUMP_MAX_REFUSED {
+                    JumpVerdict::Reanchored(self.refused + 1)
+                } else {
+                    JumpVerdict::Refused { off_px, gate_px }
+                }
+            }
+            _ => JumpVerdict::Accepted,
+        };
+        match verdict {
+            JumpVerdict::Refused { .. } => self.refused += 1,
+            JumpVerdict::Accepted => {
+                self.refused = 0;
+                self.track.push((t, *c));
+                if self.track.len() > 2 {
+                    self.track.remove(0);
+                }
+            }
+            JumpVerdict::Reanchored(_) => {
+                self.refused = 0;
+                self.track = vec![(t, *c)];
+            }
+        }
+        verdict
+    }
+}
+
 /// A run-clock reading this far (s) from the monotonic timer's is a clock step.
 const CLOCK_STEP_S: f64 = 0.02;
 /// After a clock step no target goes out for this long (s): capture times on either side of the
@@ -872,6 +949,7 @@ pub async fn run(
         std::thread::Builder::new().name("estimator".into()).spawn(
             move || -> anyhow::Result<()> {
                 let (family, det_opts, tag_id) = (tag.family.clone(), opts.detector, tag.id);
+                let tag_size_m = tag.size_m;
                 let mut est = FrameEstimator::new(calib, tag, opts)?;
                 // Detection runs on its own thread, overlapping the wait for a frame's ranges and
                 // the previous frame's solve; the estimator stays strictly in frame order.
@@ -893,8 +971,29 @@ pub async fn run(
                             }
                             Ok(())
                         })?;
-                    for (n, f, det, det_time) in drx.iter() {
+                    let mut gate = CornerGate::default();
+                    let mut dropping = false;
+                    for (n, f, mut det, det_time) in drx.iter() {
                         let t = q6(f.t_s);
+                        if let Some(d) = &det {
+                            match gate.check(t, &d.corners, tag_size_m) {
+                                JumpVerdict::Accepted => {
+                                    if dropping {
+                                        stats.health.push(&clock, "camera", HealthKind::Recovered, format!("frame {n}: tag corners on their track again"));
+                                        dropping = false;
+                                    }
+                                }
+                                JumpVerdict::Refused { off_px, gate_px } => {
+                                    stats.health.push(&clock, "camera", HealthKind::Degraded, format!("frame {n}: tag corners {off_px:.0} px off their track (gate {gate_px:.0} px): corrupt image, detection dropped"));
+                                    dropping = true;
+                                    det = None;
+                                }
+                                JumpVerdict::Reanchored(k) => {
+                                    stats.health.push(&clock, "camera", HealthKind::Recovered, format!("frame {n}: tag track re-anchored after {k} dropped detections"));
+                                    dropping = false;
+                                }
+                            }
+                        }
                         while !lock(&align).ready(t, clock.now_s()) {
                             std::thread::sleep(Duration::from_millis(1));
                         }
