@@ -1,6 +1,7 @@
 //! Simulated bench devices and the scene renderer, driven by one world state (SPEC §6).
 //! Mocks speak the real wire protocols over PTYs and UDP.
 
+pub mod autopilot_mock;
 pub mod chessboard;
 pub mod mock_world;
 pub mod pty;

@@ -707,4 +707,62 @@ mod tests {
         let shared: SharedClock = c.clone();
         assert_eq!(shared.now_s(), 4.5);
     }
+
+    #[test]
+    fn mock_autopilot_judges_the_real_bridge_fresh_until_our_clock_steps() {
+        use crate::target_stream::{MavlinkConfig, TargetStream};
+        use crhf_bridge::SubmitOutcome;
+        use crhf_hw_mocks::autopilot_mock::{AutopilotKind, AutopilotMock, AutopilotMockConfig};
+        let mut cfg = AutopilotMockConfig::new(AutopilotKind::ArduPilot);
+        // One TIMESYNC round trip at start, the next 2 s later: the step below lands in between.
+        cfg.timesync_hz = 0.5;
+        cfg.truth = Some(Arc::new(|_| Some([0.0, 0.0, 2.0])));
+        let mock = AutopilotMock::spawn(cfg).unwrap();
+        let clock = SteppableClock::new(Arc::new(MonotonicClock::new()));
+        let mut stream = TargetStream::connect_with_clock(
+            &mock.address(),
+            "ardupilot",
+            &MavlinkConfig::default(),
+            clock.clone(),
+        )
+        .unwrap();
+        let t0 = Instant::now();
+        while mock.companion_offset().is_none() || stream.stats().bridge.autopilot.is_none() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "bridge and mock never met"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        // Camera-frame tag straight below: body FRD (default mount) puts it at (0, 0, 2).
+        let pose = nalgebra::Isometry3::translation(0.0, 0.0, 2.0);
+        for _ in 0..5 {
+            let now = stream.now_s();
+            let out = stream.send(now - 0.01, &pose, true, Some(2.0), now);
+            assert!(matches!(out, SubmitOutcome::Sent { .. }), "{out:?}");
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        let k = mock.counts();
+        assert_eq!((k.landing_targets, k.stale, k.future), (5, 0, 0), "{k:?}");
+        assert_eq!(
+            (k.non_finite, k.far_from_truth, k.unsynced),
+            (0, 0, 0),
+            "{k:?}"
+        );
+        for t in mock.targets() {
+            let a = t.age_s.unwrap();
+            assert!((0.0..0.2).contains(&a), "age {a}");
+        }
+        // Our clock jumps 1 s ahead: the autopilot, still on the old mapping, sees the future.
+        clock.step(1.0);
+        let now = stream.now_s();
+        let out = stream.send(now - 0.01, &pose, true, Some(2.0), now);
+        assert!(matches!(out, SubmitOutcome::Sent { .. }), "{out:?}");
+        std::thread::sleep(Duration::from_millis(100));
+        let k = mock.counts();
+        assert_eq!((k.landing_targets, k.future), (6, 1), "{k:?}");
+        let a = mock.targets()[5].age_s.unwrap();
+        assert!((a + 1.0).abs() < 0.1, "age after the step {a}");
+    }
 }
