@@ -1,5 +1,6 @@
 //! The recorder thread: writes the SPEC §5 run directory as the daemon runs (frames, optionally
-//! decimated or off; ranges; FK truth; poses; the MAVLink out log) and flushes it on close.
+//! decimated or off; ranges; FK truth; poses; the MAVLink out log), append-only, flushed to the
+//! OS at a bounded interval and on close, so a killed daemon loses at most that interval.
 
 use crate::rundir::{
     CsvAppender, PoseRow, PosesWriter, RangeRow, RunDirError, RunDirWriter, RunToml,
@@ -8,6 +9,10 @@ use crhf_estimator::{Image, Pose};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Default bound on how long a record may sit in a buffer before it reaches the OS (s).
+pub const DEFAULT_FLUSH_INTERVAL_S: f64 = 0.5;
 
 /// One thing to record.
 pub enum Record {
@@ -75,14 +80,62 @@ fn write_loop(
     mut mav: CsvAppender,
     frames: FrameRecording,
     dir: PathBuf,
+    flush_every: Duration,
 ) -> Result<RecordSummary, RunDirError> {
     let mut s = RecordSummary {
         dir,
         ..Default::default()
     };
     let mut estimated = 0u64;
-    let mut since_flush = 0u32;
-    for r in rx.iter() {
+    // Time of the oldest record not yet flushed to the OS (None: all flushed).
+    let mut dirty_since: Option<Instant> = None;
+    loop {
+        let wait = dirty_since.map_or(Duration::from_secs(3600), |t| {
+            flush_every.saturating_sub(t.elapsed())
+        });
+        let r = match rx.recv_timeout(wait) {
+            Ok(r) => Some(r),
+            Err(mpsc::RecvTimeoutError::Timeout) => None,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        };
+        if let Some(r) = r {
+            dirty_since.get_or_insert_with(Instant::now);
+            write_record(
+                r,
+                &mut w,
+                &mut poses,
+                &mut mav,
+                frames,
+                &mut estimated,
+                &mut s,
+            )?;
+        }
+        if dirty_since.is_some_and(|t| t.elapsed() >= flush_every) {
+            // Bounded loss if the process dies: nothing waits in a buffer longer than this.
+            // (To the OS, not to the disk: a killed process loses nothing flushed; a power
+            // cut can lose what the kernel had not written back.)
+            w.flush()?;
+            poses.flush()?;
+            mav.flush()?;
+            dirty_since = None;
+        }
+    }
+    w.flush()?;
+    poses.flush()?;
+    mav.flush()?;
+    Ok(s)
+}
+
+fn write_record(
+    r: Record,
+    w: &mut RunDirWriter,
+    poses: &mut PosesWriter,
+    mav: &mut CsvAppender,
+    frames: FrameRecording,
+    estimated: &mut u64,
+    s: &mut RecordSummary,
+) -> Result<(), RunDirError> {
+    {
         match r {
             Record::Range(row) => {
                 w.range(&row)?;
@@ -99,7 +152,7 @@ fn write_loop(
                     FrameRecording::Every(n) => estimated.is_multiple_of(n.max(1)),
                     FrameRecording::Off => false,
                 };
-                estimated += 1;
+                *estimated += 1;
                 if save {
                     w.frame(frame, t_s, &image)?;
                     s.frames += 1;
@@ -118,32 +171,41 @@ fn write_loop(
                 s.mavlink += 1;
             }
         }
-        since_flush += 1;
-        if since_flush >= 200 {
-            // Keep what is on disk consistent and recent if the process dies.
-            w.flush()?;
-            poses.flush()?;
-            mav.flush()?;
-            since_flush = 0;
-        }
     }
-    w.flush()?;
-    poses.flush()?;
-    mav.flush()?;
-    Ok(s)
+    Ok(())
 }
 
 impl Recorder {
-    /// Create the run directory (run.toml, CSV headers) and start writing.
+    /// Create the run directory (run.toml, CSV headers) and start writing, flushing every
+    /// [`DEFAULT_FLUSH_INTERVAL_S`].
     pub fn start(dir: &Path, meta: &RunToml, frames: FrameRecording) -> Result<Self, RunDirError> {
-        let w = RunDirWriter::create(dir, meta, true, true)?;
-        let poses = PosesWriter::create(&dir.join("poses.csv"), true)?;
-        let mav = CsvAppender::create(&dir.join("mavlink.csv"), MAVLINK_HEADER)?;
+        Self::start_with_flush(
+            dir,
+            meta,
+            frames,
+            Duration::from_secs_f64(DEFAULT_FLUSH_INTERVAL_S),
+        )
+    }
+
+    /// As [`Self::start`], no record waiting longer than `flush_every` before it reaches the OS.
+    pub fn start_with_flush(
+        dir: &Path,
+        meta: &RunToml,
+        frames: FrameRecording,
+        flush_every: Duration,
+    ) -> Result<Self, RunDirError> {
+        let mut w = RunDirWriter::create(dir, meta, true, true)?;
+        let mut poses = PosesWriter::create(&dir.join("poses.csv"), true)?;
+        let mut mav = CsvAppender::create(&dir.join("mavlink.csv"), MAVLINK_HEADER)?;
+        // Headers on disk at once: a run killed in its first instants still opens.
+        w.flush()?;
+        poses.flush()?;
+        mav.flush()?;
         let (tx, rx) = mpsc::channel();
         let d = dir.to_path_buf();
         let thread = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || write_loop(rx, w, poses, mav, frames, d))
+            .spawn(move || write_loop(rx, w, poses, mav, frames, d, flush_every))
             .map_err(|e| RunDirError::file(dir, format!("cannot start the recorder: {e}")))?;
         Ok(Recorder {
             tx: Some(tx),
@@ -167,5 +229,68 @@ impl Recorder {
             )),
             None => Ok(RecordSummary::default()),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rundir::{CameraSection, RunKind, RunSection};
+
+    fn meta() -> RunToml {
+        RunToml {
+            camera: CameraSection::from_model(&crhf_estimator::CameraModel::paper_default()),
+            tag: None,
+            rig: None,
+            run: RunSection {
+                kind: RunKind::Flight,
+                chessboard: None,
+                description: None,
+            },
+            chessboard: None,
+        }
+    }
+
+    fn range(t_s: f64) -> Record {
+        Record::Range(RangeRow {
+            t_s,
+            sensor: 1,
+            d_m: Some(1.5),
+            strength: None,
+        })
+    }
+
+    fn rows(path: &Path) -> usize {
+        std::fs::read_to_string(path).unwrap().lines().count() - 1
+    }
+
+    #[test]
+    fn records_reach_the_os_within_the_flush_interval_while_the_recorder_runs() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("run");
+        let every = Duration::from_millis(150);
+        let rec = Recorder::start_with_flush(&dir, &meta(), FrameRecording::Off, every).unwrap();
+        let tx = rec.sender().unwrap();
+        tx.send(range(0.1)).unwrap();
+        tx.send(Record::Mavlink("0.1,0.12,0,nominal,,,,,,,,".into()))
+            .unwrap();
+        // Buffered, not yet flushed: a handful of rows fill no BufWriter.
+        std::thread::sleep(Duration::from_millis(20));
+        assert_eq!(rows(&dir.join("ranges.csv")), 0);
+        // Flushed by time alone, no more records, the recorder still open.
+        std::thread::sleep(every + Duration::from_millis(150));
+        assert_eq!(rows(&dir.join("ranges.csv")), 1);
+        assert_eq!(rows(&dir.join("mavlink.csv")), 1);
+        // A steady stream is flushed at the interval too, not only at a record count.
+        for k in 0..20 {
+            tx.send(range(0.2 + 0.01 * k as f64)).unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let on_disk = rows(&dir.join("ranges.csv"));
+        assert!(on_disk >= 21 - 10, "{on_disk} rows on disk of 21 sent");
+        drop(tx);
+        let s = rec.finish().unwrap();
+        assert_eq!((s.ranges, s.mavlink), (21, 1));
+        assert_eq!(rows(&dir.join("ranges.csv")), 21, "all flushed on close");
     }
 }
