@@ -9,6 +9,9 @@ pub enum BenchCmd {
     Accuracy(crate::bench_accuracy::AccuracyArgs),
     /// Whole-pipeline frame rate beside the AprilTag detector's own on the same frames.
     Throughput(crate::bench_throughput::ThroughputArgs),
+    /// The mocked bench in real time at 30 Hz for N minutes: RSS at start and end, frames
+    /// dropped, capture → wire latency p50/p99 per minute.
+    Soak(crate::bench_soak::SoakArgs),
 }
 
 /// Run a benchmark.
@@ -16,5 +19,6 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
         BenchCmd::Accuracy(a) => crate::bench_accuracy::run(a),
         BenchCmd::Throughput(a) => crate::bench_throughput::run(a),
+        BenchCmd::Soak(a) => crate::bench_soak::run(a),
     }
 }

@@ -2,6 +2,7 @@
 //! Estimator math lives in `crhf-estimator`; this crate only wires it to files and devices.
 
 pub mod bench_accuracy;
+pub mod bench_soak;
 pub mod bench_throughput;
 pub mod benchmarks;
 pub mod calib;
