@@ -13,6 +13,9 @@ pub enum BenchCmd {
     /// stale or invalid targets sent and legs commanded outside limits (both must be 0), `$STOP`
     /// latency; non-zero exit if any row fails.
     Faults(crate::bench_faults::FaultsArgs),
+    /// The mocked bench in real time at 30 Hz for N minutes: RSS at start and end, frames
+    /// dropped, capture → wire latency p50/p99 per minute.
+    Soak(crate::bench_soak::SoakArgs),
 }
 
 /// Run a benchmark.
@@ -21,5 +24,6 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
         BenchCmd::Accuracy(a) => crate::bench_accuracy::run(a),
         BenchCmd::Throughput(a) => crate::bench_throughput::run(a),
         BenchCmd::Faults(a) => crate::bench_faults::run(a),
+        BenchCmd::Soak(a) => crate::bench_soak::run(a),
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod bench_accuracy;
 pub mod bench_faults;
+pub mod bench_soak;
 pub mod bench_throughput;
 pub mod benchmarks;
 pub mod calib;
