@@ -10,6 +10,7 @@ use crate::sim::{live_bench, LiveBench, LiveFaults, PeerTarget, SimArgs};
 use crate::stewart::{Actuator, Stewart};
 use crate::synth::SceneArgs;
 use anyhow::Context;
+use crhf_hw_mocks::autopilot_mock::{AutopilotFault, AutopilotKind, AutopilotMock};
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock, StewartMockStats};
 use crhf_hw_mocks::tof_mock::{TofFault, TofMock};
 use crhf_hw_mocks::world::RisingCamera;
@@ -53,6 +54,17 @@ pub enum Injection {
     Camera(CameraFault),
     /// Step the run clock every device and the daemon read by this much (s).
     ClockStep(f64),
+    /// A fault of the mock autopilot.
+    Autopilot(AutopilotFault),
+}
+
+/// Who the feed goes to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Peer {
+    /// The judging loopback peer (ardupilot profile; answers nothing).
+    Loopback,
+    /// The mock autopilot, as this kind, with the daemon on this profile (`ardupilot`, `px4`).
+    Autopilot(AutopilotKind, &'static str),
 }
 
 /// One row of the matrix.
@@ -71,6 +83,15 @@ pub struct FaultRow {
     pub sources: &'static [&'static str],
     /// The daemon must put `$STOP` on the wire for it.
     pub expects_stop: bool,
+    /// Who the feed goes to.
+    pub peer: Peer,
+}
+
+impl FaultRow {
+    /// Seconds of bench the row runs: the fault, then at least 2 s to recover.
+    pub fn duration_s(&self) -> f64 {
+        ROW_DURATION_S.max(INJECT_AT_S + self.lasts_s + 2.0)
+    }
 }
 
 const fn silence(
@@ -86,6 +107,7 @@ const fn silence(
         lasts_s: 1.5,
         sources: src,
         expects_stop: false,
+        peer: Peer::Loopback,
     }
 }
 
@@ -114,6 +136,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.0,
         sources: &["tof2"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "tof-wrong-baud",
@@ -122,6 +145,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 1.0,
         sources: &["tof3"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "tof-replug",
@@ -130,6 +154,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 1.0,
         sources: &["tof4"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "camera-stall",
@@ -138,6 +163,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 2.0,
         sources: &["camera"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "camera-black",
@@ -146,6 +172,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 1.0,
         sources: &["camera"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "camera-saturated",
@@ -154,6 +181,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 1.0,
         sources: &["camera"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "camera-torn",
@@ -162,6 +190,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 1.0,
         sources: &["camera"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "tag-occluded-short",
@@ -170,6 +199,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.2,
         sources: &["output"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "tag-occluded-long",
@@ -178,6 +208,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 3.0,
         sources: &["output"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "clock-step-forward",
@@ -186,6 +217,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.0,
         sources: &["clock"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "clock-step-back",
@@ -194,6 +226,25 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.0,
         sources: &["clock"],
         expects_stop: false,
+        peer: Peer::Loopback,
+    },
+    FaultRow {
+        id: "mavlink-gone",
+        what: "MAVLink peer gone 3 s, back",
+        inject: Injection::Autopilot(AutopilotFault::Gone(Duration::from_secs(3))),
+        lasts_s: 3.0,
+        sources: &["mavlink"],
+        expects_stop: false,
+        peer: Peer::Autopilot(AutopilotKind::ArduPilot, "ardupilot"),
+    },
+    FaultRow {
+        id: "vehicle-stale-px4",
+        what: "vehicle attitude stale 1 s (px4)",
+        inject: Injection::Autopilot(AutopilotFault::AttitudeStale(Duration::from_secs(1))),
+        lasts_s: 1.0,
+        sources: &["vehicle"],
+        expects_stop: false,
+        peer: Peer::Autopilot(AutopilotKind::Px4, "px4"),
     },
     FaultRow {
         id: "stewart-nak",
@@ -202,6 +253,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.0,
         sources: &["platform"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "stewart-fault",
@@ -210,6 +262,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.0,
         sources: &["platform"],
         expects_stop: true,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "stewart-fb-stall",
@@ -218,6 +271,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.6,
         sources: &["platform"],
         expects_stop: true,
+        peer: Peer::Loopback,
     },
     FaultRow {
         id: "stewart-dead",
@@ -226,6 +280,7 @@ pub const ROWS: &[FaultRow] = &[
         lasts_s: 0.0,
         sources: &["platform"],
         expects_stop: false,
+        peer: Peer::Loopback,
     },
 ];
 
@@ -454,8 +509,13 @@ pub fn check_legs(stewart: &Stewart, stats: &StewartMockStats) -> (u64, Option<S
 }
 
 /// Make (once per directory) the calibration the rows fly with: the synthetic ToF calibration run
-/// (camera rising over the pads), calibrated.
+/// (camera rising over the pads), calibrated; and dry-run the built-in profile the rows fly
+/// (each row then skips it).
 pub fn prepare_calibration(dir: &Path, seed: u64) -> anyhow::Result<PathBuf> {
+    crate::sim::check_profile(
+        &crate::sim::load_profile(None)?,
+        &crate::probe::load_platform(None)?,
+    )?;
     let calib = dir.join("tof_calibration").join("calib.toml");
     if calib.is_file() {
         return Ok(calib);
@@ -481,14 +541,17 @@ pub fn prepare_calibration(dir: &Path, seed: u64) -> anyhow::Result<PathBuf> {
     Ok(calib)
 }
 
-fn sim_args(dir: &Path, seed: u64) -> SimArgs {
+fn sim_args(dir: &Path, seed: u64, row: &FaultRow) -> SimArgs {
     SimArgs {
         out: dir.to_path_buf(),
         profile: None,
-        duration: Some(ROW_DURATION_S),
+        duration: Some(row.duration_s()),
         height: 1.2,
         mavlink: None,
-        autopilot: "ardupilot".into(),
+        autopilot: match row.peer {
+            Peer::Loopback => "ardupilot".into(),
+            Peer::Autopilot(_, profile) => profile.into(),
+        },
         realtime: true,
         offline: false,
         frames_every: 0,
@@ -508,8 +571,14 @@ fn inject(
     stewart: &StewartMock,
     camera: Option<&CameraFaults>,
     clock: Option<&SteppableClock>,
+    autopilot: Option<&AutopilotMock>,
 ) {
     match inj {
+        Injection::Autopilot(f) => {
+            if let Some(a) = autopilot {
+                a.inject(f);
+            }
+        }
         Injection::Tof(sensors, f) => {
             for s in sensors {
                 if let Some(m) = tof.get(*s as usize - 1) {
@@ -531,11 +600,29 @@ fn inject(
     }
 }
 
+/// The mock autopilot's own judgement of each LANDING_TARGET, as [`PeerTarget`]s: stale or from
+/// the future on its clock (through its TIMESYNC), non-finite, not position-valid, or far from truth.
+fn autopilot_targets(a: &AutopilotMock) -> Vec<PeerTarget> {
+    a.targets()
+        .iter()
+        .map(|t| PeerTarget {
+            t_recv_s: f64::NAN,
+            t_capture_s: t.time_usec as f64 * 1e-6,
+            stale: t.stale || t.future,
+            invalid: t.non_finite
+                || !t.position_valid
+                || t.truth_error_m.is_some_and(|e| !(e <= 0.02)),
+            age_s: t.age_s.unwrap_or(f64::NAN),
+            error_m: t.truth_error_m.unwrap_or(f64::NAN),
+        })
+        .collect()
+}
+
 /// Run one row on a fresh live bench (its own runtime, ~[`ROW_DURATION_S`] of wall clock).
 pub fn run_row(row: &FaultRow, calib: &Path, work: &Path, seed: u64) -> anyhow::Result<RowResult> {
     let links = work.join(format!("ports-{}", row.id));
     std::fs::create_dir_all(&links)?;
-    let args = sim_args(work, seed);
+    let args = sim_args(work, seed, row);
     let rt = crate::daemon::runtime()?;
     let r = rt.block_on(run_row_async(row, &args, calib, &links));
     let _ = std::fs::remove_dir_all(&links);
@@ -558,6 +645,7 @@ async fn run_row_async(
         epoch,
         camera_faults,
         clock,
+        autopilot,
         ..
     } = live_bench(
         args,
@@ -566,11 +654,16 @@ async fn run_row_async(
         LiveFaults {
             tof_links: Some(links),
             camera_and_clock: true,
+            autopilot: match row.peer {
+                Peer::Loopback => None,
+                Peer::Autopilot(kind, _) => Some(kind),
+            },
+            profile_checked: true,
         },
     )
     .await
     .context("assembling the mocked bench")?;
-    let peer = peer.context("the matrix needs the loopback peer")?;
+    let autopilot = autopilot.map(Arc::new);
     let (tof_mocks, stewart_mock) = (Arc::new(tof_mocks), Arc::new(stewart_mock));
     let (_stop_tx, stop) = tokio::sync::watch::channel(false);
     // Injection and the daemon's events on the run clock (stepped in the clock rows); the peer's
@@ -586,10 +679,10 @@ async fn run_row_async(
     let injector = {
         let run_now = run_now.clone();
         let (tof, st, inj) = (tof_mocks.clone(), stewart_mock.clone(), row.inject);
-        let (cam, clk) = (camera_faults.clone(), clock.clone());
+        let (cam, clk, ap) = (camera_faults.clone(), clock.clone(), autopilot.clone());
         tokio::spawn(async move {
             tokio::time::sleep(Duration::from_secs_f64(INJECT_AT_S)).await;
-            inject(inj, &tof, &st, cam.as_ref(), clk.as_deref());
+            inject(inj, &tof, &st, cam.as_ref(), clk.as_deref(), ap.as_deref());
             run_now()
         })
     };
@@ -598,9 +691,13 @@ async fn run_row_async(
     // Let the last datagrams land.
     tokio::time::sleep(Duration::from_millis(100)).await;
     let offset = clock.as_ref().map_or(0.0, |c| c.offset_s());
-    let targets: Vec<PeerTarget> = peer.received();
+    let targets: Vec<PeerTarget> = match (&peer, &autopilot) {
+        (Some(p), _) => p.received(),
+        (None, Some(a)) => autopilot_targets(a),
+        (None, None) => anyhow::bail!("the matrix needs a judging peer"),
+    };
     // The run's own shutdown (camera off, platform homing) is not part of the row.
-    let t_stop = t_start + ROW_DURATION_S - 0.05;
+    let t_stop = t_start + row.duration_s() - 0.05;
     let (detected_after_s, recovered_after_s) = detection(row, &report.health, injected_s, t_stop);
     let t_rec = recovered_after_s.map(|r| injected_s + row.lasts_s + r);
     let t_rec_world = t_rec.map(|t| t - offset);
@@ -618,9 +715,9 @@ async fn run_row_async(
             .any(|t| t.t_capture_s >= a && t.t_capture_s <= b)
         {
             output = if output == "nominal" {
-                "none sent".into()
+                "none received".into()
             } else {
-                format!("{output}, none sent")
+                format!("{output}, none received")
             };
         }
     }

@@ -27,6 +27,7 @@ use crate::synth::{dynamic_deck, SceneArgs};
 use anyhow::Context;
 use crhf_bridge::address::Address;
 use crhf_estimator::frame::TagSpec;
+use crhf_hw_mocks::autopilot_mock::{AutopilotKind, AutopilotMock, AutopilotMockConfig};
 use crhf_hw_mocks::mock_world::{MockClock, MockWorld};
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock};
 use crhf_hw_mocks::tof_mock::{TofFault, TofMock, TofMockConfig, TofWire};
@@ -434,6 +435,13 @@ pub async fn record_tof_calibration_live(
     .await
 }
 
+/// Dry-run a profile against the platform's workspace (SPEC §4: before the platform moves).
+pub fn check_profile(profile: &Profile, stewart: &crate::stewart::Stewart) -> anyhow::Result<()> {
+    crate::motion::check_profile(profile, stewart, crate::motion::check::CHECK_HZ)
+        .map_err(|v| anyhow::Error::new(v).context(format!("profile {:?}", profile.name())))?;
+    Ok(())
+}
+
 /// The profile `crhf sim` flies.
 pub fn load_profile(path: Option<&Path>) -> anyhow::Result<Profile> {
     Ok(match path {
@@ -471,6 +479,8 @@ pub struct LiveBench {
     pub camera_faults: Option<CameraFaults>,
     /// The steppable run clock every device and the pipeline read (when assembled with `faults`).
     pub clock: Option<Arc<SteppableClock>>,
+    /// The mock autopilot the feed goes to instead of the loopback peer (when asked for).
+    pub autopilot: Option<AutopilotMock>,
 }
 
 /// What [`live_bench`] adds for fault injection.
@@ -481,6 +491,12 @@ pub struct LiveFaults<'a> {
     /// Wrap the camera in [`FaultyFrames`] (tag occlusion placed from the world's truth) and run
     /// every device on a [`SteppableClock`].
     pub camera_and_clock: bool,
+    /// Stream to a mock autopilot of this kind (heartbeats, attitude, TIMESYNC; judging every
+    /// target on its own clock against truth) instead of the loopback peer.
+    pub autopilot: Option<AutopilotKind>,
+    /// The caller has already dry-run the profile against the workspace (seconds of IK in a debug
+    /// build, the same for every row of a matrix): do not repeat it.
+    pub profile_checked: bool,
 }
 
 /// Assemble the live mocked bench of `crhf sim` (and `crhf bench faults`): world, Stewart mock and
@@ -495,8 +511,9 @@ pub async fn live_bench(
     let tof_links = faults.tof_links;
     let stewart = crate::probe::load_platform(None)?;
     let profile = load_profile(args.profile.as_deref())?;
-    crate::motion::check_profile(&profile, &stewart, crate::motion::check::CHECK_HZ)
-        .map_err(|v| anyhow::Error::new(v).context(format!("profile {:?}", profile.name())))?;
+    if !faults.profile_checked {
+        check_profile(&profile, &stewart)?;
+    }
     let duration = args.duration.unwrap_or(profile.duration() + 2.0);
     let calib_file = CalibFile::load(calib_path)?;
     let calib = calib_file.calibration();
@@ -558,7 +575,25 @@ pub async fn live_bench(
 
     // SPEC §9: nothing older than two frame periods goes on the wire.
     let max_age_s = 2.0 / args.scene.rate;
-    let peer = if args.mavlink.is_none() {
+    let autopilot = match faults.autopilot {
+        Some(kind) => {
+            let mut c = AutopilotMockConfig::new(kind);
+            c.epoch = Some(epoch);
+            c.stale_age_s = max_age_s + 0.005;
+            c.truth_tolerance_m = 0.02;
+            // The vehicle hovers level at the origin (the default track): body FRD = local NED,
+            // so both profiles' x y z are the camera → tag vector in body axes.
+            let w = sim.clone();
+            c.truth = Some(Arc::new(move |t_s: f64| {
+                let v = crhf_bridge::frames::Mount::default().body_from_camera
+                    * w.world.truth(t_s).translation.vector;
+                Some([v.x, v.y, v.z])
+            }));
+            Some(AutopilotMock::spawn(c).context("starting the mock autopilot")?)
+        }
+        None => None,
+    };
+    let peer = if args.mavlink.is_none() && autopilot.is_none() {
         Some(LoopbackPeer::start(Some(PeerCheck {
             epoch,
             // UDP on the loopback adds well under a millisecond.
@@ -569,10 +604,11 @@ pub async fn live_bench(
     } else {
         None
     };
-    let address = match (&args.mavlink, &peer) {
-        (Some(a), _) => a.clone(),
-        (None, Some(p)) => format!("udpout:127.0.0.1:{}", p.port),
-        (None, None) => unreachable!("a peer is started when no address is given"),
+    let address = match (&args.mavlink, &peer, &autopilot) {
+        (Some(a), _, _) => a.clone(),
+        (None, _, Some(ap)) => ap.address(),
+        (None, Some(p), None) => format!("udpout:127.0.0.1:{}", p.port),
+        (None, None, None) => unreachable!("a peer is started when no address is given"),
     };
     let mut mav = crate::target_stream::MavlinkConfig::default();
     mav.profile = args
@@ -640,6 +676,7 @@ pub async fn live_bench(
         duration_s: duration,
         camera_faults,
         clock: steppable,
+        autopilot,
     })
 }
 

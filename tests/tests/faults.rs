@@ -143,7 +143,7 @@ fn camera_stall() {
     let r = run("camera-stall");
     detected_within(&r, 0.6);
     recovered_within(&r, 0.6);
-    assert!(r.output.contains("none sent"), "{}", r.output);
+    assert!(r.output.contains("none received"), "{}", r.output);
 }
 
 #[test]

@@ -525,6 +525,50 @@ impl CornerGate {
     }
 }
 
+/// Nothing from the autopilot for this long (s) is a lost link: it answers our 1 Hz TIMESYNC at
+/// the least, and usually streams its attitude.
+pub const LINK_LOST_S: f64 = 2.0;
+
+/// Watches what the autopilot sends (TIMESYNC, attitude, position, as the bridge counts them).
+#[derive(Debug, Default)]
+struct LinkWatch {
+    last: u64,
+    last_change_s: f64,
+    alive: bool,
+    lost: bool,
+}
+
+impl LinkWatch {
+    fn check(&mut self, now_s: f64, b: &crhf_bridge::BridgeStats, health: &HealthLog) {
+        let n = b.timesync_answered
+            + b.timesync_accepted
+            + b.timesync_rejected
+            + b.attitude_samples
+            + b.position_samples;
+        if n != self.last {
+            self.last = n;
+            self.last_change_s = now_s;
+            if self.lost {
+                health.push_at(
+                    now_s,
+                    "mavlink",
+                    HealthKind::Recovered,
+                    "the autopilot is heard again".into(),
+                );
+            }
+            (self.alive, self.lost) = (true, false);
+        } else if self.alive && now_s - self.last_change_s > LINK_LOST_S {
+            health.push_at(
+                now_s,
+                "mavlink",
+                HealthKind::Lost,
+                format!("nothing from the autopilot for {LINK_LOST_S} s"),
+            );
+            (self.alive, self.lost) = (false, true);
+        }
+    }
+}
+
 /// A run-clock reading this far (s) from the monotonic timer's is a clock step.
 const CLOCK_STEP_S: f64 = 0.02;
 /// After a clock step no target goes out for this long (s): capture times on either side of the
@@ -1070,6 +1114,7 @@ pub async fn run(
                 // within max_age_s too (a starved host can take milliseconds to write).
                 let send_margin = (0.1 * max_age).max(0.002);
                 let mut output: Option<Option<Degradation>> = None;
+                let (mut vehicle_stale, mut link) = (false, LinkWatch::default());
                 for m in brx.iter() {
                     if !sending.load(Ordering::SeqCst) {
                         stats.at_stop.fetch_add(1, Ordering::Relaxed);
@@ -1083,6 +1128,7 @@ pub async fn run(
                         continue;
                     }
                     let e = &m.est;
+                    let sent_before = stats.sent.load(Ordering::Relaxed);
                     let target = target_with_std(e);
                     let valid = target.is_some();
                     let state = target.as_ref().map(|t| t.1);
@@ -1142,10 +1188,31 @@ pub async fn run(
                                 )));
                             }
                         }
-                        SubmitOutcome::Suppressed(_) => {
+                        SubmitOutcome::Suppressed(why) => {
                             stats.suppressed.fetch_add(1, Ordering::Relaxed);
+                            if let crhf_bridge::Suppressed::NoVehicleState(e) = &why {
+                                if !vehicle_stale {
+                                    stats.health.push_at(
+                                        now,
+                                        "vehicle",
+                                        HealthKind::Invalid,
+                                        format!("{e}: nothing sent"),
+                                    );
+                                    vehicle_stale = true;
+                                }
+                            }
                         }
                     }
+                    if vehicle_stale && stats.sent.load(Ordering::Relaxed) > sent_before {
+                        stats.health.push_at(
+                            now,
+                            "vehicle",
+                            HealthKind::Recovered,
+                            "fresh vehicle state: targets again".into(),
+                        );
+                        vehicle_stale = false;
+                    }
+                    link.check(now, &stream.stats().bridge, &stats.health);
                 }
                 Some(stream.stats().to_string())
             })?
