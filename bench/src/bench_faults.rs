@@ -378,9 +378,11 @@ fn first_event<'a>(
 
 /// Detection and recovery of a row from the daemon's events: (detected after, recovered after).
 /// Detected: every source's first non-recovered event at or after the injection, timed from it.
-/// Recovered: every source's final recovery (a recovered event after its last trouble event
-/// before `t_stop`, the end of the run), timed from the end of the fault; 0 when an intermittent
-/// fault's last effect had already cleared before the fault ended.
+/// Recovered: every source's first recovered event after its last trouble event of the fault
+/// (from the injection to the fault's end, or to the detection for an instantaneous fault; later
+/// trouble is not the fault's), timed from the end of the fault; 0 when an intermittent fault's
+/// last effect had already cleared before the fault ended. Events after `t_stop` (the run's own
+/// shutdown) are ignored.
 pub fn detection(
     row: &FaultRow,
     ev: &[HealthEvent],
@@ -398,13 +400,21 @@ pub fn detection(
             (Some(a), Some(e)) => Some(a.max(e.t_s - injected_s)),
             _ => None,
         };
-        let mine: Vec<&HealthEvent> = ev
-            .iter()
-            .filter(|e| e.source == *src && e.t_s >= t0 && e.t_s <= t_stop)
-            .collect();
-        let last_trouble = mine.iter().rposition(|e| e.kind != HealthKind::Recovered);
-        let r = last_trouble.and_then(|i| mine[i + 1..].first().copied());
-        rec = match (rec, d.and(r)) {
+        let r = d.and_then(|d| {
+            let window_end = t_end.max(d.t_s);
+            let mine: Vec<&HealthEvent> = ev
+                .iter()
+                .filter(|e| e.source == *src && e.t_s >= t0 && e.t_s <= t_stop)
+                .collect();
+            let last = mine
+                .iter()
+                .rposition(|e| e.kind != HealthKind::Recovered && e.t_s <= window_end)?;
+            mine[last + 1..]
+                .iter()
+                .find(|e| e.kind == HealthKind::Recovered)
+                .copied()
+        });
+        rec = match (rec, r) {
             (Some(a), Some(e)) => Some(a.max((e.t_s - t_end).max(0.0))),
             _ => None,
         };

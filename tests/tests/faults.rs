@@ -214,3 +214,34 @@ fn stewart_dead_mid_profile() {
     detected_within(&r, 0.3);
     recovered_within(&r, 1.0);
 }
+
+#[test]
+fn clock_step_forward() {
+    let r = run("clock-step-forward");
+    detected_within(&r, 0.2);
+    // The daemon holds targets for CLOCK_HOLD_S after a step.
+    recovered_within(&r, 1.5);
+}
+
+#[test]
+fn clock_step_back() {
+    let r = run("clock-step-back");
+    detected_within(&r, 0.2);
+    recovered_within(&r, 1.5);
+}
+
+#[test]
+fn mavlink_peer_gone_and_back() {
+    let r = run("mavlink-gone");
+    // LINK_LOST_S of silence.
+    detected_within(&r, 2.6);
+    recovered_within(&r, 0.5);
+}
+
+#[test]
+fn vehicle_state_stale_px4() {
+    let r = run("vehicle-stale-px4");
+    detected_within(&r, 0.3);
+    recovered_within(&r, 0.5);
+    assert!(r.output.contains("none received"), "{}", r.output);
+}

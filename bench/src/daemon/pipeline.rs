@@ -1112,7 +1112,7 @@ pub async fn run(
                 };
                 // Judged before encoding and writing: keep a margin so the age *on the wire* stays
                 // within max_age_s too (a starved host can take milliseconds to write).
-                let send_margin = (0.1 * max_age).max(0.002);
+                let send_margin = (0.2 * max_age).max(0.002);
                 let mut output: Option<Option<Degradation>> = None;
                 let (mut vehicle_stale, mut link) = (false, LinkWatch::default());
                 for m in brx.iter() {
