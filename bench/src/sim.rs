@@ -171,7 +171,7 @@ fn timesync_offset(payload: &[u8], t_recv_s: f64) -> Option<f64> {
     p[..n].copy_from_slice(&payload[..n]);
     let tc1 = i64::from_le_bytes(p[..8].try_into().ok()?);
     let ts1 = i64::from_le_bytes(p[8..16].try_into().ok()?);
-    (tc1 == 0 && ts1 > 0).then(|| ts1 as f64 * 1e-9 - t_recv_s)
+    (tc1 == 0 && ts1 > 0).then_some(ts1 as f64 * 1e-9 - t_recv_s)
 }
 
 fn judge(payload: &[u8], check: &PeerCheck, ours_minus_peer_s: f64) -> PeerTarget {
