@@ -888,3 +888,98 @@ pub fn run(a: FaultsArgs) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ev(t_s: f64, source: &str, kind: HealthKind) -> HealthEvent {
+        HealthEvent {
+            t_s,
+            source: source.into(),
+            kind,
+            detail: String::new(),
+        }
+    }
+
+    #[test]
+    fn detection_and_recovery_from_events() {
+        let r = row("tof-two-silent").unwrap();
+        let inj = 2.5;
+        let events = vec![
+            ev(0.1, "tof1", HealthKind::Degraded), // start-up: before the injection
+            ev(0.1, "tof1", HealthKind::Recovered),
+            ev(2.7, "tof1", HealthKind::Degraded),
+            ev(2.72, "tof3", HealthKind::Degraded),
+            ev(4.01, "tof1", HealthKind::Recovered),
+            ev(4.03, "tof3", HealthKind::Recovered),
+            ev(5.5, "tof3", HealthKind::Degraded), // later trouble, not this fault's
+        ];
+        let (d, rec) = detection(r, &events, inj, 10.0);
+        assert!((d.unwrap() - 0.22).abs() < 1e-9);
+        // Recovery timed from the fault's end (2.5 + 1.5 = 4.0): the later of the two.
+        assert!((rec.unwrap() - 0.03).abs() < 1e-9);
+        // One source never reporting: not detected, so not recovered either.
+        let (d, rec) = detection(r, &events[..3], inj, 10.0);
+        assert_eq!((d, rec), (None, None));
+        // A source with no recovery after its trouble: not recovered.
+        let e2 = vec![events[2].clone(), events[3].clone(), events[5].clone()];
+        assert!(detection(r, &e2, inj, 10.0).0.is_some());
+        assert_eq!(detection(r, &e2, inj, 10.0).1, None);
+    }
+
+    fn stats(lines: &[(&str, f64)]) -> StewartMockStats {
+        StewartMockStats {
+            received: lines.iter().map(|l| l.0.to_string()).collect(),
+            received_t_s: lines.iter().map(|l| l.1).collect(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn legs_checked_against_stroke_speed_and_stop() {
+        let stewart = crate::probe::load_platform(None).unwrap();
+        let Actuator::Linear {
+            min_mm,
+            max_mm,
+            max_speed_mm_s,
+        } = stewart.config().actuator
+        else {
+            panic!("linear")
+        };
+        let vmax = max_speed_mm_s.unwrap_or(f64::INFINITY);
+        let mid = 0.5 * (min_mm + max_mm);
+        let legs =
+            |seq: u32, l: f64| format!("LEGS,{seq},{l:.2},{l:.2},{l:.2},{l:.2},{l:.2},{l:.2}");
+        // 0.5 × the speed limit over 20 ms, a re-send 1 ms later (same legs): all fine.
+        let step = 0.5 * vmax * 0.02;
+        let ok = stats(&[
+            (&legs(0, mid), 0.0),
+            (&legs(1, mid + step), 0.02),
+            (&legs(2, mid + step), 0.021),
+            (&legs(3, mid + 2.0 * step), 0.04),
+        ]);
+        assert_eq!(check_legs(&stewart, &ok).0, 0);
+        // Outside the stroke.
+        let (n, why, count) = check_legs(&stewart, &stats(&[(&legs(0, max_mm + 1.0), 0.0)]));
+        assert_eq!((n, count), (1, 1));
+        assert!(why.unwrap().contains("outside"));
+        // Three times the speed limit between two commands.
+        let fast = stats(&[
+            (&legs(0, mid), 0.0),
+            (&legs(1, mid + 3.0 * vmax * 0.02), 0.02),
+        ]);
+        assert!(check_legs(&stewart, &fast).1.unwrap().contains("leg speed"));
+        // After $STOP, before $HOME.
+        let after = stats(&[
+            (&legs(0, mid), 0.0),
+            ("STOP,1", 0.01),
+            (&legs(2, mid), 0.02),
+            ("HOME,3", 0.03),
+            (&legs(4, mid), 0.5),
+        ]);
+        let (n, why, _) = check_legs(&stewart, &after);
+        assert_eq!(n, 1);
+        assert!(why.unwrap().contains("after $STOP"));
+    }
+}

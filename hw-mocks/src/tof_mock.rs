@@ -569,6 +569,90 @@ mod tests {
         );
     }
 
+    /// Read from `path` for `for_ms`, returning the bytes (or the error that ended the read).
+    fn read_for(path: &std::path::Path, for_ms: u64) -> Result<Vec<u8>, String> {
+        use std::io::Read;
+        let mut port = serialport::new(path.to_string_lossy(), 115_200)
+            .timeout(Duration::from_millis(20))
+            .open_native()
+            .map_err(|e| e.to_string())?;
+        let (mut got, mut buf) = (Vec::new(), [0u8; 256]);
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(for_ms) {
+            match port.read(&mut buf) {
+                Ok(0) => return Err("end of stream".into()),
+                Ok(n) => got.extend_from_slice(&buf[..n]),
+                Err(e) if e.kind() == io::ErrorKind::TimedOut => {}
+                Err(e) => return Err(e.to_string()),
+            }
+        }
+        Ok(got)
+    }
+
+    #[test]
+    fn replug_drops_the_port_and_brings_it_back_at_the_same_path() {
+        let dir = std::env::temp_dir().join(format!("crhf-tof-replug-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let link = dir.join("tof1");
+        let world = crate::mock_world::SharedWorld::with_ranges([Some(1.5), None, None, None]);
+        let mock = TofMock::spawn_at(
+            TofMockConfig::benewake(1),
+            world,
+            MockClock::new(),
+            Some(link.clone()),
+        )
+        .unwrap();
+        assert_eq!(mock.path(), link.to_string_lossy());
+        assert!(std::fs::read_link(&link).is_ok());
+        // Frames through the stable path: 150 cm.
+        let got = read_for(&link, 100).unwrap();
+        let frame = got
+            .windows(9)
+            .find(|w| w[0] == 0x59 && w[1] == 0x59)
+            .unwrap();
+        assert_eq!(u16::from_le_bytes([frame[2], frame[3]]), 150);
+        // Unplugged: the open port hangs up and the path is gone …
+        let mut port = serialport::new(link.to_string_lossy(), 115_200)
+            .timeout(Duration::from_millis(20))
+            .open_native()
+            .unwrap();
+        mock.inject(TofFault::Replug(Duration::from_millis(300)));
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(mock.stats().unplugged);
+        assert!(
+            std::fs::symlink_metadata(&link).is_err(),
+            "link still there"
+        );
+        let mut buf = [0u8; 64];
+        let mut hung_up = false;
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(200) && !hung_up {
+            use std::io::Read;
+            hung_up = match port.read(&mut buf) {
+                Ok(0) => true,
+                Ok(_) => false,
+                Err(e) => e.kind() != io::ErrorKind::TimedOut,
+            };
+        }
+        assert!(hung_up, "the driver's side did not see the hang-up");
+        // … and back, behind the same path, on a fresh PTY, sending frames again.
+        std::thread::sleep(Duration::from_millis(350));
+        let s = mock.stats();
+        assert!(!s.unplugged && s.replugs == 1, "{s:?}");
+        assert!(std::fs::read_link(&link).is_ok());
+        let got = read_for(&link, 100).unwrap();
+        assert!(
+            got.windows(2).any(|w| w == [0x59, 0x59]),
+            "no frames after replug"
+        );
+        drop(mock);
+        assert!(
+            std::fs::symlink_metadata(&link).is_err(),
+            "link left behind"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn frame_bytes_by_hand() {
         // 150 cm, strength 800 (0x0320), 25 °C = 2248 (0x08C8).

@@ -1691,6 +1691,125 @@ mod tests {
         assert_eq!(a.raw, vec![(0, 1.02, None)]);
     }
 
+    fn square(cx: f64, cy: f64, half: f64) -> [nalgebra::Point2<f64>; 4] {
+        [
+            nalgebra::Point2::new(cx - half, cy + half),
+            nalgebra::Point2::new(cx + half, cy + half),
+            nalgebra::Point2::new(cx + half, cy - half),
+            nalgebra::Point2::new(cx - half, cy - half),
+        ]
+    }
+
+    #[test]
+    fn corner_gate_follows_smooth_motion_and_drops_a_shifted_tag() {
+        // A 0.1 m tag 100 px wide (1000 px/m) moving 0.2 m/s = 200 px/s right, 20 Hz.
+        let mut g = CornerGate::default();
+        let at = |k: u32| 256.0 + 200.0 * 0.05 * k as f64;
+        for k in 0..5 {
+            assert_eq!(
+                g.check(0.05 * k as f64, &square(at(k), 256.0, 50.0), 0.1),
+                JumpVerdict::Accepted,
+                "frame {k}"
+            );
+        }
+        // Frame 5 torn: the previous exposure's tag shifted 32 px (1/16 of 512).
+        let v = g.check(0.25, &square(at(4) + 32.0, 256.0, 50.0), 0.1);
+        let JumpVerdict::Refused { off_px, gate_px } = v else {
+            panic!("{v:?}")
+        };
+        // 32 px shift less the 10 px the tag moved since; gate = 3 + 0.5·3·1000·0.05·0.1.
+        assert!((off_px - 22.0).abs() < 1e-9, "{off_px}");
+        assert!((gate_px - (3.0 + 0.5 * 3.0 * 1000.0 * 0.05 * 0.1)).abs() < 1e-9);
+        // The next good frame is on the extrapolated track again.
+        assert_eq!(
+            g.check(0.30, &square(at(6), 256.0, 50.0), 0.1),
+            JumpVerdict::Accepted
+        );
+        // A real jump (a new track) is taken after three refusals.
+        let far = |k: u32| square(at(6) + 200.0 + 10.0 * k as f64, 256.0, 50.0);
+        assert!(matches!(
+            g.check(0.35, &far(0), 0.1),
+            JumpVerdict::Refused { .. }
+        ));
+        assert!(matches!(
+            g.check(0.40, &far(1), 0.1),
+            JumpVerdict::Refused { .. }
+        ));
+        assert_eq!(g.check(0.45, &far(2), 0.1), JumpVerdict::Reanchored(3));
+        // After a gap longer than the track is kept, anything starts a new track.
+        assert_eq!(
+            g.check(2.0, &square(10.0, 10.0, 50.0), 0.1),
+            JumpVerdict::Accepted
+        );
+    }
+
+    #[test]
+    fn clock_step_guard_holds_after_a_step_either_way() {
+        let base = 100.0;
+        let mut g = ClockStepGuard::new(base);
+        let mono = Instant::now();
+        let now = |off: f64| base + mono.elapsed().as_secs_f64() + off;
+        assert_eq!(g.check(now(0.0)), ClockCheck::Steady);
+        assert!(!g.holding());
+        // Jitter well under the threshold is not a step.
+        assert_eq!(g.check(now(0.005)), ClockCheck::Steady);
+        let ClockCheck::Stepped(d) = g.check(now(0.5)) else {
+            panic!("a +0.5 s step not seen")
+        };
+        assert!((d - 0.5).abs() < 0.01, "{d}");
+        assert!(g.holding());
+        // The new offset is the reference now: no second step, still holding.
+        assert_eq!(g.check(now(0.5)), ClockCheck::Steady);
+        assert!(g.holding());
+        let ClockCheck::Stepped(d) = g.check(now(-0.5)) else {
+            panic!("a -1 s step not seen")
+        };
+        assert!((d + 1.0).abs() < 0.01, "{d}");
+        // Released once the hold has passed on the monotonic timer.
+        g.hold_until = Some(Instant::now());
+        assert_eq!(g.check(now(-0.5)), ClockCheck::Released);
+        assert!(!g.holding());
+    }
+
+    #[test]
+    fn link_watch_reports_a_silent_autopilot_only_once_heard() {
+        let log = HealthLog::default();
+        let mut w = LinkWatch::default();
+        let mut b = crhf_bridge::BridgeStats::default();
+        // Never heard (a peer that sends nothing): no event, however long.
+        w.check(0.0, &b, &log);
+        w.check(10.0, &b, &log);
+        assert!(log.events().is_empty());
+        b.attitude_samples = 1;
+        w.check(10.1, &b, &log);
+        w.check(10.1 + LINK_LOST_S - 0.01, &b, &log);
+        assert!(log.events().is_empty());
+        w.check(10.1 + LINK_LOST_S + 0.01, &b, &log);
+        b.timesync_accepted = 1;
+        w.check(13.0, &b, &log);
+        let kinds: Vec<HealthKind> = log.events().iter().map(|e| e.kind).collect();
+        assert_eq!(kinds, vec![HealthKind::Lost, HealthKind::Recovered]);
+        assert!(log.events().iter().all(|e| e.source == "mavlink"));
+    }
+
+    #[test]
+    fn featureless_frames_are_flat() {
+        use crhf_estimator::{Image, PixelFormat};
+        let img = |data: Vec<u8>| Image {
+            width: 64,
+            height: 64,
+            format: PixelFormat::Gray8,
+            data,
+        };
+        assert_eq!(flat_frame(&img(vec![0; 64 * 64])), Some(0));
+        assert_eq!(flat_frame(&img(vec![255; 64 * 64])), Some(255));
+        let mut tag = vec![200u8; 64 * 64];
+        tag[32 * 64 + 32] = 10;
+        assert_eq!(flat_frame(&img(tag)), None);
+        // Malformed (short) buffers are the estimator's business, not a panic here.
+        assert_eq!(flat_frame(&img(vec![0; 10])), None);
+    }
+
     #[test]
     fn q6_is_what_the_csv_holds() {
         for v in [0.1234567891, 1.0 / 3.0, 12.5e-7, 123.4564999] {
