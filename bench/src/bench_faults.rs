@@ -777,7 +777,7 @@ fn ms(v: Option<f64>) -> String {
 /// The matrix as a table, one row per fault.
 pub fn format_table(results: &[RowResult]) -> String {
     let mut t = format!(
-        "{:<30} {:>9} {:<26} {:>10} {:>9} {:>8} {:>17} {}\n",
+        "{:<32} {:>9} {:<36} {:>10} {:>9} {:>8} {:>15} {}\n",
         "fault",
         "detected",
         "output did",
@@ -802,7 +802,7 @@ pub fn format_table(results: &[RowResult]) -> String {
         };
         let f = r.failures();
         t.push_str(&format!(
-            "{:<30} {:>9} {:<26} {:>10} {:>9} {:>8} {:>17} {}\n",
+            "{:<32} {:>9} {:<36} {:>10} {:>9} {:>8} {:>15} {}\n",
             r.row.what,
             ms(r.detected_after_s),
             r.output,
