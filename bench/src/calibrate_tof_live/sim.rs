@@ -107,7 +107,7 @@ pub async fn guided_on_mocks(
         SimWorldRef(sim.clone()),
         stewart.clone(),
     ));
-    let (_mocks, tof) = crate::sim::tof_bench(args, n, &mock_world, epoch, &clock).await?;
+    let (_mocks, tof) = crate::sim::tof_bench(args, n, &mock_world, epoch, &clock, None).await?;
     let mut devices: Vec<String> = (1..=n)
         .map(|s| format!("tof {s} PTY mock (benewake, mm)"))
         .collect();

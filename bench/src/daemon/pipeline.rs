@@ -4,12 +4,18 @@
 //! latest-value channel, the bridge thread (never sends invalid or stale poses), the recorder and a
 //! status line. No paper equations.
 
+pub use super::health::{
+    flat_frame, HealthEvent, HealthKind, HealthLog, CLOCK_HOLD_S, LINK_LOST_S,
+};
+use super::health::{
+    ClockCheck, ClockStepGuard, CornerGate, JumpVerdict, LinkWatch, CAMERA_STALL_S,
+};
 use super::latest::Latest;
 use super::recorder::{FrameRecording, Record, RecordSummary, Recorder};
 use super::sim_world::tag_in_camera;
 use crate::calib::CalibFile;
 use crate::devices::{
-    CapturedFrame, FrameSource, RangeSource, RangeStatus, SharedClock, StewartDriver,
+    CapturedFrame, FrameSource, RangeSource, RangeStatus, SharedClock, StewartDriver, StopTiming,
 };
 use crate::motion::Profile;
 use crate::rundir::{pose_fields, FrameRow, RangeRow, RunToml};
@@ -120,6 +126,10 @@ pub struct DaemonReport {
     pub homed: Option<bool>,
     /// What was recorded.
     pub record: Option<RecordSummary>,
+    /// Health changes the daemon noticed, in time order.
+    pub health: Vec<HealthEvent>,
+    /// Every `$STOP` the Stewart driver sent on a fault, with detection and write times.
+    pub platform_stops: Vec<StopTiming>,
 }
 
 /// The tracked tag in one image: best decision margin among detections with its id (as replay).
@@ -207,6 +217,33 @@ struct Stats {
     latencies: Mutex<LatencyHistogram>,
     max_sent_age: Mutex<f64>,
     platform: Mutex<String>,
+    health: HealthLog,
+    clock_guard: Mutex<Option<ClockStepGuard>>,
+}
+
+impl Stats {
+    /// Check the run clock (`now_s`) for a step, logging the step and the end of its hold; true
+    /// while targets are held.
+    fn clock_holding(&self, now_s: f64) -> bool {
+        let mut g = lock(&self.clock_guard);
+        let g = g.get_or_insert_with(|| ClockStepGuard::new(now_s));
+        match g.check(now_s) {
+            ClockCheck::Steady => {}
+            ClockCheck::Stepped(d) => self.health.push_at(
+                now_s,
+                "clock",
+                HealthKind::Invalid,
+                format!("run clock stepped by {d:+.3} s: no target for {CLOCK_HOLD_S} s"),
+            ),
+            ClockCheck::Released => self.health.push_at(
+                now_s,
+                "clock",
+                HealthKind::Recovered,
+                "targets again after the clock step".into(),
+            ),
+        }
+        g.holding()
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -308,6 +345,116 @@ fn crhf_or_atda(e: &FrameEstimate) -> Option<(Pose, Degradation)> {
 enum RangeMsg {
     Reading(crate::devices::RangeReading),
     Lost(u8),
+    Back(u8),
+}
+
+/// First and longest pause between attempts to reopen a lost ToF port.
+const REOPEN_BACKOFF: (Duration, Duration) =
+    (Duration::from_millis(50), Duration::from_millis(250));
+
+/// One ToF sensor: readings to the aligner, health events (silent, resynchronising, lost,
+/// back), and a lost port reopened at its configured path with exponential backoff.
+async fn tof_task(
+    sensor: u8,
+    mut src: Box<dyn RangeSource>,
+    rtx: tokio::sync::mpsc::UnboundedSender<RangeMsg>,
+    mut stop: watch::Receiver<bool>,
+    stats: Arc<Stats>,
+    clock: SharedClock,
+) {
+    let name = format!("tof{sensor}");
+    let health = &stats.health;
+    let mut degraded = false;
+    let mut resync = src.resync_count().unwrap_or(0);
+    loop {
+        let r = tokio::select! {
+            biased;
+            _ = stop.changed() => return,
+            r = src.next_reading() => r,
+        };
+        match r {
+            Ok(r) => {
+                let n = src.resync_count().unwrap_or(0);
+                if n > resync {
+                    health.push(
+                        &clock,
+                        &name,
+                        HealthKind::Degraded,
+                        format!("{} bytes/frames dropped resynchronising", n - resync),
+                    );
+                    degraded = true;
+                    resync = n;
+                }
+                match r.status {
+                    RangeStatus::Valid if degraded => {
+                        health.push(
+                            &clock,
+                            &name,
+                            HealthKind::Recovered,
+                            "valid readings again".into(),
+                        );
+                        degraded = false;
+                    }
+                    RangeStatus::NoData if !degraded => {
+                        health.push(
+                            &clock,
+                            &name,
+                            HealthKind::Degraded,
+                            "no valid reading within the no-data timeout".into(),
+                        );
+                        degraded = true;
+                    }
+                    _ => {}
+                }
+                if rtx.send(RangeMsg::Reading(r)).is_err() {
+                    return;
+                }
+            }
+            Err(e) => {
+                health.push(
+                    &clock,
+                    &name,
+                    HealthKind::Lost,
+                    format!("{e}; degrading to the remaining sensors"),
+                );
+                let _ = rtx.send(RangeMsg::Lost(sensor));
+                let Some(_) = src.reopen() else { return };
+                let mut wait = REOPEN_BACKOFF.0;
+                let mut tries = 0u32;
+                loop {
+                    tokio::select! {
+                        biased;
+                        _ = stop.changed() => return,
+                        _ = tokio::time::sleep(wait) => {}
+                    }
+                    tries += 1;
+                    let Some(f) = src.reopen() else { return };
+                    match f.await {
+                        Ok(s) => {
+                            src = s;
+                            break;
+                        }
+                        Err(e) => {
+                            if tries == 1 || tries.is_multiple_of(20) {
+                                tracing::debug!("ToF sensor {sensor}: reopen attempt {tries}: {e}");
+                            }
+                            wait = (wait * 2).min(REOPEN_BACKOFF.1);
+                        }
+                    }
+                }
+                resync = src.resync_count().unwrap_or(0);
+                // Back once a valid reading comes (the port alone proves nothing).
+                degraded = true;
+                health.push(
+                    &clock,
+                    &name,
+                    HealthKind::Degraded,
+                    format!("port reopened after {tries} attempts"),
+                );
+                let _ = rtx.send(RangeMsg::Back(sensor));
+            }
+        }
+    }
 }
 
 struct BridgeMsg {
@@ -436,25 +583,11 @@ pub async fn run(
     // ToF sensors → aligner task.
     let (rtx, mut rrx) = tokio::sync::mpsc::unbounded_channel::<RangeMsg>();
     let mut tof_tasks = Vec::new();
-    for (sensor, mut src) in devices.tof {
+    for (sensor, src) in devices.tof {
         let rtx = rtx.clone();
-        let mut stop = stop_dev.clone();
-        tof_tasks.push(tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    biased;
-                    _ = stop.changed() => break,
-                    r = src.next_reading() => match r {
-                        Ok(r) => { if rtx.send(RangeMsg::Reading(r)).is_err() { break; } }
-                        Err(e) => {
-                            tracing::error!("ToF sensor {sensor} lost: {e}; degrading to the remaining sensors");
-                            let _ = rtx.send(RangeMsg::Lost(sensor));
-                            break;
-                        }
-                    }
-                }
-            }
-        }));
+        let stop = stop_dev.clone();
+        let (stats, clock) = (stats.clone(), clock.clone());
+        tof_tasks.push(tokio::spawn(tof_task(sensor, src, rtx, stop, stats, clock)));
     }
     drop(rtx);
     let aligner_task = {
@@ -507,13 +640,14 @@ pub async fn run(
                             }));
                         }
                     }
-                    RangeMsg::Lost(s) => {
+                    RangeMsg::Lost(s) | RangeMsg::Back(s) => {
+                        let back = matches!(m, RangeMsg::Back(_));
                         let idx = (s as usize).wrapping_sub(1);
                         if let Some(d) = lock(&align).dead.get_mut(idx) {
-                            *d = true;
+                            *d = !back;
                         }
                         if idx < 4 {
-                            stats.tof_lost[idx].store(true, Ordering::Relaxed);
+                            stats.tof_lost[idx].store(!back, Ordering::Relaxed);
                         }
                     }
                 }
@@ -524,9 +658,11 @@ pub async fn run(
     // Camera task → latest-value slot.
     let frame_task = {
         let (latest, stats, end_tx) = (latest.clone(), stats.clone(), end_tx.clone());
+        let clock = clock.clone();
         let mut frames = devices.frames;
         let mut stop = stop_cam;
         tokio::spawn(async move {
+            let mut flat: Option<u8> = None;
             let mut n = 0u64;
             let mut errors_in_row = 0u32;
             loop {
@@ -535,6 +671,13 @@ pub async fn run(
                     _ = stop.changed() => break,
                     r = frames.next_frame() => match r {
                         Ok(f) => {
+                            let was_flat = flat;
+                            flat = flat_frame(&f.image);
+                            match (was_flat, flat) {
+                                (None, Some(m)) => stats.health.push(&clock, "camera", HealthKind::Degraded, format!("featureless frame (luma {m}: black, saturated or no image)")),
+                                (Some(_), None) => stats.health.push(&clock, "camera", HealthKind::Recovered, "frames with content again".into()),
+                                _ => {}
+                            }
                             errors_in_row = 0;
                             stats.captured.fetch_add(1, Ordering::Relaxed);
                             latest.put((n, f));
@@ -574,6 +717,7 @@ pub async fn run(
         std::thread::Builder::new().name("estimator".into()).spawn(
             move || -> anyhow::Result<()> {
                 let (family, det_opts, tag_id) = (tag.family.clone(), opts.detector, tag.id);
+                let tag_size_m = tag.size_m;
                 let mut est = FrameEstimator::new(calib, tag, opts)?;
                 // Detection runs on its own thread, overlapping the wait for a frame's ranges and
                 // the previous frame's solve; the estimator stays strictly in frame order.
@@ -595,8 +739,29 @@ pub async fn run(
                             }
                             Ok(())
                         })?;
-                    for (n, f, det, det_time) in drx.iter() {
+                    let mut gate = CornerGate::default();
+                    let mut dropping = false;
+                    for (n, f, mut det, det_time) in drx.iter() {
                         let t = q6(f.t_s);
+                        if let Some(d) = &det {
+                            match gate.check(t, &d.corners, tag_size_m) {
+                                JumpVerdict::Accepted => {
+                                    if dropping {
+                                        stats.health.push(&clock, "camera", HealthKind::Recovered, format!("frame {n}: tag corners on their track again"));
+                                        dropping = false;
+                                    }
+                                }
+                                JumpVerdict::Refused { off_px, gate_px } => {
+                                    stats.health.push(&clock, "camera", HealthKind::Degraded, format!("frame {n}: tag corners {off_px:.0} px off their track (gate {gate_px:.0} px): corrupt image, detection dropped"));
+                                    dropping = true;
+                                    det = None;
+                                }
+                                JumpVerdict::Reanchored(k) => {
+                                    stats.health.push(&clock, "camera", HealthKind::Recovered, format!("frame {n}: tag track re-anchored after {k} dropped detections"));
+                                    dropping = false;
+                                }
+                            }
+                        }
                         while !lock(&align).ready(t, clock.now_s()) {
                             std::thread::sleep(Duration::from_millis(1));
                         }
@@ -671,16 +836,48 @@ pub async fn run(
                 };
                 // Judged before encoding and writing: keep a margin so the age *on the wire* stays
                 // within max_age_s too (a starved host can take milliseconds to write).
-                let send_margin = (0.1 * max_age).max(0.002);
+                let send_margin = (0.2 * max_age).max(0.002);
+                let mut output: Option<Option<Degradation>> = None;
+                let (mut vehicle_stale, mut link) = (false, LinkWatch::default());
                 for m in brx.iter() {
                     if !sending.load(Ordering::SeqCst) {
                         stats.at_stop.fetch_add(1, Ordering::Relaxed);
                         continue;
                     }
                     let now = clock.now_s();
+                    // Checked here too (not only by the watch task): a target stamped after a
+                    // step must not slip out before the watch's next tick.
+                    if stats.clock_holding(now) {
+                        stats.suppressed.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
                     let e = &m.est;
+                    let sent_before = stats.sent.load(Ordering::Relaxed);
                     let target = target_with_std(e);
                     let valid = target.is_some();
+                    let state = target.as_ref().map(|t| t.1);
+                    if output != Some(state) {
+                        let (kind, detail) = match state {
+                            None => (
+                                HealthKind::Invalid,
+                                "no valid pose: nothing sent".to_string(),
+                            ),
+                            Some(Degradation::Nominal) => {
+                                (HealthKind::Recovered, "nominal".to_string())
+                            }
+                            Some(d) => (HealthKind::Degraded, d.name().to_string()),
+                        };
+                        // The first state of the run is only news when it is not nominal.
+                        if output.is_some() || kind != HealthKind::Recovered {
+                            stats.health.push_at(
+                                now,
+                                "output",
+                                kind,
+                                format!("frame {}: {detail}", m.frame),
+                            );
+                        }
+                        output = Some(state);
+                    }
                     if valid && now - e.t_s > max_age - send_margin {
                         stats.stale.fetch_add(1, Ordering::Relaxed);
                         continue;
@@ -715,10 +912,31 @@ pub async fn run(
                                 )));
                             }
                         }
-                        SubmitOutcome::Suppressed(_) => {
+                        SubmitOutcome::Suppressed(why) => {
                             stats.suppressed.fetch_add(1, Ordering::Relaxed);
+                            if let crhf_bridge::Suppressed::NoVehicleState(e) = &why {
+                                if !vehicle_stale {
+                                    stats.health.push_at(
+                                        now,
+                                        "vehicle",
+                                        HealthKind::Invalid,
+                                        format!("{e}: nothing sent"),
+                                    );
+                                    vehicle_stale = true;
+                                }
+                            }
                         }
                     }
+                    if vehicle_stale && stats.sent.load(Ordering::Relaxed) > sent_before {
+                        stats.health.push_at(
+                            now,
+                            "vehicle",
+                            HealthKind::Recovered,
+                            "fresh vehicle state: targets again".into(),
+                        );
+                        vehicle_stale = false;
+                    }
+                    link.check(now, &stream.stats().bridge, &stats.health);
                 }
                 Some(stream.stats().to_string())
             })?
@@ -734,6 +952,35 @@ pub async fn run(
         let mount = cfg.camera_from_home;
         let end_with_profile = cfg.end_with_profile;
         tokio::spawn(async move {
+            let mut faults = d.fault_watch();
+            let mut stop_faults = stop.clone();
+            let (fault_stats, fault_clock) = (stats.clone(), clock.clone());
+            let fault_events = tokio::spawn(async move {
+                let mut was = false;
+                loop {
+                    tokio::select! {
+                        biased;
+                        _ = stop_faults.changed() => break,
+                        r = faults.changed() => if r.is_err() { break },
+                    }
+                    let f = faults.borrow_and_update().clone();
+                    match f {
+                        Some(f) if !was => {
+                            let kind = match f {
+                                crate::devices::DriverFault::Stopped => HealthKind::Degraded,
+                                _ => HealthKind::Lost,
+                            };
+                            fault_stats
+                                .health
+                                .push(&fault_clock, "platform", kind, f.to_string());
+                            was = true;
+                        }
+                        // Cleared by $HOME: recovered once homed (the platform task says so).
+                        None if was => was = false,
+                        _ => {}
+                    }
+                }
+            });
             let mut fbw = d.feedback_watch();
             let mut stop_truth = stop.clone();
             let truth_stats = stats.clone();
@@ -767,7 +1014,8 @@ pub async fn run(
                         tracing::info!("flying profile {:?} ({:.1} s)", p.name(), p.duration());
                         let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
                         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-                        let t_start = clock.now_s();
+                        let t_mono = tokio::time::Instant::now();
+                        let (mut resent, mut resending) = (d.counters().resent, false);
                         loop {
                             tokio::select! {
                                 biased;
@@ -775,12 +1023,37 @@ pub async fn run(
                                 _ = tick.tick() => {}
                             }
                             let now = clock.now_s();
-                            let t = (now - t_start).min(p.duration());
+                            // Profile time runs on the monotonic timer, not the run clock: a step
+                            // of the run clock must not make the platform jump along the profile
+                            // (the guard still judges each command at its run-clock time).
+                            let t = t_mono.elapsed().as_secs_f64().min(p.duration());
                             if let Err(e) = d.command_pose(now, &p.sample(t)).await {
                                 tracing::error!("platform: profile stopped at t = {t:.2} s: {e}");
                                 let _ = d.stop_platform().await;
                                 fault = Some(e.to_string());
                                 break;
+                            }
+                            let n = d.counters().resent;
+                            if n > resent {
+                                stats.health.push(
+                                    &clock,
+                                    "platform",
+                                    HealthKind::Degraded,
+                                    format!(
+                                        "{} command re-send(s) (NAK CHECKSUM or no ACK)",
+                                        n - resent
+                                    ),
+                                );
+                                resent = n;
+                                resending = true;
+                            } else if resending {
+                                stats.health.push(
+                                    &clock,
+                                    "platform",
+                                    HealthKind::Recovered,
+                                    "commands acknowledged first time again".into(),
+                                );
+                                resending = false;
                             }
                             if t >= p.duration() {
                                 completed = Some(true);
@@ -794,7 +1067,34 @@ pub async fn run(
                     }
                 }
             }
-            if fault.is_none() {
+            if fault.is_some() {
+                // The profile stopped on a fault and nothing more of it is commanded; $STOP went
+                // out. Home once the controller answers again (a feedback stall may outlast the
+                // first attempts), unless it is gone; the estimator and the feed go on meanwhile.
+                let mut attempts = 0u32;
+                loop {
+                    attempts += 1;
+                    let gone = matches!(d.fault(), Some(crate::devices::DriverFault::Disconnected(_)));
+                    if gone {
+                        stats.health.push(&clock, "platform", HealthKind::Recovered, "profile abandoned, nothing more commanded (controller gone)".into());
+                        break;
+                    }
+                    match d.home_platform().await {
+                        Ok(()) => {
+                            stats.health.push(&clock, "platform", HealthKind::Recovered, format!("profile abandoned, platform stopped and homed (attempt {attempts})"));
+                            break;
+                        }
+                        Err(e) => tracing::warn!("platform: homing after the fault failed (attempt {attempts}): {e}"),
+                    }
+                    tokio::select! {
+                        biased;
+                        _ = stop.wait_for(|s| *s) => break,
+                        _ = tokio::time::sleep(Duration::from_millis(300)) => {}
+                    }
+                }
+            }
+            let gone = matches!(d.fault(), Some(crate::devices::DriverFault::Disconnected(_)));
+            if !gone {
                 // Hold home until asked to stop.
                 let _ = stop.wait_for(|s| *s).await;
             }
@@ -808,13 +1108,55 @@ pub async fn run(
                     false
                 }
             };
+            let stops = d.stop_timings();
             if let Err(e) = d.shutdown().await {
                 tracing::debug!("platform shutdown: {e}");
             }
+            fault_events.abort();
             let _ = truth.await;
-            (completed, fault, homed)
+            (completed, fault, homed, stops)
         })
     });
+
+    // Camera watch: a stalled or failing camera is a health event (frames simply stop coming).
+    let camera_watch = {
+        let (stats, clock) = (stats.clone(), clock.clone());
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(20));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            // The monotonic timer: a step of the run clock must not hide (or fake) a stall.
+            let mono = Instant::now();
+            let (mut last_n, mut last_t, mut stalled) = (0u64, 0.0, false);
+            loop {
+                tick.tick().await;
+                stats.clock_holding(clock.now_s());
+                let (n, now) = (
+                    stats.captured.load(Ordering::Relaxed),
+                    mono.elapsed().as_secs_f64(),
+                );
+                if n != last_n {
+                    if stalled {
+                        stats.health.push(
+                            &clock,
+                            "camera",
+                            HealthKind::Recovered,
+                            "frames again".into(),
+                        );
+                        stalled = false;
+                    }
+                    (last_n, last_t) = (n, now);
+                } else if !stalled && n > 0 && now - last_t > CAMERA_STALL_S {
+                    stats.health.push(
+                        &clock,
+                        "camera",
+                        HealthKind::Degraded,
+                        format!("no frame for {:.0} ms", CAMERA_STALL_S * 1e3),
+                    );
+                    stalled = true;
+                }
+            }
+        })
+    };
 
     // Status line.
     let status_task = (cfg.status_interval_s > 0.0).then(|| {
@@ -864,16 +1206,22 @@ pub async fn run(
         let _ = t.await;
     }
     let _ = aligner_task.await;
-    let (profile_completed, platform_fault, homed) = match stewart_task {
+    let (profile_completed, platform_fault, homed, platform_stops) = match stewart_task {
         Some(t) => match t.await {
-            Ok((c, f, h)) => (c, f, Some(h)),
-            Err(e) => (None, Some(format!("platform task: {e}")), Some(false)),
+            Ok((c, f, h, s)) => (c, f, Some(h), s),
+            Err(e) => (
+                None,
+                Some(format!("platform task: {e}")),
+                Some(false),
+                Vec::new(),
+            ),
         },
-        None => (None, None, None),
+        None => (None, None, None, Vec::new()),
     };
     if let Some(t) = status_task {
         t.abort();
     }
+    camera_watch.abort();
     // 4. Flush and close the recording.
     drop(rec_tx);
     drop(end_tx);
@@ -913,6 +1261,8 @@ pub async fn run(
         platform_fault,
         homed,
         record,
+        health: stats.health.events(),
+        platform_stops,
     };
     Ok(report)
 }
