@@ -315,6 +315,23 @@ pub const POSES_HEADER: &str = "frame,t_s,method,valid,x_m,y_m,z_m,qw,qx,qy,qz";
 struct CsvLine<'a> {
     line: usize,
     fields: Vec<&'a str>,
+    /// The file's last line, with no newline after it: what a crash mid-write leaves.
+    maybe_torn: bool,
+}
+
+/// A line that failed to parse: an error, unless it is a last line cut short by a crash, which
+/// is skipped with a warning (everything before it is intact).
+fn skip_if_torn(path: &Path, l: &CsvLine, e: RunDirError) -> Result<(), RunDirError> {
+    if l.maybe_torn {
+        tracing::warn!(
+            "{}:{}: torn last line skipped ({e})",
+            path.display(),
+            l.line
+        );
+        Ok(())
+    } else {
+        Err(e)
+    }
 }
 
 /// Parse a simple CSV file (no quoting; SPEC §5 files have none): check the header, yield lines.
@@ -374,6 +391,7 @@ fn parse_csv<'a>(
         out.push(CsvLine {
             line: i + 1,
             fields,
+            maybe_torn: is_last && !ends_with_newline,
         });
     }
     Ok(out)
@@ -458,7 +476,20 @@ impl RunDir {
             ));
         }
         let meta = read_run_toml(&path.join("run.toml"))?;
-        let frames = read_frames(&path.join("frames.csv"))?;
+        let mut frames = read_frames(&path.join("frames.csv"))?;
+        // A run cut short (killed, power lost) may leave its newest image half written: that
+        // one frame is dropped with a warning; any other unreadable image stays an error.
+        if let Some(last) = frames.iter().max_by_key(|f| f.frame) {
+            let p = path.join(&last.file);
+            if let Err(e) = load_png(&p) {
+                tracing::warn!(
+                    "{e}: the last frame's image is unreadable (run cut short?); frame {} skipped",
+                    last.frame
+                );
+                let n = last.frame;
+                frames.retain(|f| f.frame != n);
+            }
+        }
         let rp = path.join("ranges.csv");
         let nsensors = meta.rig.as_ref().map(|r| r.sensors.len()).unwrap_or(0);
         let ranges = if rp.exists() {
@@ -590,7 +621,7 @@ pub fn read_frames(path: &Path) -> Result<Vec<FrameRow>, RunDirError> {
     let text = read_text(path)?;
     let lines = parse_csv(path, &text, &["frame", "t_s", "file"], 3)?;
     let mut out = Vec::with_capacity(lines.len());
-    for l in &lines {
+    let parse = |l: &CsvLine| -> Result<FrameRow, RunDirError> {
         let frame: u64 = l.fields[0].parse().map_err(|_| {
             RunDirError::at(
                 path,
@@ -604,7 +635,13 @@ pub fn read_frames(path: &Path) -> Result<Vec<FrameRow>, RunDirError> {
         if file.is_empty() {
             return Err(RunDirError::at(path, l.line, "file", "empty file name"));
         }
-        out.push(FrameRow { frame, t_s, file });
+        Ok(FrameRow { frame, t_s, file })
+    };
+    for l in &lines {
+        match parse(l) {
+            Ok(v) => out.push(v),
+            Err(e) => skip_if_torn(path, l, e)?,
+        }
     }
     out.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     Ok(out)
@@ -615,7 +652,7 @@ pub fn read_ranges(path: &Path, nsensors: usize) -> Result<Vec<RangeRow>, RunDir
     let text = read_text(path)?;
     let lines = parse_csv(path, &text, &["t_s", "sensor", "d_m"], 3)?;
     let mut out = Vec::with_capacity(lines.len());
-    for l in &lines {
+    let parse = |l: &CsvLine| -> Result<RangeRow, RunDirError> {
         let t_s = num(path, l, 0, "t_s")?;
         let s = l.fields[1];
         let sensor: u8 = s.parse().map_err(|_| {
@@ -646,12 +683,18 @@ pub fn read_ranges(path: &Path, nsensors: usize) -> Result<Vec<RangeRow>, RunDir
             }
         }
         let strength = opt_num(path, l, 3, "strength")?;
-        out.push(RangeRow {
+        Ok(RangeRow {
             t_s,
             sensor,
             d_m,
             strength,
-        });
+        })
+    };
+    for l in &lines {
+        match parse(l) {
+            Ok(v) => out.push(v),
+            Err(e) => skip_if_torn(path, l, e)?,
+        }
     }
     out.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     Ok(out)
@@ -665,10 +708,16 @@ pub fn read_truth(path: &Path) -> Result<Vec<TruthRow>, RunDirError> {
     hdr.extend_from_slice(&names);
     let lines = parse_csv(path, &text, &hdr, 8)?;
     let mut out = Vec::with_capacity(lines.len());
-    for l in &lines {
+    let parse = |l: &CsvLine| -> Result<TruthRow, RunDirError> {
         let t_s = num(path, l, 0, "t_s")?;
         let pose = pose_from_fields(path, l, 1, &names)?;
-        out.push(TruthRow { t_s, pose });
+        Ok(TruthRow { t_s, pose })
+    };
+    for l in &lines {
+        match parse(l) {
+            Ok(v) => out.push(v),
+            Err(e) => skip_if_torn(path, l, e)?,
+        }
     }
     out.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     Ok(out)
@@ -681,7 +730,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<PoseRow>, RunDirError> {
     let lines = parse_csv(path, &text, &hdr, 4)?;
     let names = ["x_m", "y_m", "z_m", "qw", "qx", "qy", "qz"];
     let mut out = Vec::with_capacity(lines.len());
-    for l in &lines {
+    let parse = |l: &CsvLine| -> Result<PoseRow, RunDirError> {
         let frame: u64 = l.fields[0].parse().map_err(|_| {
             RunDirError::at(
                 path,
@@ -714,14 +763,20 @@ pub fn read_poses(path: &Path) -> Result<Vec<PoseRow>, RunDirError> {
             .get(11)
             .filter(|s| !s.is_empty())
             .map(|s| s.to_string());
-        out.push(PoseRow {
+        Ok(PoseRow {
             frame,
             t_s,
             method,
             valid,
             pose,
             mode,
-        });
+        })
+    };
+    for l in &lines {
+        match parse(l) {
+            Ok(v) => out.push(v),
+            Err(e) => skip_if_torn(path, l, e)?,
+        }
     }
     Ok(out)
 }
@@ -1037,6 +1092,88 @@ mod tests {
         assert_eq!(r.len(), 2);
         assert_eq!(r[0].d_m, None);
         assert_eq!(r[1].d_m, Some(1.5));
+    }
+
+    #[test]
+    fn a_cut_short_last_line_is_skipped_in_every_file_replay_reads_other_lines_stay_errors() {
+        let d = tmp();
+        // frames.csv: last line cut inside the file name's number field, i.e. "frames/0000".
+        let p = d.path().join("frames.csv");
+        fs::write(&p, "frame,t_s,file\n0,0.0,frames/000000.png\n1,0.0").unwrap();
+        assert_eq!(read_frames(&p).unwrap().len(), 1);
+        fs::write(&p, "frame,t_s,file\n0,0.0,frames/000000.png\n1,0.0x,f.png").unwrap();
+        assert_eq!(read_frames(&p).unwrap().len(), 1, "unparsable torn line");
+        // ranges.csv: a number cut to "1." and then "1.2e" parses or not: kept or skipped.
+        let p = d.path().join("ranges.csv");
+        fs::write(&p, "t_s,sensor,d_m,strength\n0.1,1,1.5,9\n0.2,1,1.2e").unwrap();
+        assert_eq!(read_ranges(&p, 4).unwrap().len(), 1);
+        // truth.csv and poses.csv alike.
+        let p = d.path().join("truth.csv");
+        fs::write(
+            &p,
+            "t_s,x_m,y_m,z_m,qw,qx,qy,qz\n0,0,0,1,1,0,0,0\n0.1,0,0,1,1,0,0,-",
+        )
+        .unwrap();
+        assert_eq!(read_truth(&p).unwrap().len(), 1);
+        let p = d.path().join("poses.csv");
+        fs::write(
+            &p,
+            format!("{POSES_HEADER}\n0,0.0,crhf,1,0,0,1,1,0,0,0\n1,0.05,crhf,1,0,0,1,1,0,0,"),
+        )
+        .unwrap();
+        assert_eq!(read_poses(&p).unwrap().len(), 1);
+        // The same bad line with a newline after it is not a crash remnant: an error, named.
+        fs::write(&p, format!("{POSES_HEADER}\n0,0.0,crhf,2,0,0,1,1,0,0,0\n")).unwrap();
+        let e = read_poses(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("poses.csv") && e.contains(":2") && e.contains("valid"),
+            "{e}"
+        );
+        // A bad line that is not the last one is an error even without a final newline.
+        let p = d.path().join("ranges.csv");
+        fs::write(&p, "t_s,sensor,d_m,strength\n0.1,1,x,9\n0.2,1,1.5,9").unwrap();
+        assert!(read_ranges(&p, 4).is_err());
+    }
+
+    #[test]
+    fn a_truncated_last_frame_image_is_skipped_with_the_run_still_open() {
+        let d = tmp();
+        let run = d.path().join("run");
+        let meta = RunToml {
+            camera: CameraSection::from_model(&CameraModel::paper_default()),
+            tag: None,
+            rig: None,
+            run: RunSection {
+                kind: RunKind::CameraCalibration,
+                chessboard: Some(ChessboardSection {
+                    cols: 9,
+                    rows: 6,
+                    square_m: 0.025,
+                }),
+                description: None,
+            },
+            chessboard: None,
+        };
+        let mut w = RunDirWriter::create(&run, &meta, false, false).unwrap();
+        let img = Image::new(8, 8, PixelFormat::Gray8);
+        for k in 0..3 {
+            w.frame(k, 0.05 * k as f64, &img).unwrap();
+        }
+        w.flush().unwrap();
+        // The newest PNG cut in half, as a kill mid-write leaves it.
+        let last = run.join("frames/000002.png");
+        let bytes = fs::read(&last).unwrap();
+        fs::write(&last, &bytes[..bytes.len() / 2]).unwrap();
+        let r = RunDir::open(&run).unwrap();
+        assert_eq!(r.frames.iter().map(|f| f.frame).collect::<Vec<_>>(), [0, 1]);
+        for f in &r.frames {
+            r.load_frame(f).unwrap();
+        }
+        // An unreadable image that is not the last one is still an error when loaded.
+        fs::write(run.join("frames/000000.png"), b"not a png").unwrap();
+        let r = RunDir::open(&run).unwrap();
+        let e = r.load_frame(&r.frames[0]).unwrap_err().to_string();
+        assert!(e.contains("000000.png"), "{e}");
     }
 
     #[test]
