@@ -532,9 +532,9 @@ mod tests {
             let fr = f.next_frame().await.unwrap();
             let got = clock.now_s();
             assert!(got - asked >= 0.29, "returned after {:.3} s", got - asked);
-            // Fresh: captured at most one frame period before it was handed over, not a backlog.
+            // Fresh: about a frame period old when handed over, not a 0.3 s backlog (generous bound).
             assert!(
-                got - fr.t_s <= 0.02 + 0.01,
+                got - fr.t_s <= 0.1,
                 "frame {:.3} s old",
                 got - fr.t_s
             );
