@@ -533,11 +533,7 @@ mod tests {
             let got = clock.now_s();
             assert!(got - asked >= 0.29, "returned after {:.3} s", got - asked);
             // Fresh: about a frame period old when handed over, not a 0.3 s backlog (generous bound).
-            assert!(
-                got - fr.t_s <= 0.1,
-                "frame {:.3} s old",
-                got - fr.t_s
-            );
+            assert!(got - fr.t_s <= 0.1, "frame {:.3} s old", got - fr.t_s);
             assert!(fr.t_s >= asked + 0.28);
             assert_eq!(h.counts().stalls, 1);
             // And then frames keep flowing at the camera's rate.
