@@ -289,6 +289,8 @@ fn soak_in(args: &SoakArgs, kind: AutopilotKind, out: &Path) -> anyhow::Result<S
     let mut mcfg = AutopilotMockConfig::new(kind);
     // Judged on the mock's own clock: anything older than two periods on arrival is stale.
     mcfg.stale_age_s = 2.0 / args.rate;
+    // It runs in this process: a log of every target would be counted as the daemon's growth.
+    mcfg.record_targets = false;
     let mock = AutopilotMock::spawn(mcfg).context("starting the mock autopilot")?;
     let sim = sim_args(args, out, &mock.address())?;
     let cal_dir = out.join("tof_calibration");

@@ -72,6 +72,9 @@ pub struct AutopilotMockConfig {
     pub truth_tolerance_m: f64,
     /// The vehicle's attitude and position (default: level, yaw 0, at the origin).
     pub vehicle: Option<VehicleTrack>,
+    /// Keep every received LANDING_TARGET for [`AutopilotMock::targets`] (default); off, only the
+    /// counters are kept (a soak measuring memory should not grow the mock's log).
+    pub record_targets: bool,
 }
 
 impl std::fmt::Debug for AutopilotMockConfig {
@@ -89,6 +92,7 @@ impl std::fmt::Debug for AutopilotMockConfig {
             .field("truth", &self.truth.is_some())
             .field("truth_tolerance_m", &self.truth_tolerance_m)
             .field("vehicle", &self.vehicle.is_some())
+            .field("record_targets", &self.record_targets)
             .finish()
     }
 }
@@ -111,6 +115,7 @@ impl AutopilotMockConfig {
             truth: None,
             truth_tolerance_m: 0.05,
             vehicle: None,
+            record_targets: true,
         }
     }
 }
@@ -551,7 +556,9 @@ impl Runner {
                     c.truth_checked += 1;
                     c.far_from_truth += (!(e <= self.cfg.truth_tolerance_m)) as u64;
                 }
-                st.targets.push(r);
+                if self.cfg.record_targets {
+                    st.targets.push(r);
+                }
             }
             MavMessage::TARGET_RELATIVE(_) => self.shared.lock().counts.target_relative += 1,
             _ => {}
@@ -833,6 +840,20 @@ mod tests {
         assert!((t[4].truth_error_m.unwrap() - 0.1).abs() < 1e-6);
         assert_eq!(t[1].frame, MavFrame::MAV_FRAME_BODY_FRD as u8);
         assert!(t[1].position_valid);
+    }
+
+    #[test]
+    fn without_the_target_log_only_counts_are_kept() {
+        let mut cfg = AutopilotMockConfig::new(AutopilotKind::ArduPilot);
+        cfg.record_targets = false;
+        let mock = AutopilotMock::spawn(cfg).unwrap();
+        let mut c = Companion::new(&mock);
+        for k in 0..3 {
+            c.send(&landing_target(k, [0.0, 0.0, 2.0]));
+        }
+        std::thread::sleep(Duration::from_millis(150));
+        assert_eq!(mock.counts().landing_targets, 3);
+        assert!(mock.targets().is_empty());
     }
 
     #[test]
