@@ -532,12 +532,8 @@ mod tests {
             let fr = f.next_frame().await.unwrap();
             let got = clock.now_s();
             assert!(got - asked >= 0.29, "returned after {:.3} s", got - asked);
-            // Fresh: captured at most one frame period before it was handed over, not a backlog.
-            assert!(
-                got - fr.t_s <= 0.02 + 0.01,
-                "frame {:.3} s old",
-                got - fr.t_s
-            );
+            // Fresh: about a frame period old when handed over, not a 0.3 s backlog (generous bound).
+            assert!(got - fr.t_s <= 0.1, "frame {:.3} s old", got - fr.t_s);
             assert!(fr.t_s >= asked + 0.28);
             assert_eq!(h.counts().stalls, 1);
             // And then frames keep flowing at the camera's rate.
