@@ -486,14 +486,7 @@ pub fn shared_calibration(work: &Path, seed: u64) -> anyhow::Result<PathBuf> {
             duration_s: 4.0,
         },
     )?;
-    let args = crate::calibrate_tof::TofCalibArgs {
-        run: dir.clone(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    };
+    let args = crate::calibrate_tof::TofCalibArgs::for_run(&dir);
     let c = crate::calibrate_tof::calibrate(&args)?;
     let out = dir.join("calib.toml");
     c.save(&out)?;

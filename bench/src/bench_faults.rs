@@ -539,14 +539,7 @@ pub fn prepare_calibration(dir: &Path, seed: u64) -> anyhow::Result<PathBuf> {
         ..SceneArgs::default()
     };
     crate::synth::tof_calibration(&run, &scene, RisingCamera::default())?;
-    let c = calibrate(&TofCalibArgs {
-        run: run.clone(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    })?;
+    let c = calibrate(&TofCalibArgs::for_run(&run))?;
     c.save(&calib)?;
     Ok(calib)
 }

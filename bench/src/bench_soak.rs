@@ -306,14 +306,7 @@ fn soak_in(args: &SoakArgs, kind: AutopilotKind, out: &Path) -> anyhow::Result<S
         ..RisingCamera::default()
     };
     crate::daemon::runtime()?.block_on(record_tof_calibration_live(&sim, &cal_dir, rise))?;
-    let calib = calibrate(&TofCalibArgs {
-        run: cal_dir.clone(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    })?;
+    let calib = calibrate(&TofCalibArgs::for_run(&cal_dir))?;
     let calib_path = cal_dir.join("calib.toml");
     calib.save(&calib_path)?;
 

@@ -809,14 +809,7 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
     }
     if !args.live_cal.calibrate_live {
         eprintln!("[2/4] calibrating ToF → pixel tables");
-        let calib_args = TofCalibArgs {
-            run: cal_dir.clone(),
-            camera: None,
-            out: None,
-            pads: None,
-            range_window_s: 0.05,
-            min_area_px: 30,
-        };
+        let calib_args = TofCalibArgs::for_run(&cal_dir);
         let calib = calibrate(&calib_args)?;
         calib.save(&calib_path)?;
         print_summary(&calib);

@@ -142,6 +142,41 @@ pub fn peer_tag_in_camera(t: f64) -> Isometry3<f64> {
     Isometry3::from_parts(p, q)
 }
 
+/// The `crhf` binary of this workspace: `$CRHF_BIN`, else the one beside this test's `deps/`
+/// directory, built there first if missing (same profile and target directory as the test, so
+/// after `cargo test --workspace` there is nothing to do).
+pub fn crhf_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("CRHF_BIN") {
+        return PathBuf::from(p);
+    }
+    // target/<profile>/deps/<test>-… → target/<profile>/crhf
+    let exe = std::env::current_exe().expect("the test's own path");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("tests run from target/<profile>/deps")
+        .to_path_buf();
+    let bin = dir.join(format!("crhf{}", std::env::consts::EXE_SUFFIX));
+    if bin.is_file() {
+        return bin;
+    }
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.args(["build", "-p", "crhf-bench", "--bin", "crhf"]);
+    if dir.file_name().is_some_and(|n| n == "release") {
+        cmd.arg("--release");
+    }
+    if let Some(target) = dir.parent() {
+        cmd.env("CARGO_TARGET_DIR", target);
+    }
+    let st = cmd
+        .status()
+        .expect("running cargo build for the crhf binary");
+    assert!(st.success(), "cargo build -p crhf-bench --bin crhf failed");
+    assert!(bin.is_file(), "{} not built", bin.display());
+    bin
+}
+
 /// A number field of a flat JSON object line (`"key": value`), as the peers print them.
 pub fn json_number(json: &str, key: &str) -> Option<f64> {
     let at = json.find(&format!("\"{key}\":"))? + key.len() + 3;

@@ -10,27 +10,11 @@ use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
 use crhf_bench::rundir::{RunDir, RunKind};
 use crhf_estimator::tof::TofTable;
 use crhf_hw_mocks::pty::Pty;
+use crhf_tests::crhf_bin;
 use nalgebra::Vector3;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// The `crhf` binary: `$CRHF_BIN`, else beside this test's `deps/` directory (cargo builds it
-/// for `cargo test --workspace`; on its own: `cargo build -p crhf-bench` first).
-fn crhf_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("CRHF_BIN") {
-        return PathBuf::from(p);
-    }
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().and_then(Path::parent).unwrap();
-    let bin = dir.join(format!("crhf{}", std::env::consts::EXE_SUFFIX));
-    assert!(
-        bin.exists(),
-        "{} not built: run `cargo build -p crhf-bench` (or set CRHF_BIN)",
-        bin.display()
-    );
-    bin
-}
 
 /// A small terminal: text, `\n`, `\r`, and the CSI sequences the guided screen uses (`nF` lines
 /// up, `2K` clear line, `J` clear below); colours and other CSI are ignored.

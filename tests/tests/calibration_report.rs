@@ -69,15 +69,7 @@ fn tof_calibration_report_draws_every_sensor_and_the_residuals() {
     let cal = tmp.path().join("tof_calibration");
     crhf_bench::synth::tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default())
         .unwrap();
-    let c = calibrate(&TofCalibArgs {
-        run: cal.clone(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    })
-    .unwrap();
+    let c = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
     c.save(&cal.join("calib.toml")).unwrap();
     report(ReportArgs {
         run: cal.clone(),

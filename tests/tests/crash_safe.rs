@@ -9,33 +9,10 @@
 //! the poll period (a poll always falls just after some flush).
 
 use crhf_bench::daemon::recorder::DEFAULT_FLUSH_INTERVAL_S;
-use std::path::{Path, PathBuf};
+use crhf_tests::crhf_bin;
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// The `crhf` binary of this workspace, built if missing.
-fn crhf_bin() -> PathBuf {
-    // target/<profile>/deps/crash_safe-… → target/<profile>/crhf
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().and_then(Path::parent).unwrap().to_path_buf();
-    let bin = dir.join("crhf");
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let mut cmd = Command::new(cargo);
-    cmd.args(["build", "-p", "crhf-bench", "--bin", "crhf"]);
-    if dir.file_name().is_some_and(|n| n == "release") {
-        cmd.arg("--release");
-    }
-    // Same target directory as this test, so the build is incremental (usually nothing to do).
-    if let Some(target) = dir.parent() {
-        cmd.env("CARGO_TARGET_DIR", target);
-    }
-    let st = cmd
-        .status()
-        .expect("running cargo build for the crhf binary");
-    assert!(st.success(), "cargo build -p crhf-bench --bin crhf failed");
-    assert!(bin.is_file(), "{} not built", bin.display());
-    bin
-}
 
 /// Newest first-column time among the complete lines of a CSV (header skipped).
 fn newest_t(path: &Path) -> Option<f64> {

@@ -41,14 +41,9 @@ fn template() -> &'static Path {
         .unwrap();
         crhf_bench::replay::replay_to_file(&flight, None, None, &flight.join("poses.csv"), 1)
             .unwrap();
-        let c = crhf_bench::calibrate_tof::calibrate(&crhf_bench::calibrate_tof::TofCalibArgs {
-            run: cal.clone(),
-            camera: None,
-            out: None,
-            pads: None,
-            range_window_s: 0.05,
-            min_area_px: 30,
-        })
+        let c = crhf_bench::calibrate_tof::calibrate(
+            &crhf_bench::calibrate_tof::TofCalibArgs::for_run(&cal),
+        )
         .unwrap();
         c.save(&flight.join("calib.toml")).unwrap();
         flight

@@ -10,14 +10,7 @@ use crhf_hw_mocks::world::{RisingCamera, StaticDeck};
 use std::path::{Path, PathBuf};
 
 fn calib_args(run: &Path) -> TofCalibArgs {
-    TofCalibArgs {
-        run: run.to_path_buf(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    }
+    TofCalibArgs::for_run(run)
 }
 
 fn calibrated(dir: &Path, scene: &SceneArgs) -> PathBuf {

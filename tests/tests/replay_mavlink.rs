@@ -28,15 +28,7 @@ fn replayed_flight_reaches_a_pymavlink_autopilot_as_the_daemon_would_send_it() {
     let scene = SceneArgs::default();
     let cal = dir.path().join("cal");
     tof_calibration(&cal, &scene, RisingCamera::default()).unwrap();
-    let c = calibrate(&TofCalibArgs {
-        run: cal.clone(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    })
-    .unwrap();
+    let c = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
     let calib = cal.join("calib.toml");
     c.save(&calib).unwrap();
     let run = dir.path().join("flight");

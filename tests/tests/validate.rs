@@ -33,15 +33,7 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     let cal = tmp.path().join("tof_calibration");
     crhf_bench::synth::tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default())
         .unwrap();
-    let good = calibrate(&TofCalibArgs {
-        run: cal.clone(),
-        camera: None,
-        out: None,
-        pads: None,
-        range_window_s: 0.05,
-        min_area_px: 30,
-    })
-    .unwrap();
+    let good = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
     let good_path = tmp.path().join("calib.toml");
     good.save(&good_path).unwrap();
 
