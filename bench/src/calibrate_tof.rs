@@ -216,10 +216,13 @@ pub fn fit_tables(
         let Some(sk) = samples.get(k) else { continue };
         match TofTable::from_samples(k as u8 + 1, sk, 1e-6) {
             Ok(t) => {
-                if !t.is_monotone() {
+                // A reversal within the samples' noise is noise (a moving rig's range stamps jitter).
+                if t.reversal_px() > t.reversal_tolerance_px() {
                     tracing::warn!(
-                        "sensor {} ({color}): pixel is not monotone in distance — check the pad",
-                        k + 1
+                        "sensor {} ({color}): pixel is not monotone in distance (a {:.2} px step back, noise {:.2} px) — check the pad",
+                        k + 1,
+                        t.reversal_px(),
+                        t.reversal_tolerance_px() / 3.0
                     );
                 }
                 for s in sk {

@@ -1066,9 +1066,10 @@ pub fn check_calibration(c: &CalibFile, max_rmse_px: f64) -> Vec<String> {
     let mut bad = Vec::new();
     for t in &c.tof {
         match TofTable::from_columns(t.sensor, t.d_m.clone(), t.u_px.clone(), t.v_px.clone()) {
-            Ok(tab) if !tab.is_monotone() => bad.push(format!(
-                "sensor {}: pixel is not monotone in distance",
-                t.sensor
+            Ok(tab) if tab.reversal_px() > tab.reversal_tolerance_px() => bad.push(format!(
+                "sensor {}: pixel is not monotone in distance (a {:.2} px step back)",
+                t.sensor,
+                tab.reversal_px()
             )),
             Ok(_) => {}
             Err(e) => bad.push(format!("sensor {}: {e}", t.sensor)),

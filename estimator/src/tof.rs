@@ -217,6 +217,34 @@ impl TofTable {
             |a: &[f64]| a.windows(2).all(|w| w[1] >= w[0]) || a.windows(2).all(|w| w[1] <= w[0]);
         mono(&self.u_px) && mono(&self.v_px)
     }
+
+    /// The largest step (px) of u or v against its overall trend: 0 for a monotone table. A fixed
+    /// beam's pixel is monotone in distance, so a reversal larger than the samples' noise means a
+    /// pad mistaken or a beam moved; one within the noise is only noise.
+    pub fn reversal_px(&self) -> f64 {
+        let rev = |a: &[f64]| {
+            let s = if a.last() >= a.first() { 1.0 } else { -1.0 };
+            let mut top = f64::NEG_INFINITY;
+            let mut worst = 0.0f64;
+            for &x in a {
+                top = top.max(s * x);
+                worst = worst.max(top - s * x);
+            }
+            worst
+        };
+        rev(&self.u_px).max(rev(&self.v_px))
+    }
+
+    /// The reversal (px) beyond which the table is not monotone for its samples' noise: three
+    /// times the worse fit RMSE, and at least 0.05 px.
+    pub fn reversal_tolerance_px(&self) -> f64 {
+        let rmse = [self.fit_u, self.fit_v]
+            .iter()
+            .flatten()
+            .map(|f| f.rmse_px)
+            .fold(0.0, f64::max);
+        (3.0 * rmse).max(0.05)
+    }
 }
 
 #[cfg(test)]
@@ -259,9 +287,36 @@ mod tests {
         let t = TofTable::from_samples(1, &s, 1e-6).unwrap();
         assert_eq!(t.d_m.len(), 20);
         assert!(t.is_monotone());
+        assert_eq!(t.reversal_px(), 0.0);
         let (u, v) = t.pixel_at(0.95);
         assert!((u - (44.0 / 0.95 + 258.0)).abs() < 0.05);
         assert!((v - (-44.0 / 0.95 + 252.0)).abs() < 0.05);
+    }
+
+    #[test]
+    fn reversal_measures_the_step_against_the_trend() {
+        let mk = |bump: f64| {
+            let s: Vec<TofSample> = (0..20)
+                .map(|i| {
+                    let d = 0.3 + 0.1 * i as f64;
+                    TofSample {
+                        d_m: d,
+                        // u falls with distance; sample 12 is pushed back up by `bump`.
+                        u_px: 44.0 / d + 258.0 + if i == 12 { bump } else { 0.0 },
+                        v_px: 252.0 - 44.0 / d,
+                    }
+                })
+                .collect();
+            TofTable::from_samples(1, &s, 1e-6).unwrap()
+        };
+        // Between d = 1.4 and 1.5 u falls by 44/1.4 − 44/1.5 = 2.095 px: a 2.5 px bump at 1.5 m
+        // rises 0.405 px above the sample before it.
+        let t = mk(2.5);
+        assert!(!t.is_monotone());
+        assert!((t.reversal_px() - (2.5 - (44.0 / 1.4 - 44.0 / 1.5))).abs() < 1e-9);
+        let tiny = mk(2.1);
+        assert!(tiny.reversal_px() < 0.01 && tiny.reversal_px() > 0.0);
+        assert!(tiny.reversal_px() < tiny.reversal_tolerance_px());
     }
 
     #[test]
