@@ -10,7 +10,7 @@ use crhf_bridge::address::Address;
 use crhf_estimator::chessboard::{detect_chessboard, DetectorOptions};
 use crhf_estimator::{CameraModel, Image, Pose};
 use crhf_hw_mocks::chessboard::Chessboard;
-use crhf_hw_mocks::render::{OutputFormat, RenderOptions, Renderer};
+use crhf_hw_mocks::render::Renderer;
 use futures::future::BoxFuture;
 use nalgebra::{Point2, Translation3};
 use std::path::{Path, PathBuf};
@@ -356,19 +356,7 @@ impl MovingChessboard {
             k += 1;
             i += 4;
         }
-        let renderer = Renderer::new(
-            opts.camera,
-            RenderOptions {
-                supersampling: opts.supersampling,
-                blur_sigma_px: opts.blur_sigma_px,
-                noise_sigma: opts.noise_sigma,
-                background: [70.0; 3],
-                format: OutputFormat::Gray,
-                threads: opts.threads.max(1),
-                ..Default::default()
-            },
-        )
-        .context("renderer")?;
+        let renderer = crate::synth_camera::chessboard_renderer(opts)?;
         let next = (clock.now_s() * rate_hz).ceil().max(0.0) as u64;
         Ok(MovingChessboard {
             name,

@@ -242,6 +242,23 @@ pub fn plan_views(seed: u64, opts: &CameraSynthOptions) -> anyhow::Result<Vec<Pl
     Ok(out)
 }
 
+/// The gray renderer of chessboard views for `opts` (sampling, blur, noise, threads).
+pub fn chessboard_renderer(opts: &CameraSynthOptions) -> anyhow::Result<Renderer> {
+    Renderer::new(
+        opts.camera,
+        RenderOptions {
+            supersampling: opts.supersampling,
+            blur_sigma_px: opts.blur_sigma_px,
+            noise_sigma: opts.noise_sigma,
+            background: [70.0; 3],
+            format: OutputFormat::Gray,
+            threads: opts.threads.max(1),
+            ..Default::default()
+        },
+    )
+    .context("renderer")
+}
+
 /// Write a camera-calibration run directory (SPEC §5) to `out`.
 ///
 /// run.toml: `[camera]` = the true camera, `[chessboard]` cols, rows, square_m, `[run] kind =
@@ -283,19 +300,7 @@ pub fn write_camera_calibration_run(
             square_m: opts.square_m,
         }),
     };
-    let base = Renderer::new(
-        opts.camera,
-        RenderOptions {
-            supersampling: opts.supersampling,
-            blur_sigma_px: opts.blur_sigma_px,
-            noise_sigma: opts.noise_sigma,
-            background: [70.0; 3],
-            format: OutputFormat::Gray,
-            threads: opts.threads.max(1),
-            ..Default::default()
-        },
-    )
-    .context("renderer")?;
+    let base = chessboard_renderer(opts)?;
     let mut w = RunDirWriter::create(out, &meta, false, true)?;
     let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed_cafe);
     for (k, view) in plan.iter().enumerate() {
