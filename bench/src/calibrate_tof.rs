@@ -390,19 +390,26 @@ pub fn print_summary(c: &CalibFile) {
         "intrinsics used: fx {:.3} fy {:.3} cx {:.3} cy {:.3} ({})",
         cam.fx, cam.fy, cam.cx, cam.cy, c.provenance.intrinsics_from
     );
-    if let Some(k) = c.tof_intrinsics {
-        println!(
-            "from touch points (eq. 40–45): fx {:.3} fy {:.3} cx {:.3} cy {:.3}  (Δ {:+.2}% {:+.2}% {:+.2} px {:+.2} px)",
-            k.fx,
-            k.fy,
-            k.cx,
-            k.cy,
-            100.0 * (k.fx / cam.fx - 1.0),
-            100.0 * (k.fy / cam.fy - 1.0),
-            k.cx - cam.cx,
-            k.cy - cam.cy
-        );
+    if let Some(line) = touch_point_intrinsics_line(c) {
+        println!("{line}");
     }
+}
+
+/// The touch-point intrinsics (eq. 40–45) of `c` beside the ones it uses, as one line (`None`
+/// without touch-point intrinsics); printed by `crhf calibrate tof`, shown in its report.
+pub fn touch_point_intrinsics_line(c: &CalibFile) -> Option<String> {
+    let (k, cam) = (c.tof_intrinsics?, c.camera_model());
+    Some(format!(
+        "from the touch points (eq. 40–45): fx {:.3} fy {:.3} cx {:.3} cy {:.3} (Δ {:+.2} % {:+.2} % {:+.2} px {:+.2} px)",
+        k.fx,
+        k.fy,
+        k.cx,
+        k.cy,
+        100.0 * (k.fx / cam.fx - 1.0),
+        100.0 * (k.fy / cam.fy - 1.0),
+        k.cx - cam.cx,
+        k.cy - cam.cy
+    ))
 }
 
 /// Run `crhf calibrate tof`.

@@ -270,18 +270,8 @@ pub fn write_tof_report(
         "<p>intrinsics: fx {:.3} fy {:.3} cx {:.3} cy {:.3}</p>\n",
         cam.fx, cam.fy, cam.cx, cam.cy
     ));
-    if let Some(k) = calib.tof_intrinsics {
-        h.push_str(&format!(
-            "<p>from the touch points (eq. 40–45): fx {:.3} fy {:.3} cx {:.3} cy {:.3} (Δ {:+.2} % {:+.2} % {:+.2} px {:+.2} px)</p>\n",
-            k.fx,
-            k.fy,
-            k.cx,
-            k.cy,
-            100.0 * (k.fx / cam.fx - 1.0),
-            100.0 * (k.fy / cam.fy - 1.0),
-            k.cx - cam.cx,
-            k.cy - cam.cy
-        ));
+    if let Some(line) = crate::calibrate_tof::touch_point_intrinsics_line(calib) {
+        h.push_str(&format!("<p>{}</p>\n", html_escape(&line)));
     }
     for t in &calib.tof {
         figure(
