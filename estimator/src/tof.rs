@@ -213,9 +213,7 @@ impl TofTable {
 
     /// True when u and v are each monotone over the table (they must be, for a fixed beam).
     pub fn is_monotone(&self) -> bool {
-        let mono =
-            |a: &[f64]| a.windows(2).all(|w| w[1] >= w[0]) || a.windows(2).all(|w| w[1] <= w[0]);
-        mono(&self.u_px) && mono(&self.v_px)
+        self.reversal_px() == 0.0
     }
 
     /// The largest step (px) of u or v against its overall trend: 0 for a monotone table. A fixed
