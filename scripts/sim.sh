@@ -3,4 +3,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec cargo run --release -p crhf-bench --bin crhf -- sim "$@"
+exec cargo run --release -p crhf-cli --bin crhf -- sim "$@"

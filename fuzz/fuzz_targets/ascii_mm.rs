@@ -3,7 +3,7 @@
 #![no_main]
 
 use bytes::BytesMut;
-use crhf_bench::devices::ascii_mm::{AsciiInterpretation, AsciiMmCodec};
+use crhf_devices::ascii_mm::{AsciiInterpretation, AsciiMmCodec};
 use libfuzzer_sys::fuzz_target;
 use tokio_util::codec::Decoder;
 

@@ -3,7 +3,7 @@
 #![no_main]
 
 use bytes::BytesMut;
-use crhf_bench::devices::benewake::{
+use crhf_devices::benewake::{
     checksum, BenewakeCodec, BenewakeInterpretation, BenewakeItem,
 };
 use libfuzzer_sys::fuzz_target;

@@ -4,7 +4,7 @@
 #![no_main]
 
 use bytes::BytesMut;
-use crhf_bench::devices::stewart_proto::{
+use crhf_devices::stewart_proto::{
     ControllerCodec, ControllerMessage, Decoded, HostCodec, HostCommand,
 };
 use libfuzzer_sys::fuzz_target;

@@ -17,7 +17,7 @@ pub trait MockWorld: Send + Sync {
 pub type PoseArray = [f64; 6];
 
 /// A world that wants platform poses rather than legs (the renderer's). The bench wraps it with
-/// forward kinematics (`crhf_bench::devices::sim::FkWorld`) to make a [`MockWorld`].
+/// forward kinematics (`crhf_devices::sim::FkWorld`) to make a [`MockWorld`].
 pub trait PoseWorld: Send + Sync {
     /// True range (m) along sensor `sensor`'s beam at world time `t_s`; `None` = no return.
     fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64>;

@@ -172,7 +172,7 @@ pub fn crhf_bin() -> PathBuf {
     let st = cmd
         .status()
         .expect("running cargo build for the crhf binary");
-    assert!(st.success(), "cargo build -p crhf-bench --bin crhf failed");
+    assert!(st.success(), "cargo build -p crhf-cli --bin crhf failed");
     assert!(bin.is_file(), "{} not built", bin.display());
     bin
 }

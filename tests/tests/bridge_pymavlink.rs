@@ -4,11 +4,11 @@
 //! Needs python3 with pymavlink, numpy and scipy (`bash scripts/setup.sh --python`).
 //! Without them these tests FAIL; set CRHF_SKIP_PY=1 to skip them explicitly.
 
-use crhf_bench::target_stream::TargetStream;
 use crhf_bridge::{
     Bridge, BridgeConfig, BridgeStats, Degradation, MonotonicClock, MountConfig, Profile,
     SubmitOutcome, TargetEstimate,
 };
+use crhf_daemon::target_stream::TargetStream;
 use crhf_tests::{
     json_number, peer_script, peer_tag_in_camera as tag_in_camera, python_ready, PythonPeer,
 };

@@ -5,11 +5,11 @@
 //! camera's projection of the beams' touch points and with an offline `crhf calibrate tof` of the
 //! recorded run to 0.05 px.
 
-use crhf_bench::calib::CalibFile;
-use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
-use crhf_bench::rundir::{RunDir, RunKind};
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
 use crhf_estimator::tof::TofTable;
 use crhf_hw_mocks::pty::Pty;
+use crhf_runs::calib::CalibFile;
+use crhf_runs::rundir::{RunDir, RunKind};
 use crhf_tests::crhf_bin;
 use nalgebra::Vector3;
 use std::path::Path;

@@ -2,16 +2,16 @@
 //! gets one pixel-vs-distance figure per sensor (samples, PCHIP, a/d + c) and a residual figure;
 //! a camera calibration its per-view reprojection errors; each an index.html whose links resolve.
 
-use crhf_bench::calibrate_camera::{run as calibrate_camera, CameraCalibArgs};
-use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
-use crhf_bench::report::{run as report, ReportArgs};
-use crhf_bench::report_calib::{
+use crhf_calibration::calibrate_camera::{run as calibrate_camera, CameraCalibArgs};
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_hw_mocks::world::RisingCamera;
+use crhf_runs::report::{run as report, ReportArgs};
+use crhf_runs::report_calib::{
     read_views_csv, sensor_png, views_csv_for, FIT_RGB, PCHIP_RGB, TOF_RESIDUALS_PNG, USED_RGB,
     VIEWS_PNG,
 };
-use crhf_bench::synth::SceneArgs;
-use crhf_bench::synth_camera::{write_camera_calibration_run, CameraSynthOptions};
-use crhf_hw_mocks::world::RisingCamera;
+use crhf_runs::synth::SceneArgs;
+use crhf_runs::synth_camera::{write_camera_calibration_run, CameraSynthOptions};
 use std::path::Path;
 
 /// An RGB triple.
@@ -67,7 +67,7 @@ fn check_index(dir: &Path, expect: &[String]) {
 fn tof_calibration_report_draws_every_sensor_and_the_residuals() {
     let tmp = tempfile::tempdir().unwrap();
     let cal = tmp.path().join("tof_calibration");
-    crhf_bench::synth::tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default())
+    crhf_runs::synth::tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default())
         .unwrap();
     let c = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
     c.save(&cal.join("calib.toml")).unwrap();
@@ -143,7 +143,7 @@ fn camera_calibration_report_draws_the_per_view_errors() {
     .unwrap();
     let camera_toml = run.join("camera.toml");
     let views = read_views_csv(&views_csv_for(&camera_toml)).unwrap();
-    let frames = crhf_bench::rundir::RunDir::open(&run).unwrap().frames.len();
+    let frames = crhf_runs::rundir::RunDir::open(&run).unwrap().frames.len();
     assert_eq!(views.len(), frames, "one row per frame");
     // The overall RMS is the RMS over the used views' corners (same corner count per view).
     let used: Vec<f64> = views
@@ -152,7 +152,7 @@ fn camera_calibration_report_draws_the_per_view_errors() {
         .map(|v| v.rms_px.unwrap())
         .collect();
     assert!(used.len() >= 10, "{} views used", used.len());
-    let (_, meta) = crhf_bench::camera_file::read_camera_toml(&camera_toml).unwrap();
+    let (_, meta) = crhf_runs::camera_file::read_camera_toml(&camera_toml).unwrap();
     let rms = meta.unwrap().rms_px.unwrap();
     let from_views = (used.iter().map(|r| r * r).sum::<f64>() / used.len() as f64).sqrt();
     assert!(

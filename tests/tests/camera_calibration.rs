@@ -3,13 +3,13 @@
 //! `calibrateCamera` on the very same images (tests/peers/opencv_calibrate.py).
 //! Needs python3 with opencv-python-headless and numpy (`bash scripts/setup.sh --python`).
 
-use crhf_bench::calibrate_camera::{
+use crhf_calibration::calibrate_camera::{
     calibrate_run, covered_radius_px, undistortion_difference_within_px, FrameStatus,
 };
-use crhf_bench::synth_camera::{write_camera_calibration_run, CameraSynthOptions};
 use crhf_estimator::camera::CameraModel;
 use crhf_estimator::chessboard::BoardRejection;
 use crhf_estimator::zhang::CalibrationOptions;
+use crhf_runs::synth_camera::{write_camera_calibration_run, CameraSynthOptions};
 use crhf_tests::{python, python_ready};
 use std::path::Path;
 use std::process::Command;

@@ -2,9 +2,9 @@
 //! views auto-captured by x / y / size / skew coverage, then Zhang — checked against the
 //! renderer's known intrinsics, with the capture's provenance in camera.toml and run.toml.
 
-use crhf_bench::calibrate_camera::{run as calibrate_camera, CameraCalibArgs};
-use crhf_bench::report_calib::{read_views_csv, views_csv_for};
-use crhf_bench::synth_camera::CameraSynthOptions;
+use crhf_calibration::calibrate_camera::{run as calibrate_camera, CameraCalibArgs};
+use crhf_runs::report_calib::{read_views_csv, views_csv_for};
+use crhf_runs::synth_camera::CameraSynthOptions;
 use std::path::Path;
 
 fn args(live: &str, record: &Path, min_views: usize, timeout_s: f64) -> CameraCalibArgs {
@@ -39,7 +39,7 @@ fn live_capture_by_coverage_recovers_the_simulated_camera() {
     let rec = tmp.path().join("live");
     calibrate_camera(args("sim:chessboard?seed=3", &rec, 12, 240.0)).unwrap();
 
-    let (cam, meta) = crhf_bench::camera_file::read_camera_toml(&rec.join("camera.toml")).unwrap();
+    let (cam, meta) = crhf_runs::camera_file::read_camera_toml(&rec.join("camera.toml")).unwrap();
     let truth = CameraSynthOptions::default_camera();
     for (name, got, want) in [
         ("fx", cam.fx, truth.fx),
@@ -65,7 +65,7 @@ fn live_capture_by_coverage_recovers_the_simulated_camera() {
     let views = read_views_csv(&views_csv_for(&rec.join("camera.toml"))).unwrap();
     assert!(views.len() >= 12, "{} views", views.len());
     assert!(views.iter().all(|v| v.status == "used"), "{views:?}");
-    let run = crhf_bench::rundir::RunDir::open(&rec).unwrap();
+    let run = crhf_runs::rundir::RunDir::open(&rec).unwrap();
     assert_eq!(run.frames.len(), views.len());
     assert!(run.meta.run.description.unwrap().contains("auto-captured"));
 

@@ -8,7 +8,7 @@
 //! envelope of (newest on disk − wall) is the run clock's offset from the wall clock, to within
 //! the poll period (a poll always falls just after some flush).
 
-use crhf_bench::daemon::recorder::DEFAULT_FLUSH_INTERVAL_S;
+use crhf_daemon::recorder::DEFAULT_FLUSH_INTERVAL_S;
 use crhf_tests::crhf_bin;
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -134,7 +134,7 @@ fn kill_9_mid_flight_leaves_a_run_directory_replay_accepts() {
         String::from_utf8_lossy(&r.stderr)
     );
     let rows = std::fs::read_to_string(&replayed).unwrap().lines().count() - 1;
-    let frames = crhf_bench::rundir::read_frames(&flight.join("frames.csv")).unwrap();
+    let frames = crhf_runs::rundir::read_frames(&flight.join("frames.csv")).unwrap();
     assert!(frames.len() > 50, "{} frames recorded", frames.len());
     assert!(
         rows >= 2 * frames.len(),

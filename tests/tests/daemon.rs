@@ -5,28 +5,31 @@
 //!
 //! One test function: the drills share a calibration, and the last one sends this process SIGINT.
 
-use crhf_bench::rundir::{read_poses, RunDir};
-use crhf_bench::sim::{fly_live, simulate, SimArgs};
-use crhf_bench::synth::SceneArgs;
+use crhf_cli::sim::{simulate, SimArgs};
+use crhf_daemon::mock_bench::{fly_live, MockBenchArgs};
+use crhf_runs::rundir::{read_poses, RunDir};
+use crhf_runs::synth::SceneArgs;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 fn args(out: &Path, duration: f64) -> SimArgs {
     SimArgs {
         out: out.to_path_buf(),
-        profile: None,
-        duration: Some(duration),
-        height: 1.2,
-        mavlink: None,
-        autopilot: "ardupilot".into(),
-        realtime: true,
         offline: false,
-        frames_every: 1,
-        kill_tof: vec![],
-        kill_stewart: None,
-        status_every: 0.0,
-        scene: SceneArgs::default(),
         live_cal: Default::default(),
+        bench: MockBenchArgs {
+            profile: None,
+            duration: Some(duration),
+            height: 1.2,
+            mavlink: None,
+            autopilot: "ardupilot".into(),
+            realtime: true,
+            frames_every: 1,
+            kill_tof: vec![],
+            kill_stewart: None,
+            status_every: 0.0,
+            scene: SceneArgs::default(),
+        },
     }
 }
 
@@ -34,10 +37,7 @@ fn args(out: &Path, duration: f64) -> SimArgs {
 fn mavlink_rows(dir: &Path) -> Vec<(f64, f64, String)> {
     let text = std::fs::read_to_string(dir.join("mavlink.csv")).unwrap();
     let mut lines = text.lines();
-    assert_eq!(
-        lines.next().unwrap(),
-        crhf_bench::daemon::recorder::MAVLINK_HEADER
-    );
+    assert_eq!(lines.next().unwrap(), crhf_daemon::recorder::MAVLINK_HEADER);
     lines
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
@@ -99,7 +99,7 @@ fn daemon_on_the_mocked_bench() {
     let a = args(&out, dur);
     let o = simulate(&a).unwrap();
     let r = o.daemon.as_ref().unwrap();
-    let rate = a.scene.rate;
+    let rate = a.bench.scene.rate;
     assert!(
         r.frames_estimated as f64 >= 0.7 * dur * rate,
         "{} frames estimated in {dur} s at {rate} Hz",
@@ -192,7 +192,7 @@ fn daemon_on_the_mocked_bench() {
     }
     // Replay through `crhf replay`'s code: the same poses, bit for bit.
     let replayed = tmp.path().join("replayed.csv");
-    crhf_bench::replay::replay_to_file(
+    crhf_runs::replay::replay_to_file(
         &flight,
         None,
         Some(&flight.join("estimator.toml")),
@@ -211,7 +211,7 @@ fn daemon_on_the_mocked_bench() {
     }
     let calib = out.join("tof_calibration/calib.toml");
 
-    let rt = crhf_bench::daemon::runtime().unwrap();
+    let rt = crhf_daemon::runtime().unwrap();
 
     // 1b. A pymavlink autopilot (tests/peers/landing_listener.py) gets every LANDING_TARGET the
     //     daemon wrote, at the frame rate, in the ArduPilot profile's form.
@@ -234,9 +234,9 @@ fn daemon_on_the_mocked_bench() {
         .parse()
         .unwrap();
     let mut a = args(&tmp.path().join("pymavlink"), 4.0);
-    a.mavlink = Some(format!("udpout:127.0.0.1:{port}"));
+    a.bench.mavlink = Some(format!("udpout:127.0.0.1:{port}"));
     let dir = tmp.path().join("pymavlink/flight");
-    let (r, _) = rt.block_on(fly_live(&a, &calib, &dir)).unwrap();
+    let (r, _) = rt.block_on(fly_live(&a.bench, &calib, &dir)).unwrap();
     let got: Vec<String> = lines.map_while(Result::ok).collect();
     assert!(listener.wait().unwrap().success());
     assert_eq!(
@@ -256,9 +256,9 @@ fn daemon_on_the_mocked_bench() {
 
     // 2. ToF sensors pulled one, then the rest: three-sensor planes, then ATDA; nothing stale.
     let mut a = args(&tmp.path().join("tof"), 6.0);
-    a.kill_tof = vec![(1, 2.0), (2, 4.0), (3, 4.0), (4, 4.0)];
+    a.bench.kill_tof = vec![(1, 2.0), (2, 4.0), (3, 4.0), (4, 4.0)];
     let dir = tmp.path().join("tof/flight");
-    let (r, _) = rt.block_on(fly_live(&a, &calib, &dir)).unwrap();
+    let (r, _) = rt.block_on(fly_live(&a.bench, &calib, &dir)).unwrap();
     assert_eq!(r.tof_lost, vec![1, 2, 3, 4]);
     let run = check_run_dir(&dir, r.frames_estimated);
     let t0 = run.frames[0].t_s;
@@ -310,9 +310,9 @@ fn daemon_on_the_mocked_bench() {
 
     // 3. Stewart controller pulled mid-profile: the profile stops with a fault, streaming goes on.
     let mut a = args(&tmp.path().join("stewart"), 5.0);
-    a.kill_stewart = Some(2.0);
+    a.bench.kill_stewart = Some(2.0);
     let dir = tmp.path().join("stewart/flight");
-    let (r, _) = rt.block_on(fly_live(&a, &calib, &dir)).unwrap();
+    let (r, _) = rt.block_on(fly_live(&a.bench, &calib, &dir)).unwrap();
     assert_eq!(r.profile_completed, Some(false));
     assert!(r.platform_fault.is_some(), "{r}");
     assert_eq!(r.homed, Some(false), "a pulled controller cannot be homed");
@@ -359,10 +359,13 @@ fn daemon_on_the_mocked_bench() {
         }
         n
     });
-    crhf_bench::daemon::run(crhf_bench::daemon::RunArgs {
-        config: cfg_path,
-        duration: None,
-    })
+    crhf_daemon::run(
+        crhf_daemon::RunArgs {
+            config: cfg_path,
+            duration: None,
+        },
+        crhf_calibration::SECTIONS,
+    )
     .expect("crhf run --config bench.toml");
     let received = counter.join().unwrap();
     let rec = RunDir::open(&run_dir).expect("crhf run recorded a run directory");
@@ -382,16 +385,19 @@ fn daemon_on_the_mocked_bench() {
         .unwrap()
         .replace("camera_height_m", "camera_heigth_m");
     std::fs::write(tmp.path().join("bad.toml"), bad).unwrap();
-    let e = crhf_bench::daemon::run(crhf_bench::daemon::RunArgs {
-        config: tmp.path().join("bad.toml"),
-        duration: None,
-    })
+    let e = crhf_daemon::run(
+        crhf_daemon::RunArgs {
+            config: tmp.path().join("bad.toml"),
+            duration: None,
+        },
+        &[],
+    )
     .unwrap_err();
     assert!(format!("{e:#}").contains("camera_heigth_m"), "{e:#}");
 
     // 5. SIGINT mid-run: stop sending, home, a complete recording.
     let mut a = args(&tmp.path().join("sigint"), 30.0);
-    a.status_every = 1.0;
+    a.bench.status_every = 1.0;
     let dir: PathBuf = tmp.path().join("sigint/flight");
     let pid = std::process::id();
     let watch = dir.join("poses.csv");
@@ -412,7 +418,7 @@ fn daemon_on_the_mocked_bench() {
             .status()
             .unwrap();
     });
-    let (r, _) = rt.block_on(fly_live(&a, &calib, &dir)).unwrap();
+    let (r, _) = rt.block_on(fly_live(&a.bench, &calib, &dir)).unwrap();
     killer.join().unwrap();
     assert_eq!(r.stop_reason, "signal");
     assert!(r.elapsed_s < 25.0, "{r}");

@@ -2,17 +2,18 @@
 //! the truth following the command within the mock's lag, faults that stop the platform, watchdogs,
 //! NAKs and retries, the host's whole-pose refusal, and homing on shutdown.
 
-use crhf_bench::devices::sim::stewart_mock_config;
-use crhf_bench::devices::stewart_proto::{ControllerState, FaultCode};
-use crhf_bench::devices::{
+use crhf_bridge::address::Address;
+use crhf_devices::fly::{fly, FlightLog};
+use crhf_devices::sim::stewart_mock_config;
+use crhf_devices::stewart_proto::{ControllerState, FaultCode};
+use crhf_devices::{
     DeviceErrorKind, DriverFault, MonotonicClock, PlatformController, PlatformFeedback,
     SharedClock, StewartDriver, StewartDriverConfig,
 };
-use crhf_bench::motion::{fly, FlightLog, Profile};
-use crhf_bench::stewart::{PlatformPose, Pose6, Stewart, StewartConfig};
-use crhf_bridge::address::Address;
 use crhf_hw_mocks::mock_world::{MockClock, SharedWorld};
 use crhf_hw_mocks::stewart_mock::{MockState, StewartFault, StewartMock, StewartMockConfig};
+use crhf_platform::motion::Profile;
+use crhf_platform::stewart::{PlatformPose, Pose6, Stewart, StewartConfig};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;

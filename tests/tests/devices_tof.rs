@@ -1,13 +1,13 @@
 //! The real ToF driver against the PTY sensor mocks: readings carry the world's ranges, resync after
 //! garbage with exact counters, NoData after silence and recovery, start-up commands, disconnects.
 
-use crhf_bench::devices::benewake::{CommandFrame, DistanceUnit};
-use crhf_bench::devices::SerialStream;
-use crhf_bench::devices::{
+use crhf_bridge::address::Address;
+use crhf_devices::benewake::{CommandFrame, DistanceUnit};
+use crhf_devices::SerialStream;
+use crhf_devices::{
     DeviceErrorKind, MonotonicClock, RangeReading, RangeStatus, SharedClock, TofConfig,
     TofCounters, TofDriver, TofProtocol,
 };
-use crhf_bridge::address::Address;
 use crhf_hw_mocks::mock_world::{MockClock, SharedWorld};
 use crhf_hw_mocks::tof_mock::{TofFault, TofMock, TofMockConfig, TofMockStats};
 use std::sync::Arc;

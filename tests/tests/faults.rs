@@ -10,7 +10,7 @@
 //! them side by side on two cores would starve the 100 Hz mocks). Timing targets (the 20 ms `$STOP`
 //! budget) are printed by `crhf bench faults`; here only gross bounds.
 
-use crhf_bench::bench_faults::{prepare_calibration, row, run_row, RowResult};
+use crhf_eval::bench_faults::{prepare_calibration, row, run_row, RowResult};
 use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
 

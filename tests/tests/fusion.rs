@@ -2,11 +2,11 @@
 //! ToF from hw-mocks, the ToF rig calibrated from its own synthetic run, replayed through the
 //! estimator, scored against the renderer's ground truth. Thresholds are the targets.
 
-use crhf_bench::bench_accuracy::{
+use crhf_eval::bench_accuracy::{
     run_scene, scenes, shared_calibration, Scene, SceneResult, Tamper,
 };
-use crhf_bench::report::MethodAccuracy;
-use crhf_bench::rundir::read_poses;
+use crhf_runs::report::MethodAccuracy;
+use crhf_runs::rundir::read_poses;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 

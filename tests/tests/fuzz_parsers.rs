@@ -3,10 +3,10 @@
 //! tools wrote, mutate them (byte flips, truncation, garbage and duplicated lines, huge and
 //! non-numeric values), parse: never a panic, and every error names the file it is about.
 
-use crhf_bench::calib::CalibFile;
-use crhf_bench::motion::Profile;
-use crhf_bench::rundir::{read_poses, read_ranges, read_truth, RunDir};
-use crhf_bench::stewart::geometry::StewartConfig;
+use crhf_platform::motion::Profile;
+use crhf_platform::stewart::geometry::StewartConfig;
+use crhf_runs::calib::CalibFile;
+use crhf_runs::rundir::{read_poses, read_ranges, read_truth, RunDir};
 use proptest::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -18,9 +18,9 @@ fn template() -> &'static Path {
         let root = Path::new(env!("CARGO_TARGET_TMPDIR"))
             .join(format!("crhf-fuzz-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
-        let scene = crhf_bench::synth::SceneArgs::default();
+        let scene = crhf_runs::synth::SceneArgs::default();
         let cal = root.join("cal");
-        crhf_bench::synth::tof_calibration(
+        crhf_runs::synth::tof_calibration(
             &cal,
             &scene,
             crhf_hw_mocks::world::RisingCamera {
@@ -31,18 +31,18 @@ fn template() -> &'static Path {
         )
         .unwrap();
         let flight = root.join("flight");
-        crhf_bench::synth::flight(
+        crhf_runs::synth::flight(
             &flight,
             &scene,
-            Box::new(crhf_bench::synth::dynamic_deck(1.2, 1.0)),
+            Box::new(crhf_runs::synth::dynamic_deck(1.2, 1.0)),
             0.5,
             "fuzz template".into(),
         )
         .unwrap();
-        crhf_bench::replay::replay_to_file(&flight, None, None, &flight.join("poses.csv"), 1)
+        crhf_runs::replay::replay_to_file(&flight, None, None, &flight.join("poses.csv"), 1)
             .unwrap();
-        let c = crhf_bench::calibrate_tof::calibrate(
-            &crhf_bench::calibrate_tof::TofCalibArgs::for_run(&cal),
+        let c = crhf_calibration::calibrate_tof::calibrate(
+            &crhf_calibration::calibrate_tof::TofCalibArgs::for_run(&cal),
         )
         .unwrap();
         c.save(&flight.join("calib.toml")).unwrap();
@@ -243,7 +243,7 @@ proptest! {
             let text = String::from_utf8_lossy(&apply(block.as_bytes(), &muts)).into_owned();
             if let Ok(cfg) = StewartConfig::from_toml(&text) {
                 // Whatever parses was validated: it builds a platform without panicking.
-                let _ = crhf_bench::stewart::Stewart::new(cfg);
+                let _ = crhf_platform::stewart::Stewart::new(cfg);
             }
         }
     }

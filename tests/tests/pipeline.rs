@@ -1,12 +1,12 @@
 //! End to end on run directories: synthesise with the renderer, calibrate, replay, score against
-//! the renderer's ground truth; and replay the independent example runs in ../shared/examples.
+//! the renderer's ground truth; and replay the independent example runs in tests/fixtures.
 
-use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
-use crhf_bench::replay::replay_to_file;
-use crhf_bench::report::{accuracy, MethodAccuracy};
-use crhf_bench::rundir::{read_poses, read_truth};
-use crhf_bench::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
 use crhf_hw_mocks::world::{RisingCamera, StaticDeck};
+use crhf_runs::replay::replay_to_file;
+use crhf_runs::report::{accuracy, MethodAccuracy};
+use crhf_runs::rundir::{read_poses, read_truth};
+use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
 use std::path::{Path, PathBuf};
 
 fn calib_args(run: &Path) -> TofCalibArgs {
@@ -108,7 +108,7 @@ fn calibration_recovers_the_touch_point_pixels() {
     tof_calibration(&cal, &scene, RisingCamera::default()).unwrap();
     let c = calibrate(&calib_args(&cal)).unwrap();
     let cam = c.camera_model();
-    let rig = crhf_bench::calib::rig_sensors(&c.rig);
+    let rig = crhf_runs::calib::rig_sensors(&c.rig);
     let mut errs = Vec::new();
     for t in &c.tof {
         for i in 0..t.d_m.len() {
@@ -129,13 +129,13 @@ fn calibration_recovers_the_touch_point_pixels() {
 }
 
 fn examples() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/examples")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures")
 }
 
 #[test]
 fn independent_example_runs_calibrate_and_replay() {
     let ex = examples();
-    assert!(ex.exists(), "shared examples missing at {}", ex.display());
+    assert!(ex.exists(), "example runs missing at {}", ex.display());
     let dir = tempfile::tempdir().unwrap();
     let c = calibrate(&calib_args(&ex.join("tof_calibration"))).unwrap();
     assert_eq!(c.tof.len(), 4, "all four pads found in the example frames");

@@ -3,11 +3,11 @@
 //! peer as a BODY_FRD LANDING_TARGET, at the recording's pace, with the distance of the pose
 //! written to poses.csv and of the simulator's truth; invalid frames send nothing.
 
-use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
-use crhf_bench::replay_stream::{replay_and_stream, StreamArgs};
-use crhf_bench::rundir::{read_poses, read_truth};
-use crhf_bench::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_daemon::replay_stream::{replay_and_stream, StreamArgs};
 use crhf_hw_mocks::world::RisingCamera;
+use crhf_runs::rundir::{read_poses, read_truth};
+use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
 use crhf_tests::{json_number, python, python_ready};
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};

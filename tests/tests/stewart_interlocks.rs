@@ -7,13 +7,14 @@
 //! Also measures how soon `$STOP` reaches the controller after a fault (target ≤ 20 ms): a
 //! printed figure, not a timed assertion.
 
-use crhf_bench::devices::sim::stewart_mock_config;
-use crhf_bench::devices::{MonotonicClock, SharedClock, StewartDriver, StewartDriverConfig};
-use crhf_bench::motion::{fly, FlightLog, Profile};
-use crhf_bench::stewart::{Actuator, Axis, Pose6, Stewart, StewartConfig};
 use crhf_bridge::address::Address;
+use crhf_devices::fly::{fly, FlightLog};
+use crhf_devices::sim::stewart_mock_config;
+use crhf_devices::{MonotonicClock, SharedClock, StewartDriver, StewartDriverConfig};
 use crhf_hw_mocks::mock_world::{MockClock, SharedWorld};
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock, StewartMockStats};
+use crhf_platform::motion::Profile;
+use crhf_platform::stewart::{Actuator, Axis, Pose6, Stewart, StewartConfig};
 use proptest::prelude::*;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -459,7 +460,7 @@ fn the_checker_itself_rejects_bad_lines() {
                 (
                     t0 + 0.02 * (k + 1) as f64,
                     0.0,
-                    crhf_bench::stewart::PlatformPose::at_rest(*p),
+                    crhf_platform::stewart::PlatformPose::at_rest(*p),
                 )
             })
             .collect(),

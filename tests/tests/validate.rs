@@ -4,11 +4,11 @@
 //!
 //! One test function: the two flights share a calibration and run one after the other (wall clock).
 
-use crhf_bench::calib::CalibFile;
-use crhf_bench::calibrate_tof::{calibrate, TofCalibArgs};
-use crhf_bench::synth::SceneArgs;
-use crhf_bench::validate::{self, ValidateArgs, VALIDATE_TXT};
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::validate::{self, ValidateArgs, VALIDATE_TXT};
 use crhf_hw_mocks::world::RisingCamera;
+use crhf_runs::calib::CalibFile;
+use crhf_runs::synth::SceneArgs;
 use std::path::{Path, PathBuf};
 
 fn repo(p: &str) -> PathBuf {
@@ -31,7 +31,7 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
 
     // A ToF calibration made with the mocks' renderer: synthetic rise, then `crhf calibrate tof`.
     let cal = tmp.path().join("tof_calibration");
-    crhf_bench::synth::tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default())
+    crhf_runs::synth::tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default())
         .unwrap();
     let good = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
     let good_path = tmp.path().join("calib.toml");
@@ -47,7 +47,7 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     assert_eq!(o.verdict.method, "crhf");
     let crhf = o.accuracy.iter().find(|a| a.method == "crhf").unwrap();
     assert!(crhf.scored >= 100, "{} frames scored", crhf.scored);
-    let rescored = crhf_bench::report::report(&o.run_dir, None).unwrap();
+    let rescored = crhf_runs::report::report(&o.run_dir, None).unwrap();
     assert_eq!(
         rescored, o.accuracy,
         "crhf report on the run gives the same table"
@@ -104,8 +104,8 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     })
     .unwrap_err();
     assert_eq!(
-        crhf_bench::exit_code_for(&e),
-        crhf_bench::exit::VALIDATION_FAILED
+        crhf_cli::exit_code_for(&e),
+        crhf_devices::exit::VALIDATION_FAILED
     );
     assert!(format!("{e:#}").contains("on x"), "{e:#}");
 
@@ -118,10 +118,10 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     //    flying the profile. The images do not follow the platform, so the verdict is FAIL, but
     //    the run is recorded, scored against the controller's FK truth and judged on all axes.
     let flight = tmp.path().join("flight");
-    crhf_bench::synth::flight(
+    crhf_runs::synth::flight(
         &flight,
         &SceneArgs::default(),
-        Box::new(crhf_bench::synth::dynamic_deck(1.2, 1.0)),
+        Box::new(crhf_runs::synth::dynamic_deck(1.2, 1.0)),
         3.0,
         "validate: replayed camera".into(),
     )
@@ -144,7 +144,7 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
         duration: Some(3.0),
     })
     .unwrap();
-    let truth = crhf_bench::rundir::read_truth(&o.run_dir.join("truth.csv")).unwrap();
+    let truth = crhf_runs::rundir::read_truth(&o.run_dir.join("truth.csv")).unwrap();
     assert!(
         truth.len() > 100,
         "{} FK truth rows from the controller",

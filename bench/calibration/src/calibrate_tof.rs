@@ -1,0 +1,383 @@
+//! `crhf calibrate tof RUN`: segment the four colour pads in every frame of a ToF-calibration run,
+//! pair each centroid with its sensor's range at the frame time, and write calib.toml (paper §3.2).
+
+use anyhow::Context;
+use crhf_estimator::align::RangeAligner;
+use crhf_estimator::crhf::{fit_intrinsics, RigSensor, TofIntrinsics, TouchObservation};
+use crhf_estimator::segment::{find_pad, PadFound, PadMiss, PadSpec, Region, YCbCrRange};
+use crhf_estimator::tof::{TofSample, TofTable};
+use crhf_estimator::{CameraModel, Image};
+use crhf_runs::calib::{rig_sensors, CalibFile, Provenance, TofTableEntry};
+use crhf_runs::rundir::{read_toml, CameraSection, RigSection, RunDir, RunDirError, RunKind};
+use nalgebra::Point2;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Options of an offline `crhf calibrate tof` (what [`calibrate`] reads).
+#[derive(Debug, Clone)]
+pub struct TofCalibArgs {
+    /// ToF-calibration run directory (SPEC §5, kind = "tof_calibration").
+    pub run: PathBuf,
+    /// Camera intrinsics (camera.toml); default: the run's nominal ones.
+    pub camera: Option<PathBuf>,
+    /// Output file (default RUN/calib.toml).
+    pub out: Option<PathBuf>,
+    /// Per-pad thresholds and regions (TOML).
+    pub pads: Option<PathBuf>,
+    /// Range readings further than this from a frame are not used (s).
+    pub range_window_s: f64,
+    /// Smallest pad blob accepted (pixels).
+    pub min_area_px: u32,
+}
+
+impl TofCalibArgs {
+    /// Offline calibration of `run` with the default options.
+    pub fn for_run(run: &Path) -> Self {
+        TofCalibArgs {
+            run: run.to_path_buf(),
+            camera: None,
+            out: None,
+            pads: None,
+            range_window_s: 0.05,
+            min_area_px: 30,
+        }
+    }
+}
+
+/// Arguments of `crhf calibrate tof`: offline over a run directory, or `--live` guided.
+#[derive(clap::Args, Debug)]
+pub struct TofCalibCli {
+    /// ToF-calibration run directory (SPEC §5, kind = "tof_calibration"); with `--live`, where
+    /// the guided session records (default: `[record] dir` of the config with `{time}`, else
+    /// `tof-calibration-{time}` beside the config).
+    #[arg(required_unless_present = "live")]
+    pub run: Option<PathBuf>,
+    /// Guided live calibration from the bench's camera and ToF sensors (needs `--config`).
+    #[arg(long, requires = "config")]
+    pub live: bool,
+    /// The bench's TOML (`[camera]`, `[[tof]]`, `[calibrate_tof]`); its `calib` file supplies
+    /// the intrinsics and the `[rig]` with each sensor's pad colour.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// With `--live`: fine heave steps of the Stewart platform under the pads between rig moves.
+    #[arg(long, requires = "live")]
+    pub use_platform: bool,
+    /// Camera intrinsics (camera.toml from `crhf calibrate camera`); default: the run's nominal
+    /// ones (offline) or the config's calib file (live).
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
+    /// Output file (default RUN/calib.toml).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Per-pad thresholds and regions (TOML, see docs/calibration.md); default: built-in colours.
+    #[arg(long)]
+    pub pads: Option<PathBuf>,
+    /// Range readings further than this from a frame are not used (s); live: `[calibrate_tof]`.
+    #[arg(long, default_value_t = 0.05)]
+    pub range_window_s: f64,
+    /// Smallest pad blob accepted (pixels); live: `[calibrate_tof]`.
+    #[arg(long, default_value_t = 30)]
+    pub min_area_px: u32,
+}
+
+/// Optional per-pad overrides read from `--pads`.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct PadOverrides {
+    /// By colour name: thresholds.
+    #[serde(default)]
+    pub colors: BTreeMap<String, YCbCrRange>,
+    /// By sensor number (as a string key "1".."4"): search region.
+    #[serde(default)]
+    pub regions: BTreeMap<String, Region>,
+}
+
+/// Load the intrinsics: `--camera` file or the run's nominal values.
+pub fn camera_for_run(
+    run: &RunDir,
+    camera: Option<&Path>,
+) -> anyhow::Result<(CameraModel, String)> {
+    match camera {
+        Some(p) => {
+            let c = crhf_runs::calib::load_camera_toml(p)?;
+            if (c.width, c.height) != (run.meta.camera.width, run.meta.camera.height) {
+                anyhow::bail!(
+                    "{}: camera is {}x{} but the run's images are {}x{}",
+                    p.display(),
+                    c.width,
+                    c.height,
+                    run.meta.camera.width,
+                    run.meta.camera.height
+                );
+            }
+            Ok((c, p.display().to_string()))
+        }
+        None => {
+            let c = run.meta.camera.nominal().ok_or_else(|| RunDirError {
+                file: run.path.join("run.toml"),
+                line: None,
+                field: Some("camera".into()),
+                msg: "no nominal fx, fy, cx, cy: pass --camera camera.toml".into(),
+            })?;
+            Ok((c, "nominal (run.toml)".into()))
+        }
+    }
+}
+
+/// Per-sensor outcome counts while segmenting.
+#[derive(Debug, Default, Clone)]
+struct PadStats {
+    found: usize,
+    no_range: usize,
+    misses: BTreeMap<String, usize>,
+}
+
+/// Each sensor's pad colour name and segmentation spec: thresholds by colour (overridable), the
+/// sensor's image quadrant as search region (overridable). Errors name `file` and the rig field.
+pub fn pad_specs(
+    rig_sec: &RigSection,
+    cam: &CameraModel,
+    overrides: &PadOverrides,
+    min_area_px: u32,
+    file: &Path,
+) -> Result<Vec<(String, PadSpec)>, RunDirError> {
+    let mut specs = Vec::new();
+    for (i, s) in rig_sec.sensors.iter().enumerate() {
+        let color = s.color.clone().ok_or_else(|| RunDirError {
+            file: file.to_path_buf(),
+            line: None,
+            field: Some(format!("rig.sensors[{i}].color")),
+            msg: "ToF calibration needs each sensor's pad colour".into(),
+        })?;
+        let range = overrides
+            .colors
+            .get(&color)
+            .copied()
+            .or_else(|| YCbCrRange::for_color(&color))
+            .ok_or_else(|| RunDirError {
+                file: file.to_path_buf(),
+                line: None,
+                field: Some(format!("rig.sensors[{i}].color")),
+                msg: format!("unknown colour {color:?} (built in: blue, green, yellow, red; others need --pads)"),
+            })?;
+        let region = overrides
+            .regions
+            .get(&(i + 1).to_string())
+            .copied()
+            .unwrap_or_else(|| Region::quadrant(cam.width, cam.height, s.x, s.y, cam.cx, cam.cy));
+        specs.push((
+            color,
+            PadSpec {
+                range,
+                region,
+                min_area_px,
+            },
+        ));
+    }
+    Ok(specs)
+}
+
+/// Segment every sensor's pad in one frame (eq. 11–16), in sensor order.
+pub fn segment_frame(
+    img: &Image,
+    specs: &[(String, PadSpec)],
+    cam: &CameraModel,
+) -> Vec<Result<PadFound, PadMiss>> {
+    specs
+        .iter()
+        .map(|(_, spec)| find_pad(img, spec, Some(cam)))
+        .collect()
+}
+
+/// Why a pad was not found, in a few words (the guided UI and the per-sensor miss counts).
+pub fn miss_reason(m: &PadMiss) -> &'static str {
+    match m {
+        PadMiss::EmptyRegion => "region outside the image",
+        PadMiss::WrongColor => "wrong colour (none in its region)",
+        PadMiss::TooSmall { .. } => "too small",
+        PadMiss::CutByRegionEdge => "not in its region (cut by the edge)",
+    }
+}
+
+/// Fit each sensor's table from its samples (samples at one distance are averaged): PCHIP table,
+/// robust `a/d + c` fits with residuals, and the touch-point intrinsics (eq. 36–45). A sensor
+/// without a table is warned about and left out; no table at all is an error.
+pub fn fit_tables(
+    specs: &[(String, PadSpec)],
+    rig: &[RigSensor],
+    cam: &CameraModel,
+    samples: &[Vec<TofSample>],
+    found: &[usize],
+) -> anyhow::Result<(Vec<TofTableEntry>, Option<TofIntrinsics>)> {
+    let mut entries = Vec::new();
+    let mut obs = Vec::new();
+    for (k, (color, _)) in specs.iter().enumerate() {
+        let Some(sk) = samples.get(k) else { continue };
+        match TofTable::from_samples(k as u8 + 1, sk, 1e-6) {
+            Ok(t) => {
+                // A reversal within the samples' noise is noise (a moving rig's range stamps jitter).
+                if t.reversal_px() > t.reversal_tolerance_px() {
+                    tracing::warn!(
+                        "sensor {} ({color}): pixel is not monotone in distance (a {:.2} px step back, noise {:.2} px) — check the pad",
+                        k + 1,
+                        t.reversal_px(),
+                        t.reversal_tolerance_px() / 3.0
+                    );
+                }
+                for s in sk {
+                    let pix = cam.undistort_pixel(Point2::new(s.u_px, s.v_px));
+                    obs.push(TouchObservation {
+                        point: rig[k].touch_point(s.d_m),
+                        pixel: pix,
+                    });
+                }
+                entries.push(TofTableEntry {
+                    sensor: k as u8 + 1,
+                    color: Some(color.clone()),
+                    fit_u: t.fit_u,
+                    fit_v: t.fit_v,
+                    d_m: t.d_m,
+                    u_px: t.u_px,
+                    v_px: t.v_px,
+                    frames_used: found.get(k).copied(),
+                });
+            }
+            Err(e) => tracing::warn!("sensor {} ({color}): no table: {e}", k + 1),
+        }
+    }
+    if entries.is_empty() {
+        anyhow::bail!("no pad found in any frame with a range");
+    }
+    Ok((entries, fit_intrinsics(&obs)))
+}
+
+/// Run the calibration and return the calib file (not yet written).
+pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
+    let run = RunDir::open(&args.run)?;
+    if run.meta.run.kind != RunKind::TofCalibration {
+        tracing::warn!(
+            "{}: run kind is {:?}, not tof_calibration; calibrating anyway",
+            run.path.display(),
+            run.meta.run.kind
+        );
+    }
+    let (cam, intrinsics_from) = camera_for_run(&run, args.camera.as_deref())?;
+    let rig_sec = run.meta.rig.clone().context("run has no [rig]")?;
+    let rig = rig_sensors(&rig_sec);
+    let overrides: PadOverrides = match &args.pads {
+        Some(p) => read_toml(p)?,
+        None => PadOverrides::default(),
+    };
+    let specs = pad_specs(
+        &rig_sec,
+        &cam,
+        &overrides,
+        args.min_area_px,
+        &run.path.join("run.toml"),
+    )?;
+    let mut aligner = RangeAligner::new(rig.len(), args.range_window_s);
+    for r in &run.ranges {
+        aligner.push(r.sensor as usize - 1, r.t_s, r.d_m);
+    }
+    let pb = crhf_runs::progress::bar(run.frames.len() as u64, "segmenting pads");
+    let mut samples: Vec<Vec<TofSample>> = vec![Vec::new(); rig.len()];
+    let mut stats = vec![PadStats::default(); rig.len()];
+    for f in &run.frames {
+        let img = run.load_frame(f)?;
+        if (img.width, img.height) != (cam.width, cam.height) {
+            return Err(RunDirError::file(
+                &run.path.join(&f.file),
+                format!(
+                    "image is {}x{}, camera is {}x{}",
+                    img.width, img.height, cam.width, cam.height
+                ),
+            )
+            .into());
+        }
+        let pads = segment_frame(&img, &specs, &cam);
+        for (k, pad) in pads.into_iter().enumerate() {
+            let Some(d) = aligner.at(k, f.t_s) else {
+                stats[k].no_range += 1;
+                continue;
+            };
+            match pad {
+                Ok(p) => {
+                    stats[k].found += 1;
+                    samples[k].push(TofSample {
+                        d_m: d,
+                        u_px: p.centroid.x,
+                        v_px: p.centroid.y,
+                    });
+                }
+                Err(m) => {
+                    *stats[k]
+                        .misses
+                        .entry(miss_reason(&m).to_string())
+                        .or_default() += 1
+                }
+            }
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    for (k, (color, _)) in specs.iter().enumerate() {
+        if !stats[k].misses.is_empty() || stats[k].no_range > 0 {
+            tracing::info!(
+                "sensor {} ({color}): pad not found in {:?}; {} frames without a range",
+                k + 1,
+                stats[k].misses,
+                stats[k].no_range
+            );
+        }
+    }
+    let found: Vec<usize> = stats.iter().map(|s| s.found).collect();
+    let (entries, tof_intrinsics) = fit_tables(&specs, &rig, &cam, &samples, &found)
+        .with_context(|| format!("{}: nothing to calibrate", run.path.display()))?;
+    Ok(CalibFile {
+        camera: CameraSection::from_model(&cam),
+        tag: run.meta.tag.clone(),
+        rig: rig_sec,
+        tof: entries,
+        tof_intrinsics,
+        provenance: Provenance {
+            run: run.path.display().to_string(),
+            intrinsics_from,
+            tool: format!("crhf {}", env!("CARGO_PKG_VERSION")),
+            written_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
+            frames: run.frames.len(),
+            ..Provenance::default()
+        },
+    })
+}
+
+/// Run `crhf calibrate tof`.
+pub fn run(cli: TofCalibCli) -> anyhow::Result<()> {
+    if cli.live {
+        return crate::calibrate_tof_live::run_live(&cli);
+    }
+    let run = cli
+        .run
+        .clone()
+        .context("no run directory given (crhf calibrate tof RUN)")?;
+    let args = TofCalibArgs {
+        run,
+        camera: cli.camera,
+        out: cli.out,
+        pads: cli.pads,
+        range_window_s: cli.range_window_s,
+        min_area_px: cli.min_area_px,
+    };
+    let c = calibrate(&args)?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| args.run.join("calib.toml"));
+    c.save(&out)?;
+    crhf_runs::calib::print_summary(&c);
+    println!("wrote {}", out.display());
+    Ok(())
+}

@@ -1,0 +1,164 @@
+//! `crhf sim`: the whole bench in one process, no hardware, no config. A ToF calibration run
+//! (synthesised), calibration, then the live daemon against the mocks — PTY ToF sensors and a PTY
+//! Stewart controller driven by the real drivers, the renderer drawing the deck where the Stewart
+//! mock's legs put it, MAVLink to a loopback UDP peer — flying the built-in dynamic-deck profile,
+//! then the accuracy table against FK truth. `--offline` keeps the earlier all-synthetic flight.
+
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_daemon::mock_bench::{fly_live, record_tof_calibration_live, MockBenchArgs, LIVE_RISE_S};
+use crhf_daemon::pipeline::DaemonReport;
+use crhf_hw_mocks::world::{RisingCamera, SineDeck};
+use crhf_runs::calib::print_summary;
+use crhf_runs::report::{accuracy, format_table, MethodAccuracy};
+use crhf_runs::rundir::{read_poses, read_truth};
+use crhf_runs::synth::dynamic_deck;
+use std::path::PathBuf;
+
+/// Arguments of `crhf sim`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SimArgs {
+    /// Output directory (holds `tof_calibration/`, `flight/`, `report.txt`).
+    #[arg(long, default_value = "sim-out")]
+    pub out: PathBuf,
+    /// The earlier all-synthetic flight (rendered and replayed offline, no devices).
+    #[arg(long)]
+    pub offline: bool,
+    /// The mocked bench: profile, height, MAVLink, fault drills, scene.
+    #[command(flatten)]
+    pub bench: MockBenchArgs,
+    /// The guided live ToF calibration instead of the scripted rise (`--calibrate-live`).
+    #[command(flatten)]
+    pub live_cal: crhf_calibration::calibrate_tof_live::SimLiveArgs,
+}
+
+/// What `crhf sim` measured.
+pub struct SimOutcome {
+    /// Accuracy per method.
+    pub accuracy: Vec<MethodAccuracy>,
+    /// Frames flown.
+    pub frames: usize,
+    /// The live daemon's report (`None` with `--offline`).
+    pub daemon: Option<DaemonReport>,
+    /// LANDING_TARGETs the loopback peer received (`None` with `--mavlink` or `--offline`).
+    pub peer_landing_targets: Option<u64>,
+}
+
+/// Run the simulated bench and return its accuracy.
+pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
+    std::fs::create_dir_all(&args.out)?;
+    let cal_dir = args.out.join("tof_calibration");
+    let flight_dir = args.out.join("flight");
+    for d in [&cal_dir, &flight_dir] {
+        if d.exists() {
+            std::fs::remove_dir_all(d)?;
+        }
+    }
+    let calib_path = cal_dir.join("calib.toml");
+    if args.live_cal.calibrate_live {
+        crhf_calibration::calibrate_tof_live::sim_steps_1_2(
+            &args.bench,
+            &args.live_cal,
+            &cal_dir,
+            &calib_path,
+        )?;
+    } else if args.offline {
+        eprintln!(
+            "[1/4] ToF calibration run (offline): camera rising 0.3 → 2.0 m over the four pads"
+        );
+        crhf_runs::synth::tof_calibration(&cal_dir, &args.bench.scene, RisingCamera::default())?;
+    } else {
+        eprintln!(
+            "[1/4] ToF calibration run through the mocked bench: camera rising 0.3 → 2.0 m over {LIVE_RISE_S} s above the four pads, PTY ToF ×4"
+        );
+        // Slower than the offline rise: live ToF stamps carry the host's scheduling jitter, and
+        // a slow camera turns milliseconds of it into fractions of a millimetre.
+        let rise = RisingCamera {
+            duration_s: LIVE_RISE_S,
+            ..RisingCamera::default()
+        };
+        let r = crhf_daemon::runtime()?.block_on(record_tof_calibration_live(
+            &args.bench,
+            &cal_dir,
+            rise,
+        ))?;
+        eprintln!(
+            "      {} frames, {} range readings recorded",
+            r.record.as_ref().map(|x| x.frames).unwrap_or(0),
+            r.record.as_ref().map(|x| x.ranges).unwrap_or(0)
+        );
+    }
+    if !args.live_cal.calibrate_live {
+        eprintln!("[2/4] calibrating ToF → pixel tables");
+        let calib_args = TofCalibArgs::for_run(&cal_dir);
+        let calib = calibrate(&calib_args)?;
+        calib.save(&calib_path)?;
+        print_summary(&calib);
+    }
+    let poses_path = flight_dir.join("poses.csv");
+    let (frames, daemon, peer) = if args.offline {
+        let duration = args.bench.duration.unwrap_or(SineDeck::BUILTIN_DURATION_S);
+        eprintln!(
+            "[3/4] flight (offline): built-in dynamic deck at {:.2} m for {:.0} s at {} Hz",
+            args.bench.height, duration, args.bench.scene.rate
+        );
+        let frames = crhf_runs::synth::flight(
+            &flight_dir,
+            &args.bench.scene,
+            Box::new(dynamic_deck(args.bench.height, 1.0)),
+            duration,
+            format!(
+                "crhf sim: built-in dynamic deck at {} m, seed {}",
+                args.bench.height, args.bench.scene.seed
+            ),
+        )?;
+        eprintln!("[4/4] replaying {frames} frames through the estimator");
+        crhf_runs::replay::replay_to_file(
+            &flight_dir,
+            Some(&calib_path),
+            None,
+            &poses_path,
+            crhf_runs::replay::default_threads(),
+        )?;
+        (frames, None, None)
+    } else {
+        eprintln!(
+            "[3/4] flight: the daemon on the mocked bench (PTY ToF ×4, PTY Stewart, synthetic camera at {} Hz, MAVLink {})",
+            args.bench.scene.rate,
+            args.bench.mavlink.as_deref().unwrap_or("to a loopback peer")
+        );
+        let (report, peer) =
+            crhf_daemon::runtime()?.block_on(fly_live(&args.bench, &calib_path, &flight_dir))?;
+        eprint!("{report}");
+        if let Some(n) = peer {
+            eprintln!("loopback peer received {n} LANDING_TARGET messages");
+        }
+        eprintln!("[4/4] scoring the recorded poses against FK truth");
+        (report.frames_estimated as usize, Some(report), peer)
+    };
+    let poses = read_poses(&poses_path)?;
+    let truth = read_truth(&flight_dir.join("truth.csv"))?;
+    let acc = accuracy(&poses, &truth);
+    let table = format_table(&acc);
+    let detected = poses
+        .iter()
+        .filter(|p| p.method == "atda" && p.valid)
+        .count();
+    println!(
+        "\nAccuracy against ground truth ({frames} frames, tag detected in {:.1}%):",
+        100.0 * detected as f64 / frames.max(1) as f64
+    );
+    print!("{table}");
+    std::fs::write(args.out.join("report.txt"), &table)?;
+    println!("\nrun directories and report in {}", args.out.display());
+    Ok(SimOutcome {
+        accuracy: acc,
+        frames,
+        daemon,
+        peer_landing_targets: peer,
+    })
+}
+
+/// Run `crhf sim`.
+pub fn run(args: SimArgs) -> anyhow::Result<()> {
+    simulate(&args).map(|_| ())
+}

@@ -1,0 +1,536 @@
+//! `crhf run --config bench.toml`: the daemon's one TOML file, validated at start with errors
+//! naming the file, line and key (unknown keys rejected). See docs/bench.toml and docs/daemon.md.
+
+use crate::target_stream::MavlinkConfig;
+use crhf_devices::camera::CameraFormat;
+use crhf_estimator::frame::EstimatorOptions;
+use crhf_runs::rundir::{read_toml, RunDirError, TagSection};
+use crhf_runs::synth::SceneArgs;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// The whole bench.toml.
+#[derive(Debug, Clone, Deserialize)]
+pub struct DaemonConfig {
+    /// calib.toml (intrinsics, rig geometry, ToF tables), relative to this file.
+    pub calib: PathBuf,
+    /// The tag to track; default: calib.toml's `[tag]`.
+    #[serde(default)]
+    pub tag: Option<TagSection>,
+    /// The camera (absent with `[sim]`).
+    #[serde(default)]
+    pub camera: Option<CameraConfig>,
+    /// ToF sensors, in rig order (sensor 1 first).
+    #[serde(default)]
+    pub tof: Vec<TofEntry>,
+    /// The Stewart platform (optional: without it the daemon only streams).
+    #[serde(default)]
+    pub stewart: Option<StewartSection>,
+    /// Estimator options (`[estimator.detector]`, `[estimator.crhf]`, `[estimator.tracker]`, `range_window_s`).
+    #[serde(default)]
+    pub estimator: EstimatorOptions,
+    /// MAVLink output (optional): the bridge's own table, `address` and `profile` included.
+    #[serde(default)]
+    pub mavlink: Option<MavlinkConfig>,
+    /// Recording.
+    #[serde(default)]
+    pub record: RecordConfig,
+    /// Status line.
+    #[serde(default)]
+    pub status: StatusConfig,
+    /// Stop after this many seconds (default: run until Ctrl-C / SIGTERM).
+    #[serde(default)]
+    pub duration_s: Option<f64>,
+    /// The mocked bench instead of `[camera]`, `[[tof]]` and `[stewart]` (docs/bench-sim.toml).
+    #[serde(default)]
+    pub sim: Option<SimBenchConfig>,
+}
+
+/// The top-level keys [`DaemonConfig`] owns; every other top-level key must be one a caller
+/// names as owned by another tool (`crhf_calibration::SECTIONS`), or the file is refused.
+pub const DAEMON_KEYS: &[&str] = &[
+    "calib",
+    "tag",
+    "camera",
+    "tof",
+    "stewart",
+    "estimator",
+    "mavlink",
+    "record",
+    "status",
+    "duration_s",
+    "sim",
+];
+
+/// `[sim]`: the mocked bench of `crhf sim` (renderer camera, PTY ToF ×4, PTY Stewart controller).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SimBenchConfig {
+    /// Camera above the platform's home top plate (m).
+    #[serde(default = "default_sim_height")]
+    pub height_m: f64,
+    /// Profile to fly (default: the built-in dynamic deck), relative to the config.
+    #[serde(default)]
+    pub profile: Option<PathBuf>,
+    /// Noise and image seed.
+    #[serde(default = "default_sim_seed")]
+    pub seed: u64,
+    /// Frame rate (Hz).
+    #[serde(default = "default_sim_rate")]
+    pub rate_hz: f64,
+    /// ToF Gaussian noise σ (mm).
+    #[serde(default)]
+    pub tof_sigma_mm: f64,
+    /// ToF dropout probability per reading.
+    #[serde(default)]
+    pub tof_dropout: f64,
+    /// Image noise σ (grey levels).
+    #[serde(default)]
+    pub noise: f64,
+    /// Gaussian blur σ (px).
+    #[serde(default)]
+    pub blur_px: f64,
+}
+
+fn default_sim_height() -> f64 {
+    1.2
+}
+fn default_sim_seed() -> u64 {
+    1
+}
+fn default_sim_rate() -> f64 {
+    20.0
+}
+
+impl SimBenchConfig {
+    /// Values serde cannot check: `Err((key, why))`.
+    pub fn check(&self) -> Result<(), (String, String)> {
+        let pos = |k: &str, v: f64| {
+            if v > 0.0 && v.is_finite() {
+                Ok(())
+            } else {
+                Err((k.to_string(), format!("{v} must be positive")))
+            }
+        };
+        let nonneg = |k: &str, v: f64| {
+            if v >= 0.0 && v.is_finite() {
+                Ok(())
+            } else {
+                Err((k.to_string(), format!("{v} must be >= 0")))
+            }
+        };
+        pos("height_m", self.height_m)?;
+        pos("rate_hz", self.rate_hz)?;
+        nonneg("tof_sigma_mm", self.tof_sigma_mm)?;
+        nonneg("noise", self.noise)?;
+        nonneg("blur_px", self.blur_px)?;
+        if !(0.0..1.0).contains(&self.tof_dropout) {
+            return Err(("tof_dropout".into(), "must be within 0..1".into()));
+        }
+        Ok(())
+    }
+
+    /// The scene options of `crhf sim` these settings describe.
+    pub fn scene(&self) -> SceneArgs {
+        SceneArgs {
+            seed: self.seed,
+            rate: self.rate_hz,
+            tof_sigma_mm: self.tof_sigma_mm,
+            tof_dropout: self.tof_dropout,
+            noise: self.noise,
+            blur_px: self.blur_px,
+            ..SceneArgs::default()
+        }
+    }
+}
+
+/// `[camera]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// `v4l2:/dev/video0`, or `replay:RUN_DIR` to feed a recording's frames.
+    pub address: String,
+    /// GREY, YUYV or MJPG (V4L2).
+    #[serde(default = "default_format")]
+    pub format: CameraFormat,
+    /// Width (px); must match calib.toml.
+    pub width: u32,
+    /// Height (px); must match calib.toml.
+    pub height: u32,
+    /// Frame rate (Hz).
+    #[serde(default = "default_rate")]
+    pub rate_hz: u32,
+    /// mmap buffers (V4L2).
+    #[serde(default = "default_buffers")]
+    pub buffers: u32,
+    /// Replay at the recorded pace (replay: addresses).
+    #[serde(default = "yes")]
+    pub realtime: bool,
+}
+
+fn default_format() -> CameraFormat {
+    CameraFormat::Yuyv
+}
+fn default_rate() -> u32 {
+    30
+}
+fn default_buffers() -> u32 {
+    4
+}
+fn yes() -> bool {
+    true
+}
+
+/// One `[[tof]]` sensor.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TofEntry {
+    /// `serial:/dev/ttyUSB0:115200`.
+    pub address: String,
+    /// `benewake` (9-byte frames) or `ascii` (millimetre lines).
+    #[serde(default = "default_protocol")]
+    pub protocol: String,
+    /// Benewake output unit: `cm` or `mm`.
+    #[serde(default = "default_unit")]
+    pub unit: String,
+    /// Benewake strength floor.
+    #[serde(default = "default_floor")]
+    pub strength_floor: u16,
+    /// Readings at or beyond this are out of range (m); default per protocol.
+    #[serde(default)]
+    pub max_range_m: Option<f64>,
+}
+
+fn default_protocol() -> String {
+    "benewake".into()
+}
+fn default_unit() -> String {
+    "cm".into()
+}
+fn default_floor() -> u16 {
+    100
+}
+
+/// `[stewart]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StewartSection {
+    /// `serial:/dev/ttyUSB4:115200`.
+    pub address: String,
+    /// Platform geometry TOML (default: the built-in bench platform).
+    #[serde(default)]
+    pub platform: Option<PathBuf>,
+    /// Camera above the home top plate, looking straight down (m): places FK truth in the camera frame.
+    pub camera_height_m: f64,
+    /// Motion profile to fly (TOML); none = hold home and stream.
+    #[serde(default)]
+    pub profile: Option<PathBuf>,
+    /// Command rate (Hz).
+    #[serde(default = "default_cmd_rate")]
+    pub command_rate_hz: f64,
+}
+
+fn default_cmd_rate() -> f64 {
+    50.0
+}
+
+/// `[record]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordConfig {
+    /// Run directory to write (none = no recording); `{time}` becomes the start time (UTC, s).
+    #[serde(default)]
+    pub dir: Option<PathBuf>,
+    /// Save every n-th frame's image (1 = all, replays bit for bit; 0 = none).
+    #[serde(default = "one")]
+    pub frames_every: u64,
+}
+
+fn one() -> u64 {
+    1
+}
+
+/// `[status]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StatusConfig {
+    /// Seconds between status lines (0 = none).
+    #[serde(default = "default_interval")]
+    pub interval_s: f64,
+}
+
+fn default_interval() -> f64 {
+    2.0
+}
+
+impl Default for StatusConfig {
+    fn default() -> Self {
+        StatusConfig {
+            interval_s: default_interval(),
+        }
+    }
+}
+
+/// Refuse a top-level key neither [`DAEMON_KEYS`] nor `foreign` names, with its line.
+fn check_top_level_keys(path: &Path, foreign: &[&str]) -> Result<(), RunDirError> {
+    let table: toml::Table = read_toml(path)?;
+    for key in table.keys() {
+        if DAEMON_KEYS.contains(&key.as_str()) || foreign.contains(&key.as_str()) {
+            continue;
+        }
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let line = text.lines().position(|l| {
+            let l = l.trim_start().trim_start_matches('[').trim_start();
+            l.strip_prefix(key.as_str())
+                .is_some_and(|rest| rest.starts_with([']', '.', ' ', '=']))
+        });
+        let mut known: Vec<&str> = DAEMON_KEYS.iter().chain(foreign).copied().collect();
+        known.sort_unstable();
+        return Err(RunDirError {
+            file: path.to_path_buf(),
+            line: line.map(|i| i + 1),
+            field: Some(key.clone()),
+            msg: format!("unknown key `{key}`, expected one of {}", known.join(", ")),
+        });
+    }
+    Ok(())
+}
+
+fn bad(file: &Path, key: &str, msg: impl Into<String>) -> RunDirError {
+    RunDirError {
+        file: file.to_path_buf(),
+        line: None,
+        field: Some(key.to_string()),
+        msg: msg.into(),
+    }
+}
+
+impl DaemonConfig {
+    /// Read and validate `path`; relative paths inside are resolved against its directory.
+    /// Top-level keys other than [`DAEMON_KEYS`] are refused.
+    pub fn load(path: &Path) -> Result<Self, RunDirError> {
+        Self::load_beside(path, &[])
+    }
+
+    /// As [`DaemonConfig::load`], accepting the top-level sections `foreign` that other tools
+    /// own in the same bench.toml (they parse and check them themselves).
+    pub fn load_beside(path: &Path, foreign: &[&str]) -> Result<Self, RunDirError> {
+        check_top_level_keys(path, foreign)?;
+        let mut c: DaemonConfig = read_toml(path)?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        fix(&mut c.calib);
+        if let Some(s) = &mut c.stewart {
+            if let Some(p) = &mut s.platform {
+                fix(p);
+            }
+            if let Some(p) = &mut s.profile {
+                fix(p);
+            }
+        }
+        if let Some(d) = &mut c.record.dir {
+            fix(d);
+        }
+        if let Some(p) = c.sim.as_mut().and_then(|s| s.profile.as_mut()) {
+            fix(p);
+        }
+        c.validate(path)?;
+        Ok(c)
+    }
+
+    /// Check values serde cannot: every error names its key.
+    pub fn validate(&self, file: &Path) -> Result<(), RunDirError> {
+        use crhf_bridge::address::Address;
+        let addr = |key: &str, s: &str| -> Result<Address, RunDirError> {
+            s.parse::<Address>()
+                .map_err(|e| bad(file, key, e.to_string()))
+        };
+        if let Some(sim) = &self.sim {
+            sim.check()
+                .map_err(|(k, m)| bad(file, &format!("sim.{k}"), m))?;
+            for (present, key) in [
+                (self.camera.is_some(), "camera"),
+                (!self.tof.is_empty(), "tof"),
+                (self.stewart.is_some(), "stewart"),
+            ] {
+                if present {
+                    return Err(bad(
+                        file,
+                        key,
+                        "not with [sim]: the mocked bench brings its own camera, ToF sensors and Stewart controller",
+                    ));
+                }
+            }
+        }
+        let camera = match (&self.camera, &self.sim) {
+            (Some(c), _) => c,
+            (None, Some(_)) => return self.validate_outputs(file),
+            (None, None) => {
+                return Err(bad(
+                    file,
+                    "camera",
+                    "missing [camera] (or a [sim] section for the mocked bench)",
+                ))
+            }
+        };
+        match addr("camera.address", &camera.address)? {
+            Address::V4l2 { .. } | Address::Replay { .. } => {}
+            other => {
+                return Err(bad(
+                    file,
+                    "camera.address",
+                    format!("{other} is not a camera (v4l2:PATH or replay:RUN)"),
+                ))
+            }
+        }
+        if camera.width == 0 || camera.height == 0 {
+            return Err(bad(
+                file,
+                "camera.width",
+                "width and height must be positive",
+            ));
+        }
+        if camera.rate_hz == 0 {
+            return Err(bad(file, "camera.rate_hz", "must be positive"));
+        }
+        if self.tof.len() > 4 {
+            return Err(bad(
+                file,
+                "tof",
+                format!("{} sensors given, at most 4", self.tof.len()),
+            ));
+        }
+        for (i, t) in self.tof.iter().enumerate() {
+            let k = |f: &str| format!("tof[{i}].{f}");
+            addr(&k("address"), &t.address)?;
+            t.protocol
+                .parse::<crhf_devices::TofProtocol>()
+                .map_err(|e| bad(file, &k("protocol"), e))?;
+            if t.unit != "cm" && t.unit != "mm" {
+                return Err(bad(
+                    file,
+                    &k("unit"),
+                    format!("{:?} is not cm or mm", t.unit),
+                ));
+            }
+            if let Some(m) = t.max_range_m {
+                if !(m > 0.0 && m.is_finite()) {
+                    return Err(bad(file, &k("max_range_m"), "must be positive"));
+                }
+            }
+        }
+        if let Some(s) = &self.stewart {
+            addr("stewart.address", &s.address)?;
+            if !(s.camera_height_m > 0.0 && s.camera_height_m.is_finite()) {
+                return Err(bad(file, "stewart.camera_height_m", "must be positive"));
+            }
+            if !(s.command_rate_hz >= 1.0 && s.command_rate_hz <= 1000.0) {
+                return Err(bad(
+                    file,
+                    "stewart.command_rate_hz",
+                    "must be within 1..=1000",
+                ));
+            }
+        }
+        self.validate_outputs(file)
+    }
+
+    /// Checks of the sections every bench has (real or `[sim]`): MAVLink, status, duration, estimator.
+    fn validate_outputs(&self, file: &Path) -> Result<(), RunDirError> {
+        use crhf_bridge::address::Address;
+        let addr = |key: &str, s: &str| -> Result<Address, RunDirError> {
+            s.parse::<Address>()
+                .map_err(|e| bad(file, key, e.to_string()))
+        };
+        if let Some(m) = &self.mavlink {
+            let a = m.address.as_deref().ok_or_else(|| {
+                bad(
+                    file,
+                    "mavlink.address",
+                    "missing (udpout:HOST:PORT, udpin:…, serial:…)",
+                )
+            })?;
+            addr("mavlink.address", a)?;
+            m.validate()
+                .map_err(|e| bad(file, "mavlink", e.to_string()))?;
+        }
+        if !(self.status.interval_s >= 0.0 && self.status.interval_s.is_finite()) {
+            return Err(bad(file, "status.interval_s", "must be >= 0"));
+        }
+        if let Some(d) = self.duration_s {
+            if !(d > 0.0 && d.is_finite()) {
+                return Err(bad(file, "duration_s", "must be positive"));
+            }
+        }
+        if !(self.estimator.range_window_s > 0.0 && self.estimator.range_window_s.is_finite()) {
+            return Err(bad(file, "estimator.range_window_s", "must be positive"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+calib = "calib.toml"
+[camera]
+address = "v4l2:/dev/video0"
+format = "GREY"
+width = 640
+height = 480
+[[tof]]
+address = "serial:/dev/ttyUSB0:115200"
+unit = "mm"
+[stewart]
+address = "serial:/dev/ttyUSB4:115200"
+camera_height_m = 1.2
+profile = "deck.toml"
+[mavlink]
+address = "udpout:127.0.0.1:14550"
+profile = "ardupilot"
+[record]
+dir = "runs/x"
+"#;
+
+    fn load(text: &str) -> Result<DaemonConfig, RunDirError> {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("bench.toml");
+        std::fs::write(&p, text).unwrap();
+        DaemonConfig::load(&p)
+    }
+
+    #[test]
+    fn the_example_shape_loads_and_paths_resolve_next_to_it() {
+        let c = load(GOOD).unwrap();
+        assert!(c.calib.ends_with("calib.toml") && c.calib.is_absolute());
+        assert_eq!(c.camera.as_ref().unwrap().format, CameraFormat::Grey);
+        assert_eq!(c.tof[0].unit, "mm");
+        assert_eq!(c.record.frames_every, 1);
+    }
+
+    #[test]
+    fn docs_example_is_valid() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/bench.toml");
+        let text = std::fs::read_to_string(&p).unwrap();
+        load(&text).unwrap();
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let e = load(&GOOD.replace("camera_height_m = 1.2", "camera_hieght_m = 1.2")).unwrap_err();
+        assert!(e.to_string().contains("camera_hieght_m"), "{e}");
+        assert!(e.line.is_some());
+        let e = load(&GOOD.replace("unit = \"mm\"", "unit = \"in\"")).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("tof[0].unit"));
+        let e = load(&GOOD.replace("v4l2:/dev/video0", "serial:/dev/x:9600")).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("camera.address"));
+        let e = load(&GOOD.replace("udpout:127.0.0.1:14550", "carrier-pigeon")).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("mavlink.address"));
+    }
+}

@@ -1,0 +1,407 @@
+//! Streams landing-target estimates to an autopilot over MAVLink: the one path replay and the daemon share.
+//! No paper equations; all MAVLink logic (frames, profiles, TIMESYNC, gating) lives in `crhf-bridge`.
+//!
+//! # Use
+//!
+//! `crhf replay RUN --calib calib.toml --mavlink ADDR --autopilot P [--realtime]`:
+//!
+//! ```ignore
+//! use crhf_daemon::target_stream::{MavlinkConfig, ReplayPacer, TargetStream};
+//! let cfg = MavlinkConfig::default();              // or the daemon TOML's [mavlink] table
+//! let mut stream = TargetStream::connect(&args.mavlink, &args.autopilot, &cfg)?;
+//! stream.set_tag_size(Some(run.tag.size_m));
+//! let mut pacer = ReplayPacer::new(args.realtime);
+//! for frame in frames {
+//!     // --realtime: waits until the frame's recorded time comes round, so the autopilot
+//!     // sees the flight at its own pace; otherwise re-stamps the frame "captured now".
+//!     let capture_t_s = pacer.capture_time(&stream, frame.t_s);
+//!     let est = estimator.process(&frame)?;                  // the same code as live
+//!     stream.send(capture_t_s, &est.pose, est.valid, est.range_m, stream.now_s());
+//! }
+//! eprintln!("{}", stream.stats());                           // includes the PLND_LAG hint
+//! ```
+//!
+//! The live daemon does the same with its own run clock ([`TargetStream::connect_with_clock`])
+//! and the frame's capture timestamp. Vehicle state (PX4 profiles) always comes from the
+//! link, live, which is why a replay needs `--realtime` or re-stamping: recorded times do not
+//! line up with the vehicle's present. Without `--realtime`, frames faster than the rate cap
+//! (default 50 Hz) are thinned by it, exactly as the daemon would.
+
+use anyhow::Context;
+use crhf_bridge::runner::SubmitOutcome;
+use crhf_bridge::{Bridge, BridgeStats, Clock, Degradation, Profile, TargetEstimate};
+use crhf_devices::Clock as BenchClock;
+use nalgebra::Isometry3;
+use std::fmt;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The `[mavlink]` table of the daemon's TOML (serde, unknown fields rejected).
+pub use crhf_bridge::BridgeConfig as MavlinkConfig;
+
+/// Adapts the bench's run clock to the bridge's clock trait.
+#[derive(Debug)]
+struct RunClock(Arc<dyn BenchClock>);
+
+impl Clock for RunClock {
+    fn now_s(&self) -> f64 {
+        self.0.now_s()
+    }
+}
+
+/// A live MAVLink feed of landing targets.
+pub struct TargetStream {
+    bridge: Bridge,
+    address: String,
+    tag_size_m: Option<f64>,
+}
+
+/// Counters and figures of a stream, printable as one status line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StreamStats {
+    /// The address streamed to.
+    pub address: String,
+    /// The profile in use.
+    pub profile: Profile,
+    /// The bridge's own counters: sent, suppressed by reason, TIMESYNC offset and RTT, latency.
+    pub bridge: BridgeStats,
+    /// Messages the link failed to write.
+    pub send_errors: u64,
+}
+
+impl StreamStats {
+    /// A PLND_LAG suggestion for ArduPilot from the median capture → wire latency, seconds.
+    ///
+    /// This is only our part of the lag (capture stamp to send); add the camera's exposure
+    /// and readout if the capture stamp is taken at the end of the frame.
+    pub fn suggested_plnd_lag_s(&self) -> Option<f64> {
+        self.bridge
+            .latency_s
+            .map(|(p50, _, _)| ((p50 * 100.0).ceil() / 100.0).clamp(0.02, 0.25))
+    }
+}
+
+impl fmt::Display for StreamStats {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let b = &self.bridge;
+        write!(
+            f,
+            "MAVLink {} ({}): {} sent",
+            self.address, self.profile, b.sent
+        )?;
+        if !b.suppressed.is_empty() {
+            let parts: Vec<String> = b
+                .suppressed
+                .iter()
+                .map(|(k, n)| format!("{k} {n}"))
+                .collect();
+            write!(f, ", not sent: {}", parts.join(", "))?;
+        }
+        match (b.timesync_offset_s, b.timesync_rtt_s) {
+            (Some(o), Some(r)) => write!(f, "; timesync offset {o:.6} s, rtt {:.2} ms", r * 1e3)?,
+            _ => write!(f, "; timesync not converged")?,
+        }
+        if let Some((p50, p99, max)) = b.latency_s {
+            write!(
+                f,
+                "; latency p50 {:.1} ms p99 {:.1} ms max {:.1} ms",
+                p50 * 1e3,
+                p99 * 1e3,
+                max * 1e3
+            )?;
+        }
+        if let Some(lag) = self.suggested_plnd_lag_s() {
+            if self.profile == Profile::Ardupilot {
+                write!(f, " (ArduPilot: PLND_LAG ≈ {lag:.2})")?;
+            }
+        }
+        if self.send_errors > 0 {
+            write!(f, "; {} send errors", self.send_errors)?;
+        }
+        Ok(())
+    }
+}
+
+impl TargetStream {
+    /// Open `address` (`udpout:`, `udpin:`, `serial:`) for autopilot `profile`
+    /// (`ardupilot`, `px4`, `px4-vte`; overrides `opts.profile`), clock starting now.
+    pub fn connect(address: &str, profile: &str, opts: &MavlinkConfig) -> anyhow::Result<Self> {
+        let clock: Arc<dyn Clock> = Arc::new(crhf_bridge::MonotonicClock::new());
+        Self::open(address, profile, opts, clock)
+    }
+
+    /// As [`Self::connect`], stamping with the daemon's run clock.
+    pub fn connect_with_clock(
+        address: &str,
+        profile: &str,
+        opts: &MavlinkConfig,
+        clock: Arc<dyn BenchClock>,
+    ) -> anyhow::Result<Self> {
+        Self::open(address, profile, opts, Arc::new(RunClock(clock)))
+    }
+
+    fn open(
+        address: &str,
+        profile: &str,
+        opts: &MavlinkConfig,
+        clock: Arc<dyn Clock>,
+    ) -> anyhow::Result<Self> {
+        let profile: Profile = profile
+            .parse()
+            .with_context(|| format!("--autopilot {profile:?}"))?;
+        let cfg = MavlinkConfig {
+            profile,
+            address: Some(address.to_string()),
+            ..opts.clone()
+        };
+        let bridge = Bridge::connect(address, cfg, clock)
+            .with_context(|| format!("starting the MAVLink bridge on {address}"))?;
+        Ok(TargetStream {
+            bridge,
+            address: address.to_string(),
+            tag_size_m: None,
+        })
+    }
+
+    /// Tag edge length for LANDING_TARGET size_x / size_y (0 when unknown).
+    pub fn set_tag_size(&mut self, tag_size_m: Option<f64>) {
+        self.tag_size_m = tag_size_m;
+    }
+
+    /// The stream's clock, seconds (same clock as capture times must use).
+    pub fn now_s(&self) -> f64 {
+        self.bridge.now_s()
+    }
+
+    /// Offer one estimate: tag pose in the camera frame at `capture_t_s`, judged at `now_t_s`.
+    /// Nothing is sent when invalid, stale, rate-capped or (PX4) without fresh vehicle state.
+    pub fn send(
+        &mut self,
+        capture_t_s: f64,
+        pose: &Isometry3<f64>,
+        valid: bool,
+        range_m: Option<f64>,
+        now_t_s: f64,
+    ) -> SubmitOutcome {
+        let est = TargetEstimate {
+            valid,
+            range_m,
+            tag_size_m: self.tag_size_m,
+            degradation: Degradation::Nominal,
+            ..TargetEstimate::new(capture_t_s, *pose)
+        };
+        self.bridge.submit_at(&est, now_t_s)
+    }
+
+    /// Offer a full estimate (degradation label, covariance) judged at `now_t_s`.
+    pub fn send_estimate(&mut self, est: &TargetEstimate, now_t_s: f64) -> SubmitOutcome {
+        let mut est = est.clone();
+        if est.tag_size_m.is_none() {
+            est.tag_size_m = self.tag_size_m;
+        }
+        self.bridge.submit_at(&est, now_t_s)
+    }
+
+    /// Counters and figures so far.
+    pub fn stats(&self) -> StreamStats {
+        let bridge = self.bridge.stats();
+        StreamStats {
+            address: self.address.clone(),
+            profile: self.bridge.profile(),
+            bridge,
+            send_errors: self.bridge.send_errors(),
+        }
+    }
+}
+
+/// Maps a replayed run's recorded frame times onto the stream's clock.
+#[derive(Debug, Clone)]
+pub struct ReplayPacer {
+    realtime: bool,
+    shift_s: Option<f64>,
+}
+
+impl ReplayPacer {
+    /// `realtime`: keep the recording's pace; otherwise stamp each frame when it is read.
+    pub fn new(realtime: bool) -> Self {
+        ReplayPacer {
+            realtime,
+            shift_s: None,
+        }
+    }
+
+    /// For a frame recorded at `recorded_t_s`, given the stream clock `now_s`: the capture
+    /// time to stamp it with and how long to wait before processing it.
+    pub fn plan(&mut self, recorded_t_s: f64, now_s: f64) -> (f64, f64) {
+        if !self.realtime {
+            return (now_s, 0.0);
+        }
+        let shift = *self.shift_s.get_or_insert(now_s - recorded_t_s);
+        let capture = recorded_t_s + shift;
+        (capture, (capture - now_s).max(0.0))
+    }
+
+    /// The capture time for a recorded frame, sleeping first in realtime mode.
+    pub fn capture_time(&mut self, stream: &TargetStream, recorded_t_s: f64) -> f64 {
+        let (capture, wait) = self.plan(recorded_t_s, stream.now_s());
+        if wait > 0.0 {
+            std::thread::sleep(Duration::from_secs_f64(wait));
+        }
+        capture
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crhf_bridge::dialect::{MavAutopilot, MavFrame, MavMessage, MavType, HEARTBEAT_DATA};
+    use crhf_bridge::mavlink::{self, MavHeader, MavlinkVersion};
+    use crhf_bridge::Suppressed;
+    use std::net::UdpSocket;
+    use std::time::Instant;
+
+    /// A minimal autopilot written with the mavlink crate directly (the Python peer in
+    /// tests/ is the independent check; this one only proves the glue is wired).
+    struct FakeAutopilot {
+        sock: UdpSocket,
+        bridge_at: Option<std::net::SocketAddr>,
+    }
+
+    impl FakeAutopilot {
+        fn new() -> Self {
+            let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+            sock.set_read_timeout(Some(Duration::from_millis(50)))
+                .unwrap();
+            FakeAutopilot {
+                sock,
+                bridge_at: None,
+            }
+        }
+        fn port(&self) -> u16 {
+            self.sock.local_addr().unwrap().port()
+        }
+        /// Next message from the bridge within `within`.
+        fn recv(&mut self, within: Duration) -> Option<(MavHeader, MavMessage)> {
+            let t0 = Instant::now();
+            let mut buf = [0u8; 2048];
+            while t0.elapsed() < within {
+                if let Ok((n, from)) = self.sock.recv_from(&mut buf) {
+                    self.bridge_at = Some(from);
+                    let mut r = mavlink::MavlinkReader::new(&buf[..n]);
+                    if let Ok(m) = r.read_any_message::<MavMessage>() {
+                        return Some(m);
+                    }
+                }
+            }
+            None
+        }
+        fn send(&self, msg: &MavMessage) {
+            let mut buf = Vec::new();
+            let h = MavHeader {
+                system_id: 9,
+                component_id: 1,
+                sequence: 0,
+            };
+            mavlink::write_versioned_msg(&mut buf, MavlinkVersion::V2, h, msg).unwrap();
+            self.sock.send_to(&buf, self.bridge_at.unwrap()).unwrap();
+        }
+    }
+
+    #[test]
+    fn streams_to_a_udp_autopilot_and_suppresses_invalid() {
+        let mut ap = FakeAutopilot::new();
+        let mut stream = TargetStream::connect(
+            &format!("udpout:127.0.0.1:{}", ap.port()),
+            "ardupilot",
+            &MavlinkConfig::default(),
+        )
+        .unwrap();
+        stream.set_tag_size(Some(0.2));
+        // The bridge speaks first (HEARTBEAT); answer as a vehicle with sysid 9.
+        let (h, first) = ap.recv(Duration::from_secs(5)).expect("bridge heartbeat");
+        assert_eq!(h.component_id, 191);
+        assert!(
+            matches!(first, MavMessage::HEARTBEAT(_)) || matches!(first, MavMessage::TIMESYNC(_))
+        );
+        ap.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            ..Default::default()
+        }));
+        let t0 = Instant::now();
+        while stream.stats().bridge.autopilot.is_none() {
+            assert!(t0.elapsed() < Duration::from_secs(5), "sysid never learned");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let now = stream.now_s();
+        let pose = Isometry3::translation(0.0, 0.0, 2.0);
+        let bad = stream.send(now - 0.01, &pose, false, None, now);
+        assert_eq!(bad, SubmitOutcome::Suppressed(Suppressed::Invalid));
+        let good = stream.send(now - 0.005, &pose, true, Some(2.0), now);
+        assert!(matches!(good, SubmitOutcome::Sent { .. }), "{good:?}");
+        let t0 = Instant::now();
+        let target = loop {
+            assert!(t0.elapsed() < Duration::from_secs(5), "no LANDING_TARGET");
+            if let Some((h, MavMessage::LANDING_TARGET(d))) = ap.recv(Duration::from_millis(100)) {
+                assert_eq!(h.system_id, 9);
+                break d;
+            }
+        };
+        assert_eq!(target.frame, MavFrame::MAV_FRAME_BODY_FRD);
+        assert!((target.z - 2.0).abs() < 1e-6 && (target.distance - 2.0).abs() < 1e-6);
+        assert!(target.size_x > 0.09 && target.size_x < 0.11);
+        let s = stream.stats();
+        assert_eq!((s.bridge.sent, s.bridge.suppressed["invalid"]), (1, 1));
+        let line = s.to_string();
+        assert!(
+            line.contains("1 sent") && line.contains("invalid 1") && line.contains("PLND_LAG"),
+            "{line}"
+        );
+    }
+
+    #[test]
+    fn bad_profile_and_address_are_named() {
+        let e = TargetStream::connect(
+            "udpout:127.0.0.1:1",
+            "betaflight",
+            &MavlinkConfig::default(),
+        )
+        .err()
+        .unwrap();
+        assert!(format!("{e:#}").contains("betaflight"), "{e:#}");
+        let e = TargetStream::connect("udpout:nowhere", "px4", &MavlinkConfig::default())
+            .err()
+            .unwrap();
+        assert!(format!("{e:#}").contains("udpout:nowhere"), "{e:#}");
+    }
+
+    #[test]
+    fn pacer_keeps_the_recorded_pace_or_restamps() {
+        let mut rt = ReplayPacer::new(true);
+        // First frame recorded at 3.0 s, replay starts at stream time 10.0 s.
+        assert_eq!(rt.plan(3.0, 10.0), (10.0, 0.0));
+        // Next frame 50 ms later in the recording, asked for 10 ms after: wait 40 ms.
+        let (c, w) = rt.plan(3.05, 10.01);
+        assert!((c - 10.05).abs() < 1e-12 && (w - 0.04).abs() < 1e-12);
+        // Processing fell behind: no wait, the stamp stays on the recorded pace.
+        assert_eq!(rt.plan(3.10, 10.2), (10.1, 0.0));
+        let mut fast = ReplayPacer::new(false);
+        assert_eq!(fast.plan(3.0, 10.0), (10.0, 0.0));
+        assert_eq!(fast.plan(3.05, 10.001), (10.001, 0.0));
+    }
+
+    #[test]
+    fn plnd_lag_hint_rounds_up_and_clamps() {
+        let mut s = StreamStats {
+            address: "udpout:x:1".into(),
+            profile: Profile::Ardupilot,
+            bridge: BridgeStats::default(),
+            send_errors: 0,
+        };
+        assert_eq!(s.suggested_plnd_lag_s(), None);
+        s.bridge.latency_s = Some((0.0312, 0.05, 0.06));
+        assert_eq!(s.suggested_plnd_lag_s(), Some(0.04));
+        s.bridge.latency_s = Some((0.001, 0.002, 0.003));
+        assert_eq!(s.suggested_plnd_lag_s(), Some(0.02));
+    }
+}

@@ -1,0 +1,7 @@
+//! The benches that judge the whole system: accuracy, faults, soak, throughput, predictability.
+
+pub mod bench_accuracy;
+pub mod bench_faults;
+pub mod bench_soak;
+pub mod bench_throughput;
+pub mod predictability;
