@@ -18,8 +18,8 @@
 use crate::apriltag::TagDetection;
 use crate::camera::CameraModel;
 use crate::crhf::RigSensor;
-use crate::fused::{solve_joint, JointOptions, JointProblem, RangeObservation, StartKind};
 use crate::ippe::tag_pose_candidates;
+use crate::joint::{solve_joint, JointOptions, JointProblem, RangeObservation, StartKind};
 use crate::pose::Pose;
 use crate::pose_filter::{PoseFilter, PoseFilterOptions, UpdateOutcome};
 use crate::range_filter::{RangeFilter, RangeFilterOptions};

@@ -16,7 +16,7 @@
 //! changed). A running mean of the normalised innovation squared scales the measurement
 //! covariance up when the solves' covariances prove optimistic.
 
-use crate::fused::{difference, perturb, predicted_range, RangeObservation};
+use crate::joint::{difference, perturb, predicted_range, RangeObservation};
 use crate::pose::Pose;
 use nalgebra::{Matrix3, Matrix6, SMatrix, SVector, UnitQuaternion, Vector3, Vector6};
 use serde::{Deserialize, Serialize};

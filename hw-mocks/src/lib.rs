@@ -3,12 +3,12 @@
 
 pub mod autopilot_mock;
 pub mod chessboard;
-pub mod mock_world;
+pub mod device_state;
 pub mod movable_rig;
 pub mod pty;
+pub mod range_model;
 pub mod render;
 pub mod scene;
 pub mod stewart_mock;
 pub mod tof_mock;
-pub mod tof_sim;
 pub mod world;

@@ -502,7 +502,7 @@ mod tests {
     fn coverage_agrees_with_point_samples() {
         check_coverage(&board(), 1, 0.05);
         let pads = PadFloor::new(
-            crate::tof_sim::paper_rig()
+            crate::range_model::paper_rig()
                 .iter()
                 .zip(["blue", "green", "yellow", "red"])
                 .map(|(m, c)| Pad {

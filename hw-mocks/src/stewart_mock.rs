@@ -2,7 +2,7 @@
 //! with a first-order lag and a rate limit, reports `$FB` at 100 Hz, NAKs bad commands, injects faults.
 //! An independent implementation of docs/stewart-protocol.md (it shares no code with the host driver).
 
-use crate::mock_world::{MockClock, MockWorld};
+use crate::device_state::{MockClock, MockWorld};
 use crate::pty::{Pty, UartTx};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -504,7 +504,7 @@ impl Controller {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mock_world::SharedWorld;
+    use crate::device_state::SharedWorld;
 
     fn controller() -> (Controller, UartTx) {
         let cfg = StewartMockConfig::new([480.0; 6], 400.0, 560.0);

@@ -1,7 +1,7 @@
 //! Simulated ToF sensors on a PTY: Benewake 9-byte frames or ASCII millimetre lines at the sensor's
 //! rate, ranges from the shared world with noise, dropouts, outliers, and injected faults. No paper equations.
 
-use crate::mock_world::{MockClock, MockWorld};
+use crate::device_state::{MockClock, MockWorld};
 use crate::pty::{Pty, UartTx};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -594,7 +594,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("crhf-tof-replug-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let link = dir.join("tof1");
-        let world = crate::mock_world::SharedWorld::with_ranges([Some(1.5), None, None, None]);
+        let world = crate::device_state::SharedWorld::with_ranges([Some(1.5), None, None, None]);
         let mock = TofMock::spawn_at(
             TofMockConfig::benewake(1),
             world,

@@ -29,13 +29,13 @@
 //! }
 //! ```
 
+use crate::range_model::{
+    mix, paper_rig, SensorMount, TofNoise, TofReading, TofSim, TofSimError, PAPER_RIG_COLOURS,
+};
 use crate::render::{RenderError, RenderOptions, Renderer};
 use crate::scene::{
     named_colour, Colour, Pad, PadFloor, PlanarTexture, SceneError, TagBoard, TagBoardColours,
     FLOOR_GRAY,
-};
-use crate::tof_sim::{
-    mix, paper_rig, SensorMount, TofNoise, TofReading, TofSim, TofSimError, PAPER_RIG_COLOURS,
 };
 use crhf_estimator::pose::from_euler_rpy;
 use crhf_estimator::{CameraModel, Image, Pose};

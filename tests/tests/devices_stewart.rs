@@ -10,7 +10,7 @@ use crhf_devices::{
     DeviceErrorKind, DriverFault, MonotonicClock, PlatformController, PlatformFeedback,
     SharedClock, StewartDriver, StewartDriverConfig,
 };
-use crhf_hw_mocks::mock_world::{MockClock, SharedWorld};
+use crhf_hw_mocks::device_state::{MockClock, SharedWorld};
 use crhf_hw_mocks::stewart_mock::{MockState, StewartFault, StewartMock, StewartMockConfig};
 use crhf_platform::motion::Profile;
 use crhf_platform::stewart::{PlatformPose, Pose6, Stewart, StewartConfig};

@@ -8,7 +8,7 @@ use crhf_devices::{
     DeviceErrorKind, MonotonicClock, RangeReading, RangeStatus, SharedClock, TofConfig,
     TofCounters, TofDriver, TofProtocol,
 };
-use crhf_hw_mocks::mock_world::{MockClock, SharedWorld};
+use crhf_hw_mocks::device_state::{MockClock, SharedWorld};
 use crhf_hw_mocks::tof_mock::{TofFault, TofMock, TofMockConfig, TofMockStats};
 use std::sync::Arc;
 use std::time::Duration;

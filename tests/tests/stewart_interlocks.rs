@@ -11,7 +11,7 @@ use crhf_bridge::address::Address;
 use crhf_devices::fly::{fly, FlightLog};
 use crhf_devices::sim::stewart_mock_config;
 use crhf_devices::{MonotonicClock, SharedClock, StewartDriver, StewartDriverConfig};
-use crhf_hw_mocks::mock_world::{MockClock, SharedWorld};
+use crhf_hw_mocks::device_state::{MockClock, SharedWorld};
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock, StewartMockStats};
 use crhf_platform::motion::Profile;
 use crhf_platform::stewart::{Actuator, Axis, Pose6, Stewart, StewartConfig};

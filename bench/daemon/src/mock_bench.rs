@@ -17,7 +17,7 @@ use crhf_devices::{
 };
 use crhf_estimator::frame::TagSpec;
 use crhf_hw_mocks::autopilot_mock::{AutopilotKind, AutopilotMock, AutopilotMockConfig};
-use crhf_hw_mocks::mock_world::{MockClock, MockWorld};
+use crhf_hw_mocks::device_state::{MockClock, MockWorld};
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock};
 use crhf_hw_mocks::tof_mock::{TofFault, TofMock, TofMockConfig, TofWire};
 use crhf_hw_mocks::world::{RisingCamera, TagConfig, World};

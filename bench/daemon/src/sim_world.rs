@@ -2,7 +2,7 @@
 //! draws it, the ToF mocks range it — so frames, ranges and FK truth agree. No paper equations.
 
 use crhf_estimator::Pose;
-use crhf_hw_mocks::mock_world::{PoseArray, PoseWorld};
+use crhf_hw_mocks::device_state::{PoseArray, PoseWorld};
 use crhf_hw_mocks::world::{DeckMotion, World};
 use crhf_platform::stewart::Pose6;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};

@@ -7,7 +7,7 @@ use super::{
 };
 use crate::benewake::DistanceUnit;
 use crhf_bridge::address::Address;
-use crhf_hw_mocks::mock_world::{MockClock, MockWorld, PoseWorld, SharedWorld};
+use crhf_hw_mocks::device_state::{MockClock, MockWorld, PoseWorld, SharedWorld};
 use crhf_hw_mocks::stewart_mock::{StewartMock, StewartMockConfig};
 use crhf_hw_mocks::tof_mock::{TofMock, TofMockConfig, TofWire};
 use crhf_platform::stewart::geometry::Actuator;

@@ -345,7 +345,7 @@ pub fn flight(
     let cfg = scene.world_config()?;
     let tag = TagConfig::default();
     let world = World::flight(&cfg, &tag, motion).context("building the flight scene")?;
-    let colours: Vec<&str> = crhf_hw_mocks::tof_sim::PAPER_RIG_COLOURS.to_vec();
+    let colours: Vec<&str> = crhf_hw_mocks::range_model::PAPER_RIG_COLOURS.to_vec();
     let meta = meta_for(&world, RunKind::Flight, Some(&tag), &colours, description);
     write_world_run(out, &world, &meta, scene.rate, scene.tof_rate, duration_s)
 }

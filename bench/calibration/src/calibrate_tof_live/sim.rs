@@ -79,7 +79,7 @@ pub async fn guided_on_mocks(
     cfg: &LiveCalibConfig,
 ) -> anyhow::Result<LiveOutcome> {
     use crhf_daemon::sim_world::{PlatformTrack, SimWorld, SimWorldRef};
-    use crhf_hw_mocks::mock_world::{MockClock, MockWorld};
+    use crhf_hw_mocks::device_state::{MockClock, MockWorld};
     let epoch = std::time::Instant::now();
     let clock: SharedClock = Arc::new(crhf_devices::MonotonicClock::since(epoch));
     let wcfg = args.scene.world_config()?;
