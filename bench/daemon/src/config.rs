@@ -514,11 +514,26 @@ dir = "runs/x"
         assert_eq!(c.record.frames_every, 1);
     }
 
+    /// The sections docs/bench.toml carries for `crhf-calibration` (its `SECTIONS`; this crate
+    /// cannot name that one, which sits above it).
+    const CALIBRATION_SECTIONS: &[&str] = &["validate", "calibrate_tof"];
+
     #[test]
     fn docs_example_is_valid() {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/bench.toml");
-        let text = std::fs::read_to_string(&p).unwrap();
-        load(&text).unwrap();
+        DaemonConfig::load_beside(&p, CALIBRATION_SECTIONS).unwrap();
+        let e = DaemonConfig::load(&p).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("calibrate_tof"), "{e}");
+        assert!(e.line.is_some(), "the unknown section's line is named: {e}");
+    }
+
+    #[test]
+    fn an_unknown_top_level_key_is_refused_with_its_line() {
+        let e = load(&format!("{GOOD}\n[valdiate]\nmethod = \"crhf\"\n")).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("valdiate"), "{e}");
+        let line = GOOD.lines().count() + 2;
+        assert_eq!(e.line, Some(line), "{e}");
+        assert!(e.to_string().contains("unknown key"), "{e}");
     }
 
     #[test]
