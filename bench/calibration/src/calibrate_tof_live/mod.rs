@@ -1,42 +1,40 @@
 //! `crhf calibrate tof --live`: the guided ToF–camera calibration on live devices. Per frame it
 //! segments the four pads (eq. 11–16), tracks coverage of the distance range and stillness, and
 //! captures a sample (the frame and the ranges around it) whenever the rig has moved a step and
-//! holds still; it records the run (SPEC §5) and fits it with the offline code path (eq. 36–45).
+//! holds still; it records the run directory (docs/calibration.md, "Live, guided") and fits it
+//! with the offline code path (eq. 36–45).
+//!
+//! Here: the `[calibrate_tof]` config, the rig traits, the session's inputs and outputs, and
+//! `run_live`. Submodules: `coverage` (distance bins, stillness), `session` (the capture loop and
+//! the fit), `screen` (the terminal block and the guidance), `checks` (judging and writing the
+//! result), `platform` (`--use-platform` heave steps), `sim` (the session on the mocked bench).
 
-use crate::calibrate_tof::{
-    fit_tables, miss_reason, pad_specs, segment_frame, PadOverrides, TofCalibCli,
-};
+use crate::calibrate_tof::{PadOverrides, TofCalibCli};
 use anyhow::Context;
 use crhf_daemon::config::DaemonConfig;
-use crhf_daemon::pipeline::q6;
-use crhf_devices::{
-    CapturedFrame, DeviceError, FrameSource, RangeSource, RangeStatus, SharedClock,
-};
-use crhf_estimator::align::RangeAligner;
-use crhf_estimator::segment::{PadFound, PadMiss, PadSpec};
-use crhf_estimator::tof::{TofSample, TofTable};
+use crhf_devices::{DeviceError, FrameSource, RangeSource, SharedClock};
 use crhf_estimator::CameraModel;
-use crhf_runs::calib::{CalibFile, Provenance};
+use crhf_runs::calib::CalibFile;
 use crhf_runs::rundir::{
-    CameraSection, RangeRow, RigSection, RunDirError, RunDirWriter, RunKind, RunSection, RunToml,
-    TagSection,
+    CameraSection, RigSection, RunDirError, RunKind, RunSection, RunToml, TagSection,
 };
 use serde::Deserialize;
-use std::collections::VecDeque;
-use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
-use tokio::sync::watch;
 
+mod checks;
+mod coverage;
 mod platform;
+mod screen;
+mod session;
 mod sim;
 
-use platform::open_platform_heave;
-pub use platform::StewartHeave;
-pub use sim::{
-    guided_on_mocks, load_live_config, sim_steps_1_2, SimLiveArgs, SimRigMover, SIM_RIG_START_M,
-};
+use checks::{finish, max_table_difference_px};
+use coverage::Coverage;
+use platform::{open_platform_heave, StewartHeave};
+use screen::Screen;
+use session::run_session;
+pub use sim::{sim_steps_1_2, SimLiveArgs};
 
 /// `[calibrate_tof]` of bench.toml: what the guided live calibration must cover, and when the
 /// rig counts as still.
@@ -127,7 +125,7 @@ impl LiveCalibConfig {
 
 /// Something that moves the camera rig when asked (a lift, a simulated rig); `None` on a bench
 /// where a person moves it by following the instructions.
-pub trait RigMover: Send {
+pub(crate) trait RigMover: Send {
     /// What it is, for the provenance and the screen.
     fn name(&self) -> &str;
     /// Start moving so that the sensors read about `distance_m`; returns at once.
@@ -135,7 +133,7 @@ pub trait RigMover: Send {
 }
 
 /// Fine heave steps between rig moves (`--use-platform`): the Stewart platform under the pads.
-pub trait HeaveStepper: Send {
+pub(crate) trait HeaveStepper: Send {
     /// What it is.
     fn name(&self) -> &str;
     /// Start moving the platform top to `heave_m` above home (positive = towards the camera).
@@ -143,261 +141,8 @@ pub trait HeaveStepper: Send {
         -> futures::future::BoxFuture<'_, Result<(), DeviceError>>;
 }
 
-/// The coverage of the distance range: bins of `step_m`, `per_bin` samples needed in each.
-#[derive(Debug, Clone)]
-pub struct Coverage {
-    near: f64,
-    far: f64,
-    step: f64,
-    per_bin: usize,
-    samples: Vec<f64>,
-}
-
-impl Coverage {
-    /// Empty coverage for `cfg`.
-    pub fn new(cfg: &LiveCalibConfig) -> Self {
-        Coverage {
-            near: cfg.range_m[0],
-            far: cfg.range_m[1],
-            step: cfg.step_m,
-            per_bin: cfg.samples_per_bin,
-            samples: Vec::new(),
-        }
-    }
-
-    /// Number of bins.
-    pub fn bins(&self) -> usize {
-        (((self.far - self.near) / self.step) - 1e-9)
-            .ceil()
-            .max(1.0) as usize
-    }
-
-    /// The bin holding `d`, if it is in range.
-    pub fn bin_of(&self, d: f64) -> Option<usize> {
-        if !(d >= self.near && d <= self.far) {
-            return None;
-        }
-        Some((((d - self.near) / self.step) as usize).min(self.bins() - 1))
-    }
-
-    /// Samples per bin.
-    pub fn counts(&self) -> Vec<usize> {
-        let mut c = vec![0; self.bins()];
-        for &d in &self.samples {
-            if let Some(b) = self.bin_of(d) {
-                c[b] += 1;
-            }
-        }
-        c
-    }
-
-    /// Every bin has its samples.
-    pub fn complete(&self) -> bool {
-        self.counts().iter().all(|&c| c >= self.per_bin)
-    }
-
-    /// The guided step between samples, metres.
-    pub fn capture_step(&self) -> f64 {
-        self.step / self.per_bin as f64
-    }
-
-    /// Samples taken.
-    pub fn len(&self) -> usize {
-        self.samples.len()
-    }
-
-    /// No sample yet.
-    pub fn is_empty(&self) -> bool {
-        self.samples.is_empty()
-    }
-
-    /// Samples needed in all.
-    pub fn needed(&self) -> usize {
-        self.bins() * self.per_bin
-    }
-
-    fn far_from_samples(&self, d: f64) -> bool {
-        let min_gap = 0.5 * self.capture_step();
-        self.samples.iter().all(|s| (s - d).abs() >= min_gap)
-    }
-
-    /// A sample at `d` would add coverage: in range, its bin not full, at least half a capture
-    /// step from every earlier sample (the distances have moved).
-    pub fn accepts(&self, d: f64) -> bool {
-        match self.bin_of(d) {
-            Some(b) => self.counts()[b] < self.per_bin && self.far_from_samples(d),
-            None => false,
-        }
-    }
-
-    /// Record a sample at `d`.
-    pub fn add(&mut self, d: f64) {
-        self.samples.push(d);
-    }
-
-    /// Where to go next from `current`: the nearest open slot (slot centres every capture step).
-    pub fn next_target(&self, current: f64) -> Option<f64> {
-        let cs = self.capture_step();
-        let counts = self.counts();
-        let n = self.bins() * self.per_bin;
-        (0..n)
-            .map(|j| (self.near + (j as f64 + 0.5) * cs).min(self.far))
-            .filter(|&d| {
-                self.bin_of(d).is_some_and(|b| counts[b] < self.per_bin) && self.far_from_samples(d)
-            })
-            .min_by(|a, b| (a - current).abs().total_cmp(&(b - current).abs()))
-    }
-
-    /// `[##::....] 0.30–2.00 m`: `#` a full bin, `:` a started one, `.` an empty one.
-    pub fn bar(&self) -> String {
-        let bar: String = self
-            .counts()
-            .iter()
-            .map(|&c| {
-                if c >= self.per_bin {
-                    '#'
-                } else if c > 0 {
-                    ':'
-                } else {
-                    '.'
-                }
-            })
-            .collect();
-        format!("[{bar}] {:.2}–{:.2} m", self.near, self.far)
-    }
-}
-
-/// Per-sensor recent history, for the stillness test.
-#[derive(Debug, Default, Clone)]
-struct SensorHistory {
-    ranges: VecDeque<(f64, Option<f64>)>,
-    centroids: VecDeque<(f64, f64, f64)>,
-}
-
-fn p2p(it: impl Iterator<Item = f64>) -> f64 {
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for v in it {
-        lo = lo.min(v);
-        hi = hi.max(v);
-    }
-    if hi >= lo {
-        hi - lo
-    } else {
-        f64::INFINITY
-    }
-}
-
-impl SensorHistory {
-    fn push_range(&mut self, t: f64, d: Option<f64>, window: f64) {
-        self.ranges.push_back((t, d));
-        while self.ranges.front().is_some_and(|r| r.0 < t - window) {
-            self.ranges.pop_front();
-        }
-    }
-
-    fn push_centroid(&mut self, t: f64, c: Option<(f64, f64)>, window: f64) {
-        match c {
-            Some((u, v)) => self.centroids.push_back((t, u, v)),
-            // A miss breaks stillness: the pad must be seen throughout the window.
-            None => self.centroids.clear(),
-        }
-        while self.centroids.front().is_some_and(|r| r.0 < t - window) {
-            self.centroids.pop_front();
-        }
-    }
-
-    /// Still over the window ending at `t`: valid ranges and centroids spanning most of it,
-    /// within the peak-to-peak limits.
-    fn still(&self, t: f64, cfg: &LiveCalibConfig) -> bool {
-        let span = 0.8 * cfg.still_window_s;
-        let ranges_ok = self.ranges.len() >= 3
-            && self.ranges.iter().all(|r| r.1.is_some())
-            && self.ranges.front().is_some_and(|r| t - r.0 >= span)
-            && p2p(self.ranges.iter().filter_map(|r| r.1)) <= cfg.still_range_m;
-        let pads_ok = self.centroids.len() >= 2
-            && self.centroids.front().is_some_and(|c| t - c.0 >= span)
-            && p2p(self.centroids.iter().map(|c| c.1)) <= cfg.still_px
-            && p2p(self.centroids.iter().map(|c| c.2)) <= cfg.still_px;
-        ranges_ok && pads_ok
-    }
-
-    fn latest_d(&self) -> Option<f64> {
-        self.ranges.back().and_then(|r| r.1)
-    }
-}
-
-/// What the session knows about one sensor right now.
-#[derive(Debug, Clone, Default)]
-struct SensorStatus {
-    pad: Option<Result<PadFound, PadMiss>>,
-    still: bool,
-    lost: bool,
-}
-
-/// The guided session's terminal block: redrawn in place on a TTY (ANSI cursor moves), plain
-/// log lines otherwise (only when the instruction or the sample count changes).
-pub struct Screen {
-    tty: bool,
-    drawn: usize,
-    last_key: String,
-}
-
-impl Default for Screen {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Screen {
-    /// On stderr; ANSI redraws when it is a terminal.
-    pub fn new() -> Self {
-        Screen {
-            tty: std::io::stderr().is_terminal(),
-            drawn: 0,
-            last_key: String::new(),
-        }
-    }
-
-    /// Show the block. `key` is what must change for a non-terminal to print it again.
-    pub fn show(&mut self, lines: &[String], key: &str) {
-        let mut err = std::io::stderr().lock();
-        if self.tty {
-            let mut s = String::new();
-            if self.drawn > 0 {
-                s.push_str(&format!("\x1b[{}F", self.drawn));
-            }
-            for l in lines {
-                s.push_str("\x1b[2K");
-                s.push_str(l);
-                s.push('\n');
-            }
-            s.push_str("\x1b[J");
-            let _ = err.write_all(s.as_bytes());
-            self.drawn = lines.len();
-        } else if key != self.last_key {
-            // Plain log lines: the coverage and the instruction (the last two lines).
-            for l in &lines[lines.len().saturating_sub(2)..] {
-                let _ = writeln!(err, "{}", l.trim_start());
-            }
-        }
-        let _ = err.flush();
-        self.last_key = key.to_string();
-    }
-
-    /// A line that stays (above the block on a terminal).
-    pub fn event(&mut self, line: &str) {
-        let mut err = std::io::stderr().lock();
-        if self.tty && self.drawn > 0 {
-            let _ = write!(err, "\x1b[{}F\x1b[J", self.drawn);
-            self.drawn = 0;
-        }
-        let _ = writeln!(err, "{line}");
-        let _ = err.flush();
-    }
-}
-
 /// What the guided session needs besides the devices.
-pub struct LiveSetup {
+pub(crate) struct LiveSetup {
     /// Intrinsics used for segmentation (undistorted hulls) and the fit.
     pub camera: CameraModel,
     /// Where the intrinsics came from.
@@ -419,7 +164,7 @@ pub struct LiveSetup {
 }
 
 /// The devices of a session.
-pub struct LiveDevices {
+pub(crate) struct LiveDevices {
     /// The camera.
     pub frames: Box<dyn FrameSource>,
     /// ToF sensors (sensor number, source).
@@ -432,7 +177,7 @@ pub struct LiveDevices {
 
 /// What the session produced.
 #[derive(Debug, Clone)]
-pub struct LiveOutcome {
+pub(crate) struct LiveOutcome {
     /// The calibration (not yet written).
     pub calib: CalibFile,
     /// The recorded run directory.
@@ -445,40 +190,8 @@ pub struct LiveOutcome {
     pub ranges: u64,
 }
 
-/// A captured sample: the frame number and time, and each pad's centroid.
-#[derive(Debug, Clone)]
-struct Captured {
-    t_s: f64,
-    pads: Vec<(f64, f64)>,
-}
-
-enum RangeMsg {
-    Reading(crhf_devices::RangeReading),
-    Lost(u8, String),
-}
-
-fn guidance(current: Option<f64>, target: Option<f64>, tol: f64) -> (String, bool) {
-    match (current, target) {
-        (_, None) => ("coverage complete — fitting".into(), true),
-        (None, Some(t)) => (
-            format!("waiting for ranges from every sensor (then move to ~{t:.2} m)"),
-            false,
-        ),
-        (Some(c), Some(t)) => {
-            let diff = t - c;
-            if diff.abs() <= tol {
-                (format!("hold the rig still at ~{t:.2} m"), true)
-            } else {
-                let cm = (diff.abs() * 100.0).round().max(1.0);
-                let verb = if diff > 0.0 { "raise" } else { "lower" };
-                (format!("{verb} the rig ~{cm:.0} cm (to ~{t:.2} m)"), false)
-            }
-        }
-    }
-}
-
 /// The run.toml of a guided session.
-pub fn live_run_meta(setup: &LiveSetup) -> RunToml {
+fn live_run_meta(setup: &LiveSetup) -> RunToml {
     RunToml {
         camera: CameraSection::from_model(&setup.camera),
         tag: setup.tag.clone(),
@@ -492,389 +205,10 @@ pub fn live_run_meta(setup: &LiveSetup) -> RunToml {
     }
 }
 
-/// Run the guided session until coverage is complete (or Ctrl-C / timeout), then fit.
-pub async fn run_session(
-    devices: LiveDevices,
-    setup: &LiveSetup,
-    cfg: &LiveCalibConfig,
-    clock: SharedClock,
-    screen: &mut Screen,
-    mut stop: watch::Receiver<bool>,
-) -> anyhow::Result<LiveOutcome> {
-    let cam = setup.camera;
-    let specs: Arc<Vec<(String, PadSpec)>> = Arc::new(pad_specs(
-        &setup.rig,
-        &cam,
-        &setup.pads,
-        cfg.min_area_px,
-        &setup.rig_file,
-    )?);
-    let n = specs.len();
-    let mut writer = RunDirWriter::create(&setup.run_dir, &live_run_meta(setup), true, false)?;
-
-    let (rtx, mut rrx) = tokio::sync::mpsc::unbounded_channel::<RangeMsg>();
-    let mut tasks = Vec::new();
-    for (sensor, mut src) in devices.tof {
-        let rtx = rtx.clone();
-        tasks.push(tokio::spawn(async move {
-            loop {
-                match src.next_reading().await {
-                    Ok(r) => {
-                        if rtx.send(RangeMsg::Reading(r)).is_err() {
-                            break;
-                        }
-                    }
-                    Err(e) => {
-                        let _ = rtx.send(RangeMsg::Lost(sensor, e.to_string()));
-                        break;
-                    }
-                }
-            }
-        }));
-    }
-    drop(rtx);
-    let (ftx, mut frx) = tokio::sync::mpsc::channel::<Result<CapturedFrame, DeviceError>>(2);
-    {
-        let mut frames = devices.frames;
-        tasks.push(tokio::spawn(async move {
-            loop {
-                let r = frames.next_frame().await;
-                let failed = r.is_err();
-                if let Err(e) = &r {
-                    if e.kind() == crhf_devices::DeviceErrorKind::Disconnected
-                        && frames.device().starts_with("replay:")
-                    {
-                        // A replayed camera has run out of frames: the session ends with it.
-                        tracing::warn!("camera: {e}");
-                        break;
-                    }
-                }
-                // The camera does not wait for us: a frame that finds the queue full is dropped.
-                match ftx.try_send(r) {
-                    Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => break,
-                    _ if failed => tokio::time::sleep(Duration::from_millis(100)).await,
-                    _ => {}
-                }
-            }
-        }));
-    }
-
-    let mut mover = devices.mover;
-    let mut heave = devices.heave;
-    let mut aligner = RangeAligner::new(n, cfg.range_window_s);
-    let mut hist = vec![SensorHistory::default(); n];
-    let mut status = vec![SensorStatus::default(); n];
-    let mut coverage = Coverage::new(cfg);
-    let mut captured: Vec<Captured> = Vec::new();
-    let mut ranges_written = 0u64;
-    let mut frame_no = 0u64;
-    let mut last_asked: Option<f64> = None;
-    // Where the rig was last sent (or told to go), platform heave aside.
-    let mut rig_at: Option<f64> = None;
-    let mut heave_now = 0.0f64;
-    let mut finishing_at: Option<f64> = None;
-    let t_start = clock.now_s();
-    let mut last_draw = f64::NEG_INFINITY;
-    let mut tick = tokio::time::interval(Duration::from_millis(200));
-    let tol = 0.25 * coverage.capture_step();
-    screen.event(&format!(
-        "guided ToF calibration: {} bins of {:.0} cm over {:.2}–{:.2} m, {} sample(s) each; rig mover: {}",
-        coverage.bins(),
-        cfg.step_m * 100.0,
-        cfg.range_m[0],
-        cfg.range_m[1],
-        cfg.samples_per_bin,
-        mover.as_ref().map_or("none (move the rig by hand as told)", |m| m.name())
-    ));
-    let result: anyhow::Result<()> = loop {
-        let now = clock.now_s();
-        if let Some(end) = finishing_at {
-            if now >= end {
-                break Ok(());
-            }
-        }
-        if now - t_start > cfg.timeout_s {
-            break Err(anyhow::anyhow!(
-                "timed out after {:.0} s (calibrate_tof.timeout_s) with {}/{} samples, coverage {}",
-                cfg.timeout_s,
-                coverage.len(),
-                coverage.needed(),
-                coverage.bar()
-            ));
-        }
-        let frame = tokio::select! {
-            biased;
-            _ = stop.changed() => break Err(anyhow::anyhow!(
-                "interrupted with {}/{} samples; the run so far is in {}",
-                coverage.len(), coverage.needed(), setup.run_dir.display()
-            )),
-            m = rrx.recv() => {
-                match m {
-                    Some(RangeMsg::Reading(r)) => {
-                        let idx = (r.sensor as usize).wrapping_sub(1);
-                        if idx < n {
-                            let t = q6(r.t_s);
-                            let d = if r.status == RangeStatus::Valid { r.distance_m.map(q6) } else { None };
-                            aligner.push(idx, t, d);
-                            hist[idx].push_range(t, d, cfg.still_window_s);
-                            writer.range(&RangeRow { t_s: t, sensor: r.sensor, d_m: d, strength: r.strength.map(f64::from) })?;
-                            ranges_written += 1;
-                        }
-                    }
-                    Some(RangeMsg::Lost(s, e)) => {
-                        if let Some(st) = status.get_mut((s as usize).wrapping_sub(1)) {
-                            st.lost = true;
-                        }
-                        break Err(anyhow::anyhow!("ToF sensor {s} lost: {e}; every sensor is needed to calibrate"));
-                    }
-                    None => break Err(anyhow::anyhow!("every ToF sensor stopped")),
-                }
-                None
-            }
-            f = frx.recv() => match f {
-                Some(Ok(f)) => Some(f),
-                Some(Err(e)) => {
-                    tracing::warn!("camera: {e}");
-                    None
-                }
-                None => break Err(anyhow::anyhow!(
-                    "the camera stopped with {}/{} samples, coverage {}; the run so far is in {}",
-                    coverage.len(), coverage.needed(), coverage.bar(), setup.run_dir.display()
-                )),
-            },
-            _ = tick.tick() => None,
-        };
-        if let Some(f) = frame {
-            let t = q6(f.t_s);
-            frame_no += 1;
-            if (f.image.width, f.image.height) != (cam.width, cam.height) {
-                break Err(anyhow::anyhow!(
-                    "camera gives {}x{} images, the calibration's camera is {}x{}",
-                    f.image.width,
-                    f.image.height,
-                    cam.width,
-                    cam.height
-                ));
-            }
-            let sp = specs.clone();
-            let (img, pads) = tokio::task::spawn_blocking(move || {
-                let pads = segment_frame(&f.image, &sp, &cam);
-                (f.image, pads)
-            })
-            .await
-            .context("pad segmentation")?;
-            for (k, p) in pads.into_iter().enumerate() {
-                hist[k].push_centroid(
-                    t,
-                    p.as_ref().ok().map(|p| (p.centroid.x, p.centroid.y)),
-                    cfg.still_window_s,
-                );
-                status[k].still = hist[k].still(t, cfg);
-                status[k].pad = Some(p);
-            }
-            let all_found = status.iter().all(|s| matches!(s.pad, Some(Ok(_))));
-            let ds: Vec<Option<f64>> = hist.iter().map(|h| h.latest_d()).collect();
-            let mean_d = ds
-                .iter()
-                .copied()
-                .collect::<Option<Vec<f64>>>()
-                .map(|v| v.iter().sum::<f64>() / v.len() as f64);
-            if finishing_at.is_none()
-                && all_found
-                && status.iter().all(|s| s.still)
-                && mean_d.is_some_and(|d| coverage.accepts(d))
-            {
-                let d = mean_d.unwrap_or_default();
-                writer.frame(frame_no, t, &img)?;
-                let pads = status
-                    .iter()
-                    .filter_map(|s| match &s.pad {
-                        Some(Ok(p)) => Some((p.centroid.x, p.centroid.y)),
-                        _ => None,
-                    })
-                    .collect();
-                captured.push(Captured { t_s: t, pads });
-                coverage.add(d);
-                screen.event(&format!(
-                    "  sample {:>3}/{} at {d:.3} m (frame {frame_no}, t {t:.2} s)",
-                    coverage.len(),
-                    coverage.needed()
-                ));
-                if coverage.complete() {
-                    // Keep reading until the ranges after the last frame are in.
-                    finishing_at = Some(clock.now_s() + cfg.range_window_s + 0.15);
-                }
-            }
-            let target = coverage.next_target(mean_d.unwrap_or(cfg.range_m[0]));
-            if let Some(tg) = target.filter(|&tg| last_asked.is_none_or(|a| (a - tg).abs() > 1e-9))
-            {
-                last_asked = Some(tg);
-                match (rig_at, heave.as_mut()) {
-                    // A fine step within the bin the rig is in: heave the platform instead
-                    // (up, towards the camera, shortens the distances).
-                    (Some(r), Some(h)) if coverage.bin_of(r) == coverage.bin_of(tg) => {
-                        heave_now = r - tg;
-                        h.heave_to(heave_now).await?;
-                        screen.event(&format!(
-                            "  {}: heave {:+.3} m for ~{tg:.3} m",
-                            h.name(),
-                            heave_now
-                        ));
-                    }
-                    _ => {
-                        if heave_now != 0.0 {
-                            if let Some(h) = heave.as_mut() {
-                                heave_now = 0.0;
-                                h.heave_to(0.0).await?;
-                            }
-                        }
-                        if let Some(m) = mover.as_mut() {
-                            m.move_to(tg)?;
-                            screen.event(&format!("  {}: moving the rig to ~{tg:.3} m", m.name()));
-                        }
-                        rig_at = Some(tg);
-                    }
-                }
-            }
-            if now - last_draw >= 0.1 || finishing_at.is_some() {
-                last_draw = now;
-                let (lines, key) = draw(
-                    &specs,
-                    &status,
-                    &ds,
-                    &coverage,
-                    mean_d,
-                    target,
-                    tol,
-                    now - t_start,
-                );
-                screen.show(&lines, &key);
-            }
-        }
-    };
-    for t in &tasks {
-        t.abort();
-    }
-    writer.flush()?;
-    if let Some(h) = heave.as_mut() {
-        if heave_now != 0.0 {
-            let _ = h.heave_to(0.0).await;
-        }
-    }
-    result?;
-    let elapsed_s = clock.now_s() - t_start;
-
-    // The fit: every captured frame's centroids with the ranges aligned at its time, exactly as
-    // `crhf calibrate tof` of the recorded run does it.
-    let mut samples: Vec<Vec<TofSample>> = vec![Vec::new(); n];
-    let mut found = vec![0usize; n];
-    for c in &captured {
-        for (k, &(u, v)) in c.pads.iter().enumerate() {
-            if let Some(d) = aligner.at(k, c.t_s) {
-                found[k] += 1;
-                samples[k].push(TofSample {
-                    d_m: d,
-                    u_px: u,
-                    v_px: v,
-                });
-            }
-        }
-    }
-    let rig = crhf_runs::calib::rig_sensors(&setup.rig);
-    let (entries, tof_intrinsics) = fit_tables(&specs, &rig, &cam, &samples, &found)?;
-    let calib = CalibFile {
-        camera: CameraSection::from_model(&cam),
-        tag: setup.tag.clone(),
-        rig: setup.rig.clone(),
-        tof: entries,
-        tof_intrinsics,
-        provenance: Provenance {
-            run: setup.run_dir.display().to_string(),
-            intrinsics_from: setup.intrinsics_from.clone(),
-            tool: format!("crhf {}", env!("CARGO_PKG_VERSION")),
-            written_unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0),
-            frames: captured.len(),
-            mode: "guided live".into(),
-            devices: setup.devices.clone(),
-            samples: Some(captured.len()),
-            session_s: Some((elapsed_s * 10.0).round() / 10.0),
-        },
-    };
-    Ok(LiveOutcome {
-        calib,
-        run_dir: setup.run_dir.clone(),
-        samples: captured.len(),
-        elapsed_s,
-        ranges: ranges_written,
-    })
-}
-
-#[allow(clippy::too_many_arguments)]
-fn draw(
-    specs: &[(String, PadSpec)],
-    status: &[SensorStatus],
-    ds: &[Option<f64>],
-    coverage: &Coverage,
-    mean_d: Option<f64>,
-    target: Option<f64>,
-    tol: f64,
-    elapsed_s: f64,
-) -> (Vec<String>, String) {
-    let mut lines = vec![format!(
-        "ToF calibration: {}/{} samples, {:.0} s",
-        coverage.len(),
-        coverage.needed(),
-        elapsed_s
-    )];
-    let mut missing = None;
-    for (k, ((color, _), st)) in specs.iter().zip(status).enumerate() {
-        let d = ds[k].map_or("  no range".into(), |d| format!("d {d:.3} m"));
-        let pad = match &st.pad {
-            Some(Ok(p)) => format!("pad found  ({:6.1}, {:6.1}) px", p.centroid.x, p.centroid.y),
-            Some(Err(m)) => {
-                missing.get_or_insert((k + 1, miss_reason(m)));
-                format!("no pad: {:<24}", miss_reason(m))
-            }
-            None => format!("{:<34}", "no frame yet"),
-        };
-        let still = if st.lost {
-            "LOST"
-        } else if st.still {
-            "still"
-        } else {
-            "moving"
-        };
-        lines.push(format!(
-            "  sensor {} {:<7} {pad}  {d}  {still}",
-            k + 1,
-            color
-        ));
-    }
-    lines.push(format!(
-        "  coverage {}   now {}",
-        coverage.bar(),
-        mean_d.map_or("—".into(), |d| format!("{d:.2} m"))
-    ));
-    let (mut next, at_target) = guidance(mean_d, target, tol);
-    if at_target && target.is_some() {
-        if let Some((s, why)) = missing {
-            next = format!("sensor {s}: pad not found ({why}) — check its pad and the lighting");
-        } else if status.iter().any(|s| !s.still) {
-            next = format!("{next} (settling)");
-        }
-    }
-    lines.push(format!("  next: {next}"));
-    let key = format!("{} {next}", coverage.len());
-    (lines, key)
-}
-
 /// Where a live session records: `RUN` if given, else the config's `[record] dir` (with
 /// `{time}`), else `tof-calibration-{time}` beside the config. An existing non-empty directory
 /// is refused (a recording is never overwritten).
-pub fn live_run_dir(
+fn live_run_dir(
     given: Option<&Path>,
     cfg: &DaemonConfig,
     config: &Path,
@@ -900,33 +234,8 @@ pub fn live_run_dir(
     Ok(dir)
 }
 
-/// Check, print and write a finished session's calib.toml to `out`; failed checks are errors
-/// (nothing is written then; the recorded run stays for an offline `crhf calibrate tof`).
-pub fn finish(o: &LiveOutcome, out: &Path, max_rmse_px: f64) -> anyhow::Result<()> {
-    crhf_runs::calib::print_summary(&o.calib);
-    println!(
-        "{} samples in {:.1} s, {} range readings; run recorded in {}",
-        o.samples,
-        o.elapsed_s,
-        o.ranges,
-        o.run_dir.display()
-    );
-    let problems = check_calibration(&o.calib, max_rmse_px);
-    if !problems.is_empty() {
-        anyhow::bail!(
-            "calibration rejected ({}); not written. Recalibrate offline with `crhf calibrate tof {}` and other --pads, or repeat the session",
-            problems.join("; "),
-            o.run_dir.display()
-        );
-    }
-    println!("checks: every table monotone, every fit RMSE ≤ {max_rmse_px} px");
-    o.calib.save(out)?;
-    println!("wrote {}", out.display());
-    Ok(())
-}
-
 /// Run `crhf calibrate tof --live --config bench.toml`.
-pub fn run_live(cli: &TofCalibCli) -> anyhow::Result<()> {
+pub(crate) fn run_live(cli: &TofCalibCli) -> anyhow::Result<()> {
     let config = cli
         .config
         .as_deref()
@@ -1032,149 +341,12 @@ pub fn run_live(cli: &TofCalibCli) -> anyhow::Result<()> {
     finish(&outcome, &out, live.max_rmse_px)
 }
 
-/// Largest difference (px) between two calibrations' tables, each sensor's PCHIP evaluated on
-/// 200 distances over the span both cover; `None` when they share no sensor.
-pub fn max_table_difference_px(a: &CalibFile, b: &CalibFile) -> Option<f64> {
-    let mut worst: Option<f64> = None;
-    for ta in &a.tof {
-        let Some(tb) = b.tof.iter().find(|t| t.sensor == ta.sensor) else {
-            continue;
-        };
-        let (Ok(x), Ok(y)) = (
-            TofTable::from_columns(ta.sensor, ta.d_m.clone(), ta.u_px.clone(), ta.v_px.clone()),
-            TofTable::from_columns(tb.sensor, tb.d_m.clone(), tb.u_px.clone(), tb.v_px.clone()),
-        ) else {
-            continue;
-        };
-        let (lo, hi) = (
-            x.domain().0.max(y.domain().0),
-            x.domain().1.min(y.domain().1),
-        );
-        if hi < lo {
-            return Some(f64::INFINITY);
-        }
-        for i in 0..200 {
-            let d = lo + (hi - lo) * i as f64 / 199.0;
-            let (pa, pb) = (x.pixel_at(d), y.pixel_at(d));
-            let e = (pa.0 - pb.0).abs().max((pa.1 - pb.1).abs());
-            worst = Some(worst.map_or(e, |w: f64| w.max(e)));
-        }
-    }
-    worst
-}
-
-/// The checks of a finished calibration: every table monotone, every fit's RMSE under the limit.
-/// Returns one line per problem (empty = good).
-pub fn check_calibration(c: &CalibFile, max_rmse_px: f64) -> Vec<String> {
-    let mut bad = Vec::new();
-    for t in &c.tof {
-        match TofTable::from_columns(t.sensor, t.d_m.clone(), t.u_px.clone(), t.v_px.clone()) {
-            Ok(tab) if tab.reversal_px() > tab.reversal_tolerance_px() => bad.push(format!(
-                "sensor {}: pixel is not monotone in distance (a {:.2} px step back)",
-                t.sensor,
-                tab.reversal_px()
-            )),
-            Ok(_) => {}
-            Err(e) => bad.push(format!("sensor {}: {e}", t.sensor)),
-        }
-        for (axis, f) in [("u", t.fit_u), ("v", t.fit_v)] {
-            match f {
-                Some(f) if f.rmse_px > max_rmse_px => bad.push(format!(
-                    "sensor {}: {axis} fit RMSE {:.3} px > {max_rmse_px} px (calibrate_tof.max_rmse_px)",
-                    t.sensor, f.rmse_px
-                )),
-                Some(_) => {}
-                None => bad.push(format!("sensor {}: no {axis} fit", t.sensor)),
-            }
-        }
-    }
-    bad
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn cfg() -> LiveCalibConfig {
         LiveCalibConfig::default()
-    }
-
-    #[test]
-    fn coverage_bins_targets_and_completion() {
-        let mut c = Coverage::new(&cfg());
-        assert_eq!(c.bins(), 17);
-        assert_eq!(c.needed(), 34);
-        assert_eq!(c.bar(), format!("[{}] 0.30–2.00 m", ".".repeat(17)));
-        // From 0.52 m the nearest open slot is 0.525 m (slots every 5 cm from 0.325 m).
-        let t = c.next_target(0.52).unwrap();
-        assert!((t - 0.525).abs() < 1e-9, "{t}");
-        assert!(c.accepts(0.52));
-        c.add(0.52);
-        assert!(!c.accepts(0.53), "too close to the last sample");
-        assert!(c.accepts(0.56));
-        assert!(c.bar().starts_with("[..:"), "{}", c.bar());
-        let t = c.next_target(0.52).unwrap();
-        assert!((t - 0.475).abs() < 1e-9 || (t - 0.575).abs() < 1e-9, "{t}");
-        c.add(0.575);
-        assert!(!c.accepts(0.59), "bin 0.5–0.6 is full");
-        assert!(c.bar().starts_with("[..#"), "{}", c.bar());
-        assert!(!c.accepts(0.29) && !c.accepts(2.01));
-        // Filling every slot completes it, and then there is nowhere to go.
-        let mut d = 0.325;
-        while let Some(t) = c.next_target(d) {
-            c.add(t);
-            d = t;
-        }
-        assert!(c.complete(), "{}", c.bar());
-        assert_eq!(c.bar(), format!("[{}] 0.30–2.00 m", "#".repeat(17)));
-    }
-
-    #[test]
-    fn stillness_needs_the_whole_window_within_limits() {
-        let cfg = cfg();
-        let mut h = SensorHistory::default();
-        for k in 0..40 {
-            let t = k as f64 * 0.01;
-            h.push_range(t, Some(1.0 + 0.001 * (k % 3) as f64), cfg.still_window_s);
-            if k % 5 == 0 {
-                h.push_centroid(
-                    t,
-                    Some((100.0, 200.0 + 0.1 * (k % 2) as f64)),
-                    cfg.still_window_s,
-                );
-            }
-        }
-        assert!(h.still(0.39, &cfg));
-        // A jump in range, a jump in centroid, a missed pad: not still.
-        let mut j = h.clone();
-        j.push_range(0.4, Some(1.05), cfg.still_window_s);
-        assert!(!j.still(0.4, &cfg));
-        let mut j = h.clone();
-        j.push_centroid(0.4, Some((103.0, 200.0)), cfg.still_window_s);
-        assert!(!j.still(0.4, &cfg));
-        let mut j = h.clone();
-        j.push_centroid(0.4, None, cfg.still_window_s);
-        assert!(!j.still(0.4, &cfg));
-        // Too short a history.
-        let mut s = SensorHistory::default();
-        s.push_range(0.0, Some(1.0), 0.3);
-        s.push_range(0.05, Some(1.0), 0.3);
-        s.push_range(0.1, Some(1.0), 0.3);
-        s.push_centroid(0.0, Some((1.0, 1.0)), 0.3);
-        s.push_centroid(0.1, Some((1.0, 1.0)), 0.3);
-        assert!(!s.still(0.1, &cfg));
-    }
-
-    #[test]
-    fn guidance_says_which_way_and_how_far() {
-        let (g, at) = guidance(Some(0.50), Some(0.60), 0.0125);
-        assert_eq!(g, "raise the rig ~10 cm (to ~0.60 m)");
-        assert!(!at);
-        let (g, _) = guidance(Some(1.00), Some(0.95), 0.0125);
-        assert_eq!(g, "lower the rig ~5 cm (to ~0.95 m)");
-        let (g, at) = guidance(Some(0.955), Some(0.95), 0.0125);
-        assert!(at && g.starts_with("hold the rig still"), "{g}");
-        assert!(guidance(Some(1.0), None, 0.01).0.contains("complete"));
     }
 
     #[test]
