@@ -1,23 +1,29 @@
 //! Planar ray-caster: supersampled pixels → undistorted rays → plane hit → texture, then blur, light, noise.
 //! Inverts the camera model of the paper's eq. 1–5 (OpenCV distortion) to render what that camera sees.
 //!
-//! Pixel convention (SPEC §3): pixel (u, v) covers [u − ½, u + ½] × [v − ½, v + ½], the centre of
-//! the top-left pixel is (0, 0). Each pixel averages n × n stratified samples (correlated
-//! multi-jittered: one per stratum, one per sub-row and sub-column, pattern hashed per pixel,
-//! see [`sample_offset`]), so edges at any angle are area-averaged without the lattice bias of
-//! a fixed grid. Pixels whose footprint the texture reports uniform skip sampling (same value,
-//! ~10× faster; see [`crate::scene::PlanarTexture::coverage`]). Each sample's ray is the camera's undistortion of that
-//! point, so a point `p` of the plane lands exactly where `CameraModel::project(p)` says. Rays are
-//! computed once per camera and cached (exact affine rays when there is no distortion). The
-//! simulated sensor is linear: samples are averaged in output units, then (in this order) scaled
-//! by gain × vignetting × gradient plus offset, blurred (Gaussian, σ px), given additive
-//! Gaussian noise (σ grey levels, seeded) and rounded to 8 bits.
+//! Pixel convention (docs/conventions.md): pixel (u, v) covers [u − ½, u + ½] × [v − ½, v + ½],
+//! the centre of the top-left pixel is (0, 0). Each pixel averages n × n stratified samples
+//! (correlated multi-jittered: one per stratum, one per sub-row and sub-column, pattern hashed per
+//! pixel, see `sampling::sample_offset`), so edges at any angle are area-averaged without the
+//! lattice bias of a fixed grid. Pixels whose footprint the texture reports uniform skip sampling
+//! (same value, ~10× faster; see [`crate::scene::PlanarTexture::coverage`]). Each sample's ray is
+//! the camera's undistortion of that point, so a point `p` of the plane lands exactly where
+//! `CameraModel::project(p)` says. Rays are computed once per camera and cached (exact affine rays
+//! when there is no distortion). The simulated sensor is linear: samples are averaged in output
+//! units, then (in this order) scaled by gain × vignetting × gradient plus offset, blurred
+//! (Gaussian, σ px), given additive Gaussian noise (σ grey levels, seeded) and rounded to 8 bits
+//! (`sensor`: the illumination map and the blur).
+
+mod sampling;
+mod sensor;
 
 use crate::scene::{Colour, Coverage, PlanarTexture};
 use crhf_estimator::{CameraModel, Image, PixelFormat, Pose};
 use nalgebra::Point2;
 use rand::{rngs::StdRng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
+use sampling::sample_offset;
+use sensor::{gaussian_blur, illumination_map};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use thiserror::Error;
@@ -179,6 +185,7 @@ pub struct LinearImage {
     pub data: Vec<f32>,
 }
 
+/// Refuse a camera the renderer cannot use; the error names the field.
 fn check_camera(c: &CameraModel) -> Result<(), RenderError> {
     let bad = |field, value: f64| Err(RenderError::BadCamera { field, value });
     if c.width == 0 || c.width > 16384 {
@@ -201,89 +208,6 @@ fn check_camera(c: &CameraModel) -> Result<(), RenderError> {
         return bad("dist", *d);
     }
     Ok(())
-}
-
-/// Offset (du, dv) from the centre of pixel (u, v) of its sample s = j·n + i (0..n²).
-///
-/// Correlated multi-jittered sampling (Kensler 2013): sample (i, j) lies in stratum
-/// [i/n, (i+1)/n] × [j/n, (j+1)/n] of the pixel, each of the n² sub-columns and sub-rows of width
-/// 1/n² holds exactly one sample, and the pattern is shuffled and jittered by a hash of (u, v).
-/// A fixed grid would bias every edge parallel to a lattice direction (an axis-aligned edge by
-/// up to 1/(2n) px, 0.125 px at 4×4); the per-pixel pattern turns that into zero-mean noise.
-pub fn sample_offset(u: usize, v: usize, s: usize, n: usize) -> (f64, f64) {
-    let nf = n as f64;
-    let (i, j) = (s % n, s / n);
-    let p = pixel_hash(u as u32, v as u32);
-    let (nn, s32) = (n as u32, s as u32);
-    let sx = permute(i as u32, nn, p.wrapping_mul(0xa511_e9b3)) as f64;
-    let sy = permute(j as u32, nn, p.wrapping_mul(0x63d8_3595)) as f64;
-    let jx = rand_unit(s32, p.wrapping_mul(0xa399_d265));
-    let jy = rand_unit(s32, p.wrapping_mul(0x711a_d6a5));
-    (
-        -0.5 + (i as f64 + (sy + jx) / nf) / nf,
-        -0.5 + (j as f64 + (sx + jy) / nf) / nf,
-    )
-}
-
-/// A 32-bit hash of a pixel position (the per-pixel pattern seed).
-fn pixel_hash(u: u32, v: u32) -> u32 {
-    let mut h = u.wrapping_mul(0x9E37_79B1) ^ v.wrapping_mul(0x85EB_CA77).rotate_left(13);
-    h ^= h >> 16;
-    h = h.wrapping_mul(0x7FEB_352D);
-    h ^= h >> 15;
-    h = h.wrapping_mul(0x846C_A68B);
-    h ^ (h >> 16)
-}
-
-/// Kensler's hashed permutation of 0..l (cycle walking), index i, pattern p.
-fn permute(mut i: u32, l: u32, p: u32) -> u32 {
-    if l <= 1 {
-        return 0;
-    }
-    let mut w = l - 1;
-    w |= w >> 1;
-    w |= w >> 2;
-    w |= w >> 4;
-    w |= w >> 8;
-    w |= w >> 16;
-    loop {
-        i ^= p;
-        i = i.wrapping_mul(0xe170_893d);
-        i ^= p >> 16;
-        i ^= (i & w) >> 4;
-        i ^= p >> 8;
-        i = i.wrapping_mul(0x0929_eb3f);
-        i ^= p >> 23;
-        i ^= (i & w) >> 1;
-        i = i.wrapping_mul(1 | (p >> 27));
-        i = i.wrapping_mul(0x6935_fa69);
-        i ^= (i & w) >> 11;
-        i = i.wrapping_mul(0x74dc_b303);
-        i ^= (i & w) >> 2;
-        i = i.wrapping_mul(0x9e50_1cc3);
-        i ^= (i & w) >> 2;
-        i = i.wrapping_mul(0xc860_a3df);
-        i &= w;
-        i ^= i >> 5;
-        if i < l {
-            return (i.wrapping_add(p)) % l;
-        }
-    }
-}
-
-/// Kensler's hashed uniform number in [0, 1) for index i, pattern p.
-fn rand_unit(mut i: u32, p: u32) -> f64 {
-    i ^= p;
-    i ^= i >> 17;
-    i ^= i >> 10;
-    i = i.wrapping_mul(0xb365_34e5);
-    i ^= i >> 12;
-    i ^= i >> 21;
-    i = i.wrapping_mul(0x93fc_4795);
-    i ^= 0xdf6e_307f;
-    i ^= i >> 17;
-    i = i.wrapping_mul(1 | (p >> 18));
-    i as f64 / 4_294_967_296.0
 }
 
 impl Renderer {
@@ -606,27 +530,6 @@ impl Renderer {
 /// Pixels per side of the blocks the ray-caster tests for uniform texture.
 const BLOCK: usize = 8;
 
-/// Per-pixel gain × vignetting × gradient, or `None` when it is uniform.
-fn illumination_map(c: &CameraModel, o: &RenderOptions) -> Option<Vec<f32>> {
-    if o.vignetting == 0.0 && o.gradient == [0.0, 0.0] {
-        return None;
-    }
-    let (w, h) = (c.width as f64, c.height as f64);
-    let far_u = c.cx.abs().max((w - 1.0 - c.cx).abs());
-    let far_v = c.cy.abs().max((h - 1.0 - c.cy).abs());
-    let r2_corner = (far_u * far_u + far_v * far_v).max(1.0);
-    let mut map = Vec::with_capacity(c.width as usize * c.height as usize);
-    for v in 0..c.height {
-        for u in 0..c.width {
-            let (du, dv) = (u as f64 - c.cx, v as f64 - c.cy);
-            let vig = 1.0 - o.vignetting * (du * du + dv * dv) / r2_corner;
-            let grad = 1.0 + o.gradient[0] * du / w + o.gradient[1] * dv / h;
-            map.push((o.gain * vig * grad).max(0.0) as f32);
-        }
-    }
-    Some(map)
-}
-
 /// Undistorted normalised rays of every sample (pixel-major, n² samples per pixel).
 fn distorted_rays(c: &CameraModel, n: usize, threads: usize) -> Vec<[f32; 2]> {
     let (w, h, nn) = (c.width as usize, c.height as usize, n * n);
@@ -661,7 +564,7 @@ fn distorted_rays(c: &CameraModel, n: usize, threads: usize) -> Vec<[f32; 2]> {
 /// A ray d = (x, y, 1) from the camera centre hits the plane at s·d with s = (n·t)/(n·d)
 /// (n = R e₃, t = plane origin); its plane coordinates are (s·r₁·d − r₁·t, s·r₂·d − r₂·t).
 #[derive(Debug, Clone, Copy)]
-pub struct PlaneHit {
+pub(crate) struct PlaneHit {
     r1: [f64; 3],
     r2: [f64; 3],
     n: [f64; 3],
@@ -672,7 +575,7 @@ pub struct PlaneHit {
 
 impl PlaneHit {
     /// Precompute the intersection of rays with the z = 0 plane of `plane_to_camera`.
-    pub fn new(plane_to_camera: &Pose) -> Self {
+    pub(crate) fn new(plane_to_camera: &Pose) -> Self {
         let r = plane_to_camera.rotation.to_rotation_matrix();
         let m = r.matrix();
         let t = plane_to_camera.translation.vector;
@@ -692,7 +595,7 @@ impl PlaneHit {
     /// Plane coordinates where the ray (x, y, 1) meets the plane; `None` if it meets it behind
     /// the camera or runs parallel to it.
     #[inline(always)]
-    pub fn hit(&self, x: f64, y: f64) -> Option<(f64, f64)> {
+    pub(crate) fn hit(&self, x: f64, y: f64) -> Option<(f64, f64)> {
         let nd = self.n[0] * x + self.n[1] * y + self.n[2];
         let s = self.nt / nd;
         if !(s > 0.0 && s.is_finite()) {
@@ -701,53 +604,6 @@ impl PlaneHit {
         let a = self.r1[0] * x + self.r1[1] * y + self.r1[2];
         let b = self.r2[0] * x + self.r2[1] * y + self.r2[2];
         Some((s * a - self.r1t, s * b - self.r2t))
-    }
-}
-
-/// Separable Gaussian blur, kernel radius ⌈3σ⌉, edges clamped (replicated), sampled kernel
-/// normalised to 1 (as OpenCV's `GaussianBlur`).
-pub fn gaussian_blur(img: &mut LinearImage, sigma_px: f64) {
-    if sigma_px <= 0.0 || img.data.is_empty() {
-        return;
-    }
-    let rad = (3.0 * sigma_px).ceil() as usize;
-    let mut k: Vec<f32> = (0..=2 * rad)
-        .map(|i| {
-            let d = i as f64 - rad as f64;
-            (-d * d / (2.0 * sigma_px * sigma_px)).exp() as f32
-        })
-        .collect();
-    let sum: f32 = k.iter().sum();
-    k.iter_mut().for_each(|v| *v /= sum);
-    let (w, h, ch) = (img.width as usize, img.height as usize, img.channels);
-    let rw = w * ch;
-    // Horizontal: each row padded by replication, then one axpy per tap over the whole row.
-    let mut pad = vec![0f32; (w + 2 * rad) * ch];
-    let mut acc = vec![0f32; rw];
-    for row in img.data.chunks_mut(rw) {
-        for x in 0..w + 2 * rad {
-            let src = x.saturating_sub(rad).min(w - 1);
-            pad[x * ch..(x + 1) * ch].copy_from_slice(&row[src * ch..(src + 1) * ch]);
-        }
-        acc.iter_mut().for_each(|v| *v = 0.0);
-        for (i, kv) in k.iter().enumerate() {
-            for (a, p) in acc.iter_mut().zip(&pad[i * ch..i * ch + rw]) {
-                *a += kv * p;
-            }
-        }
-        row.copy_from_slice(&acc);
-    }
-    // Vertical: one axpy per tap over whole rows (rows clamped at the edges).
-    let src = img.data.clone();
-    for y in 0..h {
-        acc.iter_mut().for_each(|v| *v = 0.0);
-        for (i, kv) in k.iter().enumerate() {
-            let yy = (y + i).saturating_sub(rad).min(h - 1);
-            for (a, p) in acc.iter_mut().zip(&src[yy * rw..(yy + 1) * rw]) {
-                *a += kv * p;
-            }
-        }
-        img.data[y * rw..(y + 1) * rw].copy_from_slice(&acc);
     }
 }
 
@@ -1020,31 +876,6 @@ mod tests {
                 );
             }
         }
-    }
-
-    #[test]
-    fn samples_are_stratified_and_n_rooks() {
-        for n in 1..=6 {
-            let offs: Vec<_> = (0..n * n).map(|s| sample_offset(3 * n, 7, s, n)).collect();
-            let mut cols: Vec<usize> = Vec::new();
-            let mut rows: Vec<usize> = Vec::new();
-            for (s, &(du, dv)) in offs.iter().enumerate() {
-                let (i, j) = (s % n, s / n);
-                // In its own stratum of the pixel [−½, ½]².
-                assert!(du + 0.5 > i as f64 / n as f64 && du + 0.5 < (i + 1) as f64 / n as f64);
-                assert!(dv + 0.5 > j as f64 / n as f64 && dv + 0.5 < (j + 1) as f64 / n as f64);
-                cols.push(((du + 0.5) * (n * n) as f64) as usize);
-                rows.push(((dv + 0.5) * (n * n) as f64) as usize);
-            }
-            cols.sort_unstable();
-            rows.sort_unstable();
-            let all: Vec<usize> = (0..n * n).collect();
-            assert_eq!(cols, all, "n = {n}");
-            assert_eq!(rows, all, "n = {n}");
-        }
-        // The pattern changes from pixel to pixel.
-        assert_ne!(sample_offset(0, 0, 0, 4), sample_offset(1, 0, 0, 4));
-        assert_ne!(sample_offset(0, 0, 0, 4), sample_offset(0, 1, 0, 4));
     }
 
     #[test]
