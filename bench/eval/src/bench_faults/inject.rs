@@ -120,7 +120,8 @@ fn autopilot_targets(a: &AutopilotMock) -> Vec<PeerTarget> {
         .collect()
 }
 
-/// Run one row on a fresh live bench (its own runtime, ~[`ROW_DURATION_S`] of wall clock).
+/// Run one row on a fresh live bench: its own runtime, about [`FaultRow::duration_s`] of wall
+/// clock.
 pub fn run_row(row: &FaultRow, calib: &Path, work: &Path, seed: u64) -> anyhow::Result<RowResult> {
     let links = work.join(format!("ports-{}", row.id));
     std::fs::create_dir_all(&links)?;
