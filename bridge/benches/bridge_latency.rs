@@ -3,9 +3,8 @@
 
 use crhf_bridge::dialect::{MavMessage, ATTITUDE_DATA, LOCAL_POSITION_NED_DATA};
 use crhf_bridge::mavlink::MavHeader;
-use crhf_bridge::{
-    Bridge, BridgeConfig, BridgeCore, MonotonicClock, Profile, SubmitOutcome, TargetEstimate,
-};
+use crhf_bridge::{Bridge, BridgeConfig, BridgeCore, Profile, SubmitOutcome, TargetEstimate};
+use crhf_clock::MonotonicClock;
 use nalgebra::Isometry3;
 use std::net::UdpSocket;
 use std::sync::Arc;

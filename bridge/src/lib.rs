@@ -14,7 +14,7 @@ pub mod vehicle;
 pub use crate::config::{BridgeConfig, Degradation, MountConfig, Profile};
 pub use crate::core::{BridgeCore, BridgeStats, Outgoing, Suppressed};
 pub use crate::profile::TargetEstimate;
-pub use crate::runner::{Bridge, BridgeError, Clock, MonotonicClock, SubmitOutcome};
+pub use crate::runner::{Bridge, BridgeError, SubmitOutcome};
 pub use crate::signing::{KeyError, Signer};
 /// The `mavlink` crate as the bridge uses it (features pinned in the workspace).
 pub use mavlink;

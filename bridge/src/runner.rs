@@ -6,48 +6,11 @@ use crate::core::{BridgeCore, BridgeStats, Outgoing, Suppressed};
 use crate::link::{self, Link, LinkError};
 use crate::profile::TargetEstimate;
 use crate::signing::Signer;
+use crhf_clock::SharedClock;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
-
-/// Our monotonic clock, seconds since the run's start (SPEC §3).
-pub trait Clock: Send + Sync {
-    /// Seconds since the run started.
-    fn now_s(&self) -> f64;
-}
-
-/// The real clock: `Instant` (CLOCK_MONOTONIC) since a chosen start.
-#[derive(Debug, Clone, Copy)]
-pub struct MonotonicClock {
-    start: Instant,
-}
-
-impl MonotonicClock {
-    /// A clock whose zero is now.
-    pub fn new() -> Self {
-        MonotonicClock {
-            start: Instant::now(),
-        }
-    }
-
-    /// A clock whose zero is `start` (share the daemon's run start).
-    pub fn starting_at(start: Instant) -> Self {
-        MonotonicClock { start }
-    }
-}
-
-impl Default for MonotonicClock {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Clock for MonotonicClock {
-    fn now_s(&self) -> f64 {
-        self.start.elapsed().as_secs_f64()
-    }
-}
+use std::time::Duration;
 
 /// Why the bridge could not start or send.
 #[derive(Debug, thiserror::Error)]
@@ -86,7 +49,7 @@ pub enum SubmitOutcome {
 struct Shared {
     core: Mutex<BridgeCore>,
     link: Box<dyn Link>,
-    clock: Arc<dyn Clock>,
+    clock: SharedClock,
     stop: AtomicBool,
     send_errors: Mutex<(u64, f64)>,
 }
@@ -130,7 +93,7 @@ impl Bridge {
     pub fn connect(
         address: &str,
         cfg: BridgeConfig,
-        clock: Arc<dyn Clock>,
+        clock: SharedClock,
     ) -> Result<Self, BridgeError> {
         let signer = match &cfg.signing_key_file {
             Some(path) => Some(Signer::from_key_file(path, cfg.signing_link_id)?),
@@ -144,7 +107,7 @@ impl Bridge {
     pub fn start(
         link: Box<dyn Link>,
         cfg: BridgeConfig,
-        clock: Arc<dyn Clock>,
+        clock: SharedClock,
     ) -> Result<Self, BridgeError> {
         let core = BridgeCore::new(cfg)?;
         if core.config().signing_key_file.is_some() && !link.signing() {
@@ -282,8 +245,10 @@ fn service(s: &Shared) {
 mod tests {
     use super::*;
     use crate::dialect::{MavMessage, HEARTBEAT_DATA, TIMESYNC_DATA};
+    use crhf_clock::MonotonicClock;
     use mavlink::MavHeader;
     use nalgebra::Isometry3;
+    use std::time::Instant;
 
     /// A loopback link recording what the bridge sends and replaying queued input.
     #[derive(Default)]

@@ -2,7 +2,6 @@
 //! and the Stewart platform's commanded and actual legs/pose. No paper equations.
 
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
 
 /// What the serial mocks need from the world. The renderer's world plugs in by implementing this.
 pub trait MockWorld: Send + Sync {
@@ -23,42 +22,6 @@ pub trait PoseWorld: Send + Sync {
     fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64>;
     /// The platform's commanded and actual (FK of the mock's legs) pose at `t_s`.
     fn platform_pose(&self, _t_s: f64, _commanded: PoseArray, _actual: PoseArray) {}
-}
-
-/// World time: seconds since a shared epoch, so every mock of one bench agrees.
-#[derive(Debug, Clone, Copy)]
-pub struct MockClock {
-    epoch: Instant,
-}
-
-impl MockClock {
-    /// A clock starting now.
-    pub fn new() -> Self {
-        MockClock {
-            epoch: Instant::now(),
-        }
-    }
-
-    /// A clock counting from `epoch` (the run's start, shared with the host's clock).
-    pub fn since(epoch: Instant) -> Self {
-        MockClock { epoch }
-    }
-
-    /// Seconds since the epoch.
-    pub fn now_s(&self) -> f64 {
-        self.epoch.elapsed().as_secs_f64()
-    }
-
-    /// The epoch.
-    pub fn epoch(&self) -> Instant {
-        self.epoch
-    }
-}
-
-impl Default for MockClock {
-    fn default() -> Self {
-        Self::new()
-    }
 }
 
 /// Last platform report: (time s, target legs, actual legs).

@@ -2,8 +2,9 @@
 //! with a first-order lag and a rate limit, reports `$FB` at 100 Hz, NAKs bad commands, injects faults.
 //! An independent implementation of docs/stewart-protocol.md (it shares no code with the host driver).
 
-use crate::device_state::{MockClock, MockWorld};
+use crate::device_state::MockWorld;
 use crate::pty::{Pty, UartTx};
+use crhf_clock::{Clock, MonotonicClock};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -155,11 +156,12 @@ impl std::fmt::Debug for StewartMock {
 }
 
 impl StewartMock {
-    /// Start a controller on a fresh PTY, legs at home.
+    /// Start a controller on a fresh PTY, legs at home; `clock` is world time (one epoch for every
+    /// mock of a bench).
     pub fn spawn(
         cfg: StewartMockConfig,
         world: Arc<dyn MockWorld>,
-        clock: MockClock,
+        clock: MonotonicClock,
     ) -> io::Result<StewartMock> {
         if !(cfg.tau_s > 0.0 && cfg.rate_limit_mm_s > 0.0 && cfg.feedback_hz > 0.0) {
             return Err(io::Error::new(
@@ -223,7 +225,7 @@ fn xor(body: &[u8]) -> u8 {
 struct Controller {
     cfg: StewartMockConfig,
     world: Arc<dyn MockWorld>,
-    clock: MockClock,
+    clock: MonotonicClock,
     stats: Arc<Mutex<StewartMockStats>>,
     target: [f64; 6],
     actual: [f64; 6],
@@ -241,7 +243,7 @@ impl Controller {
     fn new(
         cfg: StewartMockConfig,
         world: Arc<dyn MockWorld>,
-        clock: MockClock,
+        clock: MonotonicClock,
         stats: Arc<Mutex<StewartMockStats>>,
     ) -> Self {
         let rng = StdRng::seed_from_u64(cfg.seed);
@@ -513,7 +515,7 @@ mod tests {
             Controller::new(
                 cfg,
                 SharedWorld::with_ranges([None; 4]),
-                MockClock::new(),
+                MonotonicClock::new(),
                 stats,
             ),
             UartTx::new(115_200, 8, 1),

@@ -1,8 +1,9 @@
 //! Simulated ToF sensors on a PTY: Benewake 9-byte frames or ASCII millimetre lines at the sensor's
 //! rate, ranges from the shared world with noise, dropouts, outliers, and injected faults. No paper equations.
 
-use crate::device_state::{MockClock, MockWorld};
+use crate::device_state::MockWorld;
 use crate::pty::{Pty, UartTx};
+use crhf_clock::{Clock, MonotonicClock};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -151,11 +152,11 @@ impl std::fmt::Debug for TofMock {
 }
 
 impl TofMock {
-    /// Start a sensor on a fresh PTY.
+    /// Start a sensor on a fresh PTY; `clock` is world time (one epoch for every mock of a bench).
     pub fn spawn(
         cfg: TofMockConfig,
         world: Arc<dyn MockWorld>,
-        clock: MockClock,
+        clock: MonotonicClock,
     ) -> io::Result<TofMock> {
         TofMock::spawn_at(cfg, world, clock, None)
     }
@@ -166,7 +167,7 @@ impl TofMock {
     pub fn spawn_at(
         cfg: TofMockConfig,
         world: Arc<dyn MockWorld>,
-        clock: MockClock,
+        clock: MonotonicClock,
         link: Option<std::path::PathBuf>,
     ) -> io::Result<TofMock> {
         if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
@@ -328,7 +329,7 @@ fn run(
     pty: Pty,
     link: Option<std::path::PathBuf>,
     world: Arc<dyn MockWorld>,
-    clock: MockClock,
+    clock: MonotonicClock,
     faults: mpsc::Receiver<TofFault>,
     stats: Arc<Mutex<TofMockStats>>,
     stop: Arc<AtomicBool>,
@@ -466,7 +467,7 @@ fn run(
 fn emit_reading(
     cfg: &TofMockConfig,
     world: &Arc<dyn MockWorld>,
-    clock: &MockClock,
+    clock: &MonotonicClock,
     rng: &mut StdRng,
     noise: Option<&Normal<f64>>,
     mm: bool,
@@ -598,7 +599,7 @@ mod tests {
         let mock = TofMock::spawn_at(
             TofMockConfig::benewake(1),
             world,
-            MockClock::new(),
+            MonotonicClock::new(),
             Some(link.clone()),
         )
         .unwrap();

@@ -5,9 +5,10 @@
 //! Without them these tests FAIL; set CRHF_SKIP_PY=1 to skip them explicitly.
 
 use crhf_bridge::{
-    Bridge, BridgeConfig, BridgeStats, Degradation, MonotonicClock, MountConfig, Profile,
-    SubmitOutcome, TargetEstimate,
+    Bridge, BridgeConfig, BridgeStats, Degradation, MountConfig, Profile, SubmitOutcome,
+    TargetEstimate,
 };
+use crhf_clock::MonotonicClock;
 use crhf_daemon::target_stream::TargetStream;
 use crhf_tests::{
     json_number, peer_script, peer_tag_in_camera as tag_in_camera, python_ready, PythonPeer,

@@ -7,9 +7,8 @@
 //! Needs python3 with pymavlink, numpy and scipy (`bash scripts/setup.sh --python`).
 //! Without them these tests FAIL; set CRHF_SKIP_PY=1 to skip them explicitly.
 
-use crhf_bridge::{
-    Bridge, BridgeConfig, BridgeError, MonotonicClock, MountConfig, Profile, TargetEstimate,
-};
+use crhf_bridge::{Bridge, BridgeConfig, BridgeError, MountConfig, Profile, TargetEstimate};
+use crhf_clock::MonotonicClock;
 use crhf_tests::{
     json_number, peer_script, peer_tag_in_camera as tag_in_camera, python_ready, PythonPeer,
 };

@@ -3,14 +3,15 @@
 //! NAKs and retries, the host's whole-pose refusal, and homing on shutdown.
 
 use crhf_bridge::address::Address;
+use crhf_clock::{MonotonicClock, SharedClock};
 use crhf_devices::fly::{fly, FlightLog};
 use crhf_devices::sim::stewart_mock_config;
 use crhf_devices::stewart_proto::{ControllerState, FaultCode};
 use crhf_devices::{
-    DeviceErrorKind, DriverFault, MonotonicClock, PlatformController, PlatformFeedback,
-    SharedClock, StewartDriver, StewartDriverConfig,
+    DeviceErrorKind, DriverFault, PlatformController, PlatformFeedback, StewartDriver,
+    StewartDriverConfig,
 };
-use crhf_hw_mocks::device_state::{MockClock, SharedWorld};
+use crhf_hw_mocks::device_state::SharedWorld;
 use crhf_hw_mocks::stewart_mock::{MockState, StewartFault, StewartMock, StewartMockConfig};
 use crhf_platform::motion::Profile;
 use crhf_platform::stewart::{PlatformPose, Pose6, Stewart, StewartConfig};
@@ -34,7 +35,7 @@ async fn bench(tweak: impl FnOnce(&mut StewartMockConfig)) -> Bench {
     let mut cfg = stewart_mock_config(&stewart);
     tweak(&mut cfg);
     let world = SharedWorld::with_ranges([None; 4]);
-    let mock = StewartMock::spawn(cfg, world.clone(), MockClock::new()).unwrap();
+    let mock = StewartMock::spawn(cfg, world.clone(), MonotonicClock::new()).unwrap();
     let addr: Address = format!("serial:{}:115200", mock.path()).parse().unwrap();
     let clock: SharedClock = Arc::new(MonotonicClock::new());
     let driver = timeout(

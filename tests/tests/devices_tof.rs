@@ -2,13 +2,13 @@
 //! garbage with exact counters, NoData after silence and recovery, start-up commands, disconnects.
 
 use crhf_bridge::address::Address;
+use crhf_clock::{MonotonicClock, SharedClock};
 use crhf_devices::benewake::{CommandFrame, DistanceUnit};
 use crhf_devices::SerialStream;
 use crhf_devices::{
-    DeviceErrorKind, MonotonicClock, RangeReading, RangeStatus, SharedClock, TofConfig,
-    TofCounters, TofDriver, TofProtocol,
+    DeviceErrorKind, RangeReading, RangeStatus, TofConfig, TofCounters, TofDriver, TofProtocol,
 };
-use crhf_hw_mocks::device_state::{MockClock, SharedWorld};
+use crhf_hw_mocks::device_state::SharedWorld;
 use crhf_hw_mocks::tof_mock::{TofFault, TofMock, TofMockConfig, TofMockStats};
 use std::sync::Arc;
 use std::time::Duration;
@@ -73,7 +73,7 @@ fn sub(a: &TofCounters, b: &TofCounters) -> TofCounters {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn four_benewake_sensors_read_the_ranges_the_world_implies() {
     let world = SharedWorld::with_ranges([Some(1.11), Some(1.22), Some(1.33), Some(1.44)]);
-    let wc = MockClock::new();
+    let wc = MonotonicClock::new();
     let mocks: Vec<TofMock> = (1..=4)
         .map(|k| TofMock::spawn(TofMockConfig::benewake(k), world.clone(), wc).unwrap())
         .collect();
@@ -118,7 +118,7 @@ async fn four_benewake_sensors_read_the_ranges_the_world_implies() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn garbage_and_bad_checksums_resync_with_exact_counters() {
     let world = SharedWorld::with_ranges([Some(1.53), None, None, None]);
-    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MockClock::new()).unwrap();
+    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MonotonicClock::new()).unwrap();
     let mut d = open(&mock, TofConfig::new(1, TofProtocol::Benewake)).await;
     for _ in 0..10 {
         read(&mut d).await;
@@ -161,7 +161,7 @@ async fn garbage_and_bad_checksums_resync_with_exact_counters() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn no_data_after_silence_then_recovery() {
     let world = SharedWorld::with_ranges([Some(0.987), None, None, None]);
-    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MockClock::new()).unwrap();
+    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MonotonicClock::new()).unwrap();
     let mut d = open(&mock, TofConfig::new(1, TofProtocol::Benewake)).await;
     let mut last_valid = read(&mut d).await;
     assert_eq!(last_valid.status, RangeStatus::Valid);
@@ -197,7 +197,12 @@ async fn no_data_after_silence_then_recovery() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn weak_returns_are_readings_without_distance_and_still_time_out() {
     let world = SharedWorld::with_ranges([None, None, None, None]);
-    let mock = TofMock::spawn(TofMockConfig::benewake(1), world.clone(), MockClock::new()).unwrap();
+    let mock = TofMock::spawn(
+        TofMockConfig::benewake(1),
+        world.clone(),
+        MonotonicClock::new(),
+    )
+    .unwrap();
     let mut d = open(&mock, TofConfig::new(1, TofProtocol::Benewake)).await;
     let rs = drain_until_no_data(&mut d).await;
     // Weak frames (0xFFFF, strength 10) arrive at 100 Hz, yet no valid one: NoData after 200 ms.
@@ -217,7 +222,7 @@ async fn weak_returns_are_readings_without_distance_and_still_time_out() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn startup_commands_set_rate_and_mm_output() {
     let world = SharedWorld::with_ranges([Some(1.534), None, None, None]);
-    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MockClock::new()).unwrap();
+    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MonotonicClock::new()).unwrap();
     let mut cfg = TofConfig::new(1, TofProtocol::Benewake);
     cfg.unit = DistanceUnit::Mm;
     cfg.startup = vec![
@@ -244,7 +249,7 @@ async fn startup_commands_set_rate_and_mm_output() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn wrong_baud_noise_then_resync() {
     let world = SharedWorld::with_ranges([Some(2.05), None, None, None]);
-    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MockClock::new()).unwrap();
+    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MonotonicClock::new()).unwrap();
     let mut d = open(&mock, TofConfig::new(1, TofProtocol::Benewake)).await;
     read(&mut d).await;
     let before = d.counters();
@@ -272,7 +277,7 @@ async fn wrong_baud_noise_then_resync() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ascii_lines_with_garbage_and_spoilt_lines() {
     let world = SharedWorld::with_ranges([Some(1.2345), None, None, None]);
-    let mock = TofMock::spawn(TofMockConfig::ascii(1), world, MockClock::new()).unwrap();
+    let mock = TofMock::spawn(TofMockConfig::ascii(1), world, MonotonicClock::new()).unwrap();
     let mut d = open(&mock, TofConfig::new(1, TofProtocol::Ascii)).await;
     for _ in 0..5 {
         let r = read(&mut d).await;
@@ -313,7 +318,7 @@ async fn ascii_lines_with_garbage_and_spoilt_lines() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_pulled_cable_is_a_disconnect_error() {
     let world = SharedWorld::with_ranges([Some(1.0), None, None, None]);
-    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MockClock::new()).unwrap();
+    let mock = TofMock::spawn(TofMockConfig::benewake(1), world, MonotonicClock::new()).unwrap();
     let mut d = open(&mock, TofConfig::new(1, TofProtocol::Benewake)).await;
     read(&mut d).await;
     mock.inject(TofFault::Disconnect);

@@ -8,10 +8,11 @@
 //! printed figure, not a timed assertion.
 
 use crhf_bridge::address::Address;
+use crhf_clock::{MonotonicClock, SharedClock};
 use crhf_devices::fly::{fly, FlightLog};
 use crhf_devices::sim::stewart_mock_config;
-use crhf_devices::{MonotonicClock, SharedClock, StewartDriver, StewartDriverConfig};
-use crhf_hw_mocks::device_state::{MockClock, SharedWorld};
+use crhf_devices::{StewartDriver, StewartDriverConfig};
+use crhf_hw_mocks::device_state::SharedWorld;
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock, StewartMockStats};
 use crhf_platform::motion::Profile;
 use crhf_platform::stewart::{Actuator, Axis, Pose6, Stewart, StewartConfig};
@@ -39,8 +40,12 @@ struct Rig {
 async fn rig() -> Rig {
     let stewart = Stewart::new(StewartConfig::default()).expect("default geometry");
     let cfg = stewart_mock_config(&stewart);
-    let mock = StewartMock::spawn(cfg, SharedWorld::with_ranges([None; 4]), MockClock::new())
-        .expect("spawn the mock");
+    let mock = StewartMock::spawn(
+        cfg,
+        SharedWorld::with_ranges([None; 4]),
+        MonotonicClock::new(),
+    )
+    .expect("spawn the mock");
     let addr: Address = format!("serial:{}:115200", mock.path())
         .parse()
         .expect("address");

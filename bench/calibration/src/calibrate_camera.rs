@@ -651,8 +651,7 @@ fn capture_live(a: &CameraCalibArgs, address: &str) -> anyhow::Result<(PathBuf, 
     };
     let rt = crhf_daemon::runtime()?;
     let cap = rt.block_on(async {
-        let clock: crhf_devices::SharedClock =
-            std::sync::Arc::new(crhf_devices::MonotonicClock::new());
+        let clock: crhf_clock::SharedClock = std::sync::Arc::new(crhf_clock::MonotonicClock::new());
         let size = a.width.zip(a.height);
         let (mut src, truth, wh) = live::open_camera(address, size, clock)?;
         eprintln!(

@@ -4,7 +4,8 @@
 
 use anyhow::Context;
 use crhf_bridge::address::Address;
-use crhf_devices::{CapturedFrame, DeviceError, DeviceErrorKind, FrameSource, SharedClock};
+use crhf_clock::SharedClock;
+use crhf_devices::{CapturedFrame, DeviceError, DeviceErrorKind, FrameSource};
 use crhf_estimator::chessboard::{detect_chessboard, DetectorOptions};
 use crhf_estimator::{CameraModel, Image, Pose};
 use crhf_hw_mocks::chessboard::Chessboard;

@@ -7,11 +7,10 @@ use crate::calibrate_tof::{
     fit_tables, miss_reason, pad_specs, segment_frame, PadOverrides, TofCalibCli,
 };
 use anyhow::Context;
+use crhf_clock::SharedClock;
 use crhf_daemon::config::DaemonConfig;
 use crhf_daemon::pipeline::q6;
-use crhf_devices::{
-    CapturedFrame, DeviceError, FrameSource, RangeSource, RangeStatus, SharedClock,
-};
+use crhf_devices::{CapturedFrame, DeviceError, FrameSource, RangeSource, RangeStatus};
 use crhf_estimator::align::RangeAligner;
 use crhf_estimator::segment::{PadFound, PadMiss, PadSpec};
 use crhf_estimator::tof::{TofSample, TofTable};
@@ -1001,7 +1000,7 @@ pub fn run_live(cli: &TofCalibCli) -> anyhow::Result<()> {
     let live = own.calibrate_tof.clone();
     let rt = crhf_daemon::runtime()?;
     let outcome = rt.block_on(async {
-        let clock: SharedClock = Arc::new(crhf_devices::MonotonicClock::new());
+        let clock: SharedClock = Arc::new(crhf_clock::MonotonicClock::new());
         let frames = crhf_daemon::open_camera(&cfg, clock.clone()).await?;
         let tof = crhf_daemon::open_tof(&cfg, clock.clone()).await?;
         let heave = if cli.use_platform {

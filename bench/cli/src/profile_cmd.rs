@@ -3,10 +3,11 @@
 
 use anyhow::Context;
 use crhf_bridge::address::Address;
+use crhf_clock::{MonotonicClock, SharedClock};
 use crhf_devices::fly::{fly, FlightLog};
 use crhf_devices::probe::load_platform;
 use crhf_devices::sim::open_stewart;
-use crhf_devices::{MonotonicClock, PlatformController, SharedClock, StewartDriverConfig};
+use crhf_devices::{PlatformController, StewartDriverConfig};
 use crhf_platform::motion::{check::CHECK_HZ, check_profile, Profile};
 use crhf_runs::profile_plot::plot_profile;
 use std::path::PathBuf;

@@ -1,5 +1,6 @@
 //! Fault injection for the fault matrix (`crhf bench faults`): a [`FrameSource`] wrapper that
-//! stalls, blanks, saturates, tears or occludes frames on command, and a clock that steps. No paper equations.
+//! stalls, blanks, saturates, tears or occludes frames on command (the clock that steps is
+//! `crhf_clock::MockClock::following`). No paper equations.
 //!
 //! Faults start when injected and last their `Duration` of wall time. A stall holds
 //! `next_frame` back and then resumes with *fresh* frames (anything captured before the stall
@@ -7,11 +8,11 @@
 //! rewrite the frame the wrapped source delivered, keeping its capture time.
 
 use super::sim_world::SimWorld;
-use crhf_devices::{CapturedFrame, Clock, DeviceError, FrameSource, SharedClock};
+use crhf_clock::SharedClock;
+use crhf_devices::{CapturedFrame, DeviceError, FrameSource};
 use crhf_estimator::{Image, PixelFormat};
 use futures::future::BoxFuture;
 use nalgebra::Vector3;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -398,63 +399,11 @@ fn tear(img: &mut Image, prev: &Image, n: u64) {
     }
 }
 
-/// A run clock whose reading can be stepped forward or back (our clock stepping: an NTP step, a
-/// suspend): reads `base + offset`, the offset moved by [`SteppableClock::step`].
-#[derive(Debug)]
-pub struct SteppableClock {
-    base: SharedClock,
-    offset_bits: AtomicU64,
-    steps: AtomicU64,
-}
-
-impl SteppableClock {
-    /// A clock reading `base` until stepped.
-    pub fn new(base: SharedClock) -> Arc<Self> {
-        Arc::new(SteppableClock {
-            base,
-            offset_bits: AtomicU64::new(0f64.to_bits()),
-            steps: AtomicU64::new(0),
-        })
-    }
-
-    /// Step the reading by `dt_s` seconds (negative: back) from now on.
-    pub fn step(&self, dt_s: f64) {
-        let mut cur = self.offset_bits.load(Ordering::SeqCst);
-        loop {
-            let next = (f64::from_bits(cur) + dt_s).to_bits();
-            match self
-                .offset_bits
-                .compare_exchange(cur, next, Ordering::SeqCst, Ordering::SeqCst)
-            {
-                Ok(_) => break,
-                Err(actual) => cur = actual,
-            }
-        }
-        self.steps.fetch_add(1, Ordering::SeqCst);
-        tracing::warn!(dt_s, offset_s = self.offset_s(), "run clock stepped");
-    }
-
-    /// The total step applied so far, seconds.
-    pub fn offset_s(&self) -> f64 {
-        f64::from_bits(self.offset_bits.load(Ordering::SeqCst))
-    }
-
-    /// How many steps were applied.
-    pub fn steps(&self) -> u64 {
-        self.steps.load(Ordering::SeqCst)
-    }
-}
-
-impl Clock for SteppableClock {
-    fn now_s(&self) -> f64 {
-        self.base.now_s() + self.offset_s()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crhf_devices::{DeviceErrorKind, MonotonicClock, SimClock};
+    use crhf_clock::{MockClock, MonotonicClock};
+    use crhf_devices::DeviceErrorKind;
     use crhf_estimator::apriltag::{Detector, DetectorOptions};
     use crhf_hw_mocks::world::{TagConfig, World, WorldConfig};
 
@@ -564,7 +513,7 @@ mod tests {
     #[test]
     fn a_backlog_captured_during_the_stall_is_discarded() {
         rt().block_on(async {
-            let clock = Arc::new(SimClock::new(10.0));
+            let clock = Arc::new(MockClock::new(10.0));
             let shared: SharedClock = clock.clone();
             let queue = (0..10)
                 .map(|k| CapturedFrame {
@@ -688,23 +637,6 @@ mod tests {
     }
 
     #[test]
-    fn steppable_clock_steps_forward_and_back() {
-        let base = Arc::new(SimClock::new(5.0));
-        let c = SteppableClock::new(base.clone());
-        assert_eq!(c.now_s(), 5.0);
-        c.step(2.5);
-        assert_eq!(c.now_s(), 7.5);
-        base.advance(1.0);
-        assert_eq!(c.now_s(), 8.5, "follows the base after a step");
-        c.step(-4.0);
-        assert_eq!(c.now_s(), 4.5, "steps back");
-        assert_eq!((c.offset_s(), c.steps()), (-1.5, 2));
-        // Usable wherever the daemon wants a SharedClock.
-        let shared: SharedClock = c.clone();
-        assert_eq!(shared.now_s(), 4.5);
-    }
-
-    #[test]
     fn mock_autopilot_judges_the_real_bridge_fresh_until_our_clock_steps() {
         use crate::target_stream::{MavlinkConfig, TargetStream};
         use crhf_bridge::SubmitOutcome;
@@ -714,7 +646,7 @@ mod tests {
         cfg.timesync_hz = 0.5;
         cfg.truth = Some(Arc::new(|_| Some([0.0, 0.0, 2.0])));
         let mock = AutopilotMock::spawn(cfg).unwrap();
-        let clock = SteppableClock::new(Arc::new(MonotonicClock::new()));
+        let clock = Arc::new(MockClock::following(Arc::new(MonotonicClock::new())));
         let mut stream = TargetStream::connect_with_clock(
             &mock.address(),
             "ardupilot",

@@ -2,7 +2,7 @@
 //! small guards that raise them — featureless frames, tag corners off their track (a corrupt
 //! image), run-clock steps, a silent autopilot. Used by the pipeline. No paper equations.
 
-use crhf_devices::SharedClock;
+use crhf_clock::SharedClock;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 

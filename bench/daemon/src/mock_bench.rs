@@ -3,21 +3,21 @@
 //! peer, all assembled around the daemon's pipeline. `crhf sim`, `crhf validate` on a `[sim]`
 //! bench, the guided live calibration, the fault matrix and the soak fly it.
 
-use crate::fault_sources::{tag_region_from_world, CameraFaults, FaultyFrames, SteppableClock};
+use crate::fault_sources::{tag_region_from_world, CameraFaults, FaultyFrames};
 use crate::pipeline::{self, DaemonReport, Devices, PipelineConfig};
 use crate::recorder::FrameRecording;
 use crate::sim_world::{camera_from_home, PlatformTrack, SimWorld, SimWorldRef, TrackedDeck};
 use crate::sources::SyntheticSource;
 use anyhow::Context;
 use crhf_bridge::address::Address;
+use crhf_clock::{MockClock, MonotonicClock, SharedClock};
 use crhf_devices::sim::{stewart_mock_config, FkWorld};
 use crhf_devices::{
-    MonotonicClock, RangeSource, SharedClock, StewartDriver, StewartDriverConfig, TofConfig,
-    TofDriver, TofProtocol,
+    RangeSource, StewartDriver, StewartDriverConfig, TofConfig, TofDriver, TofProtocol,
 };
 use crhf_estimator::frame::TagSpec;
 use crhf_hw_mocks::autopilot_mock::{AutopilotKind, AutopilotMock, AutopilotMockConfig};
-use crhf_hw_mocks::device_state::{MockClock, MockWorld};
+use crhf_hw_mocks::device_state::MockWorld;
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock};
 use crhf_hw_mocks::tof_mock::{TofFault, TofMock, TofMockConfig, TofWire};
 use crhf_hw_mocks::world::{RisingCamera, TagConfig, World};
@@ -296,7 +296,7 @@ pub async fn tof_bench(
         m.outlier_prob = args.scene.tof_outlier;
         m.seed = args.scene.seed.wrapping_mul(31).wrapping_add(s as u64);
         let link = links.map(|d| d.join(format!("tof{s}")));
-        let mock = TofMock::spawn_at(m, world.clone(), MockClock::since(epoch), link)
+        let mock = TofMock::spawn_at(m, world.clone(), MonotonicClock::since(epoch), link)
             .with_context(|| format!("starting ToF mock {s}"))?;
         let mut tc = TofConfig::new(s, TofProtocol::Benewake);
         tc.unit = crhf_devices::benewake::DistanceUnit::Mm;
@@ -463,7 +463,7 @@ pub struct LiveBench {
     /// The camera's fault handle (when assembled with `faults`).
     pub camera_faults: Option<CameraFaults>,
     /// The steppable run clock every device and the pipeline read (when assembled with `faults`).
-    pub clock: Option<Arc<SteppableClock>>,
+    pub clock: Option<Arc<MockClock>>,
     /// The mock autopilot the feed goes to instead of the loopback peer (when asked for).
     pub autopilot: Option<AutopilotMock>,
 }
@@ -474,7 +474,7 @@ pub struct LiveFaults<'a> {
     /// Open each ToF sensor at the stable path `DIR/tofN` (so it can be replugged).
     pub tof_links: Option<&'a Path>,
     /// Wrap the camera in [`FaultyFrames`] (tag occlusion placed from the world's truth) and run
-    /// every device on a [`SteppableClock`].
+    /// every device on a [`MockClock`] that follows the run clock and can be stepped.
     pub camera_and_clock: bool,
     /// Stream to a mock autopilot of this kind (heartbeats, attitude, TIMESYNC; judging every
     /// target on its own clock against truth) instead of the loopback peer.
@@ -514,7 +514,7 @@ pub async fn live_bench(
     let base: SharedClock = Arc::new(MonotonicClock::since(epoch));
     let steppable = faults
         .camera_and_clock
-        .then(|| SteppableClock::new(base.clone()));
+        .then(|| Arc::new(MockClock::following(base.clone())));
     let clock: SharedClock = match &steppable {
         Some(c) => c.clone(),
         None => base,
@@ -539,7 +539,7 @@ pub async fn live_bench(
     let smock = StewartMock::spawn(
         stewart_mock_config(&stewart),
         mock_world.clone(),
-        MockClock::since(epoch),
+        MonotonicClock::since(epoch),
     )
     .context("starting the Stewart mock")?;
     let saddr = Address::Serial {

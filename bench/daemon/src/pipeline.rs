@@ -16,8 +16,9 @@ use super::sim_world::tag_in_camera;
 use crate::target_stream::{MavlinkConfig, TargetStream};
 use crhf_bridge::runner::SubmitOutcome;
 use crhf_bridge::{Degradation, TargetEstimate};
+use crhf_clock::SharedClock;
 use crhf_devices::{
-    CapturedFrame, FrameSource, RangeSource, RangeStatus, SharedClock, StewartDriver, StopTiming,
+    CapturedFrame, FrameSource, RangeSource, RangeStatus, StewartDriver, StopTiming,
 };
 use crhf_estimator::align::RangeAligner;
 use crhf_estimator::apriltag::{Detector, TagDetection};

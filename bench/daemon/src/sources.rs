@@ -2,7 +2,8 @@
 //! clock), and a replay of a run directory's frames. V4L2 lives in `crhf_devices::camera`. No paper equations.
 
 use super::sim_world::SimWorld;
-use crhf_devices::{CapturedFrame, DeviceError, DeviceErrorKind, FrameSource, SharedClock};
+use crhf_clock::SharedClock;
+use crhf_devices::{CapturedFrame, DeviceError, DeviceErrorKind, FrameSource};
 use crhf_runs::rundir::RunDir;
 use futures::future::BoxFuture;
 use std::sync::Arc;

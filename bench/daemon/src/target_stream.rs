@@ -29,8 +29,8 @@
 
 use anyhow::Context;
 use crhf_bridge::runner::SubmitOutcome;
-use crhf_bridge::{Bridge, BridgeStats, Clock, Degradation, Profile, TargetEstimate};
-use crhf_devices::Clock as BenchClock;
+use crhf_bridge::{Bridge, BridgeStats, Degradation, Profile, TargetEstimate};
+use crhf_clock::{MonotonicClock, SharedClock};
 use nalgebra::Isometry3;
 use std::fmt;
 use std::sync::Arc;
@@ -38,16 +38,6 @@ use std::time::Duration;
 
 /// The `[mavlink]` table of the daemon's TOML (serde, unknown fields rejected).
 pub use crhf_bridge::BridgeConfig as MavlinkConfig;
-
-/// Adapts the bench's run clock to the bridge's clock trait.
-#[derive(Debug)]
-struct RunClock(Arc<dyn BenchClock>);
-
-impl Clock for RunClock {
-    fn now_s(&self) -> f64 {
-        self.0.now_s()
-    }
-}
 
 /// A live MAVLink feed of landing targets.
 pub struct TargetStream {
@@ -126,7 +116,7 @@ impl TargetStream {
     /// Open `address` (`udpout:`, `udpin:`, `serial:`) for autopilot `profile`
     /// (`ardupilot`, `px4`, `px4-vte`; overrides `opts.profile`), clock starting now.
     pub fn connect(address: &str, profile: &str, opts: &MavlinkConfig) -> anyhow::Result<Self> {
-        let clock: Arc<dyn Clock> = Arc::new(crhf_bridge::MonotonicClock::new());
+        let clock: SharedClock = Arc::new(MonotonicClock::new());
         Self::open(address, profile, opts, clock)
     }
 
@@ -135,16 +125,16 @@ impl TargetStream {
         address: &str,
         profile: &str,
         opts: &MavlinkConfig,
-        clock: Arc<dyn BenchClock>,
+        clock: SharedClock,
     ) -> anyhow::Result<Self> {
-        Self::open(address, profile, opts, Arc::new(RunClock(clock)))
+        Self::open(address, profile, opts, clock)
     }
 
     fn open(
         address: &str,
         profile: &str,
         opts: &MavlinkConfig,
-        clock: Arc<dyn Clock>,
+        clock: SharedClock,
     ) -> anyhow::Result<Self> {
         let profile: Profile = profile
             .parse()

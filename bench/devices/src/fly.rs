@@ -1,7 +1,8 @@
 //! Fly a profile through a platform controller: sample on the clock, command, record feedback;
 //! any error stops the platform. No paper equations.
 
-use crate::{Clock, DeviceError, PlatformController, PlatformFeedback};
+use crate::{DeviceError, PlatformController, PlatformFeedback};
+use crhf_clock::Clock;
 use crhf_platform::motion::Profile;
 use crhf_platform::stewart::PlatformPose;
 use std::time::Duration;

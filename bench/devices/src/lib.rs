@@ -1,5 +1,6 @@
 //! Device traits the daemon is written against (range source, platform controller, frame source),
-//! their error kinds, a monotonic `Clock`, and opening devices by address. No paper equations.
+//! their error kinds, and opening devices by address; they stamp on `crhf_clock`'s run clock. No
+//! paper equations.
 
 pub mod ascii_mm;
 pub mod benewake;
@@ -16,9 +17,6 @@ use crhf_bridge::address::Address;
 use crhf_platform::stewart::{PlatformPose, Pose6};
 use futures::future::BoxFuture;
 use std::fmt;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
-use std::time::Instant;
 
 pub use stewart_driver::{
     DriverFault, PlatformFeedback, StewartDriver, StewartDriverConfig, StopTiming,
@@ -27,76 +25,6 @@ pub use stewart_proto::ControllerState;
 pub use tof::{TofConfig, TofCounters, TofDriver, TofProtocol};
 /// The serial port type the drivers own (re-exported so callers need no tokio-serial dependency).
 pub use tokio_serial::SerialStream;
-
-/// Monotonic seconds since the run started: every sample is stamped with it (SPEC §3).
-pub trait Clock: Send + Sync + fmt::Debug {
-    /// Seconds since the run's start.
-    fn now_s(&self) -> f64;
-}
-
-/// The real clock: `Instant` since construction.
-#[derive(Debug, Clone, Copy)]
-pub struct MonotonicClock {
-    start: Instant,
-}
-
-impl MonotonicClock {
-    /// Start counting now.
-    pub fn new() -> Self {
-        MonotonicClock {
-            start: Instant::now(),
-        }
-    }
-
-    /// Start counting from an earlier instant (the run's start).
-    pub fn since(start: Instant) -> Self {
-        MonotonicClock { start }
-    }
-}
-
-impl Default for MonotonicClock {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Clock for MonotonicClock {
-    fn now_s(&self) -> f64 {
-        self.start.elapsed().as_secs_f64()
-    }
-}
-
-/// A clock that only moves when told to: deterministic tests and dry runs.
-#[derive(Debug, Default)]
-pub struct SimClock {
-    bits: AtomicU64,
-}
-
-impl SimClock {
-    /// A clock at `t_s`.
-    pub fn new(t_s: f64) -> Self {
-        SimClock {
-            bits: AtomicU64::new(t_s.to_bits()),
-        }
-    }
-
-    /// Jump to `t_s`.
-    pub fn set(&self, t_s: f64) {
-        self.bits.store(t_s.to_bits(), Ordering::SeqCst);
-    }
-
-    /// Move forward by `dt_s`.
-    pub fn advance(&self, dt_s: f64) {
-        let t = self.now_s() + dt_s;
-        self.set(t);
-    }
-}
-
-impl Clock for SimClock {
-    fn now_s(&self) -> f64 {
-        f64::from_bits(self.bits.load(Ordering::SeqCst))
-    }
-}
 
 /// What kind of failure a device had, for generic code to react to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -319,9 +247,6 @@ pub fn open_serial(addr: &Address) -> Result<tokio_serial::SerialStream, DeviceE
         )),
     }
 }
-
-/// A shared handle to a clock.
-pub type SharedClock = Arc<dyn Clock>;
 
 /// Exit code for a device, platform or profile error in an error chain (`None`: not one of ours).
 pub fn exit_code_for_cause(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {

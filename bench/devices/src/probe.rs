@@ -3,11 +3,10 @@
 
 use crate::benewake::{CommandFrame, DistanceUnit};
 use crate::sim::{open_range_sensor, open_stewart};
-use crate::{
-    MonotonicClock, RangeStatus, SharedClock, StewartDriverConfig, TofConfig, TofProtocol,
-};
+use crate::{RangeStatus, StewartDriverConfig, TofConfig, TofProtocol};
 use anyhow::Context;
 use crhf_bridge::address::Address;
+use crhf_clock::{MonotonicClock, SharedClock};
 use crhf_platform::stewart::{Stewart, StewartConfig};
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -2,12 +2,13 @@
 //! and connects the real driver to it, so simulated runs exercise the same bytes. No paper equations.
 
 use super::{
-    DeviceError, DeviceErrorKind, SharedClock, StewartDriver, StewartDriverConfig, TofConfig,
-    TofDriver, TofProtocol,
+    DeviceError, DeviceErrorKind, StewartDriver, StewartDriverConfig, TofConfig, TofDriver,
+    TofProtocol,
 };
 use crate::benewake::DistanceUnit;
 use crhf_bridge::address::Address;
-use crhf_hw_mocks::device_state::{MockClock, MockWorld, PoseWorld, SharedWorld};
+use crhf_clock::{MonotonicClock, SharedClock};
+use crhf_hw_mocks::device_state::{MockWorld, PoseWorld, SharedWorld};
 use crhf_hw_mocks::stewart_mock::{StewartMock, StewartMockConfig};
 use crhf_hw_mocks::tof_mock::{TofMock, TofMockConfig, TofWire};
 use crhf_platform::stewart::geometry::Actuator;
@@ -104,7 +105,7 @@ pub async fn open_range_sensor(
             let mut ranges = [None; 4];
             ranges[(cfg.sensor as usize).clamp(1, 4) - 1] = Some(d_m);
             let world = SharedWorld::with_ranges(ranges);
-            let mock = TofMock::spawn(m, world, MockClock::new()).map_err(|e| {
+            let mock = TofMock::spawn(m, world, MonotonicClock::new()).map_err(|e| {
                 DeviceError::new(addr.to_string(), DeviceErrorKind::Open, e.to_string())
             })?;
             let port = Address::Serial {
@@ -152,7 +153,7 @@ pub async fn open_stewart(
             m.rate_limit_mm_s = param(addr, "rate_mm_s", m.rate_limit_mm_s)?;
             m.noise_mm = param(addr, "noise_mm", m.noise_mm)?;
             let world: Arc<dyn MockWorld> = SharedWorld::with_ranges([None; 4]);
-            let mock = StewartMock::spawn(m, world, MockClock::new()).map_err(|e| {
+            let mock = StewartMock::spawn(m, world, MonotonicClock::new()).map_err(|e| {
                 DeviceError::new(addr.to_string(), DeviceErrorKind::Open, e.to_string())
             })?;
             let port = Address::Serial {

@@ -6,8 +6,9 @@ use super::stewart_proto::{
     ControllerMessage, ControllerState, Decoded, FaultCode, HostCodec, HostCommand, LineCounters,
     NakReason,
 };
-use super::{open_serial, DeviceError, DeviceErrorKind, PlatformController, SharedClock};
+use super::{open_serial, DeviceError, DeviceErrorKind, PlatformController};
 use crhf_bridge::address::Address;
+use crhf_clock::SharedClock;
 use crhf_platform::stewart::{PlatformPose, Pose6, SafetyGuard, Stewart};
 use futures::future::BoxFuture;
 use futures::{SinkExt, StreamExt};

@@ -6,11 +6,10 @@ use super::ascii_mm::{AsciiInterpretation, AsciiMmCodec};
 use super::benewake::{
     BenewakeCodec, BenewakeInterpretation, BenewakeItem, CommandFrame, DistanceUnit,
 };
-use super::{
-    open_serial, DeviceError, DeviceErrorKind, RangeReading, RangeSource, RangeStatus, SharedClock,
-};
+use super::{open_serial, DeviceError, DeviceErrorKind, RangeReading, RangeSource, RangeStatus};
 use bytes::BytesMut;
 use crhf_bridge::address::Address;
+use crhf_clock::SharedClock;
 use futures::future::BoxFuture;
 use std::collections::VecDeque;
 use std::time::Duration;

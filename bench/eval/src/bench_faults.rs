@@ -5,7 +5,8 @@
 
 use anyhow::Context;
 use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
-use crhf_daemon::fault_sources::{CameraFault, CameraFaults, SteppableClock};
+use crhf_clock::MockClock;
+use crhf_daemon::fault_sources::{CameraFault, CameraFaults};
 use crhf_daemon::mock_bench::{live_bench, LiveBench, LiveFaults, MockBenchArgs, PeerTarget};
 use crhf_daemon::pipeline::{self, DaemonReport, HealthEvent, HealthKind};
 use crhf_hw_mocks::autopilot_mock::{AutopilotFault, AutopilotKind, AutopilotMock};
@@ -571,7 +572,7 @@ fn inject(
     tof: &[TofMock],
     stewart: &StewartMock,
     camera: Option<&CameraFaults>,
-    clock: Option<&SteppableClock>,
+    clock: Option<&MockClock>,
     autopilot: Option<&AutopilotMock>,
 ) {
     match inj {
@@ -672,7 +673,7 @@ async fn run_row_async(
     let run_now = {
         let c = clock.clone();
         move || match &c {
-            Some(c) => crhf_devices::Clock::now_s(c.as_ref()),
+            Some(c) => crhf_clock::Clock::now_s(c.as_ref()),
             None => epoch.elapsed().as_secs_f64(),
         }
     };

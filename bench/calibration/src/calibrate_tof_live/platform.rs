@@ -3,8 +3,9 @@
 
 use super::HeaveStepper;
 use anyhow::Context;
+use crhf_clock::SharedClock;
 use crhf_daemon::config::DaemonConfig;
-use crhf_devices::{DeviceError, SharedClock};
+use crhf_devices::DeviceError;
 use std::time::Duration;
 
 /// `--use-platform`: the Stewart platform under the pads heaves by ramps the safety gate accepts

@@ -7,7 +7,8 @@ use super::{
 };
 use crate::calibrate_tof::PadOverrides;
 use anyhow::Context;
-use crhf_devices::{DeviceError, SharedClock};
+use crhf_clock::SharedClock;
+use crhf_devices::DeviceError;
 use crhf_hw_mocks::movable_rig::{MovableRig, RigMotion};
 use crhf_hw_mocks::world::World;
 use crhf_runs::rundir::TagSection;
@@ -78,10 +79,11 @@ pub async fn guided_on_mocks(
     cal_dir: &Path,
     cfg: &LiveCalibConfig,
 ) -> anyhow::Result<LiveOutcome> {
+    use crhf_clock::MonotonicClock;
     use crhf_daemon::sim_world::{PlatformTrack, SimWorld, SimWorldRef};
-    use crhf_hw_mocks::device_state::{MockClock, MockWorld};
+    use crhf_hw_mocks::device_state::MockWorld;
     let epoch = std::time::Instant::now();
-    let clock: SharedClock = Arc::new(crhf_devices::MonotonicClock::since(epoch));
+    let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
     let wcfg = args.scene.world_config()?;
     let pads = crhf_hw_mocks::world::PadConfig::default();
     let rig = Arc::new(MovableRig::new(SIM_RIG_START_M, RigMotion::default())?);
@@ -118,7 +120,7 @@ pub async fn guided_on_mocks(
         let smock = crhf_hw_mocks::stewart_mock::StewartMock::spawn(
             crhf_devices::sim::stewart_mock_config(&stewart),
             mock_world.clone(),
-            MockClock::since(epoch),
+            MonotonicClock::since(epoch),
         )
         .context("starting the Stewart mock")?;
         let addr = crhf_bridge::address::Address::Serial {

@@ -24,7 +24,8 @@ mod tests {
         }
         #[cfg(feature = "v4l2")]
         {
-            use crate::{FrameSource, MonotonicClock};
+            use crate::FrameSource;
+            use crhf_clock::MonotonicClock;
             let format: super::CameraFormat = std::env::var("CRHF_V4L2_FORMAT")
                 .unwrap_or_else(|_| "YUYV".into())
                 .parse()
@@ -47,7 +48,7 @@ mod tests {
                 for _ in 0..10 {
                     let f = src.next_frame().await.unwrap();
                     assert_eq!((f.image.width, f.image.height), (cfg.width, cfg.height));
-                    assert!(f.t_s > last && f.t_s <= crate::Clock::now_s(&*clock));
+                    assert!(f.t_s > last && f.t_s <= crhf_clock::Clock::now_s(&*clock));
                     last = f.t_s;
                 }
             });

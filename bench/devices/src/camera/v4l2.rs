@@ -2,7 +2,8 @@
 //! buffer timestamp as capture time, reconnect with backoff. Thin by design: it cannot run in CI.
 
 use super::formats::{convert, CameraFormat};
-use crate::{CapturedFrame, DeviceError, DeviceErrorKind, FrameSource, SharedClock};
+use crate::{CapturedFrame, DeviceError, DeviceErrorKind, FrameSource};
+use crhf_clock::SharedClock;
 use futures::future::BoxFuture;
 use std::time::Duration;
 use tokio::sync::mpsc;
