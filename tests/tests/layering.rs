@@ -18,7 +18,12 @@ const BENCH_ORDER: &[&str] = &[
 ];
 
 /// Crates every `bench/` crate may use: the foundation below the bench.
-const FOUNDATION: &[&str] = &["crhf-clock", "crhf-estimator", "crhf-bridge", "crhf-hw-mocks"];
+const FOUNDATION: &[&str] = &[
+    "crhf-clock",
+    "crhf-estimator",
+    "crhf-bridge",
+    "crhf-hw-mocks",
+];
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -80,7 +85,10 @@ fn foundation_crates_do_not_reach_up() {
     for (dir, allowed) in [
         ("estimator", &[][..]),
         ("bridge", &["crhf-clock"][..]),
-        ("hw-mocks", &["crhf-clock", "crhf-estimator", "crhf-bridge"][..]),
+        (
+            "hw-mocks",
+            &["crhf-clock", "crhf-estimator", "crhf-bridge"][..],
+        ),
     ] {
         let deps = crhf_deps(&root().join(dir).join("Cargo.toml"));
         for d in &deps {
@@ -117,7 +125,14 @@ fn the_estimator_does_no_io() {
             if l.starts_with("//") {
                 continue;
             }
-            for banned in ["std::fs", "std::net", "std::thread", "tokio", "serialport", "mavlink"] {
+            for banned in [
+                "std::fs",
+                "std::net",
+                "std::thread",
+                "tokio",
+                "serialport",
+                "mavlink",
+            ] {
                 assert!(
                     !l.contains(banned),
                     "{}:{}: the estimator is pure math, but uses {banned}: {line}",

@@ -11,8 +11,9 @@
 
 use crate::calibrate_tof::{PadOverrides, TofCalibCli};
 use anyhow::Context;
+use crhf_clock::SharedClock;
 use crhf_daemon::config::DaemonConfig;
-use crhf_devices::{DeviceError, FrameSource, RangeSource, SharedClock};
+use crhf_devices::{DeviceError, FrameSource, RangeSource};
 use crhf_estimator::CameraModel;
 use crhf_runs::calib::CalibFile;
 use crhf_runs::rundir::{
@@ -310,7 +311,7 @@ pub(crate) fn run_live(cli: &TofCalibCli) -> anyhow::Result<()> {
     let live = own.calibrate_tof.clone();
     let rt = crhf_daemon::runtime()?;
     let outcome = rt.block_on(async {
-        let clock: SharedClock = Arc::new(crhf_devices::MonotonicClock::new());
+        let clock: SharedClock = Arc::new(crhf_clock::MonotonicClock::new());
         let frames = crhf_daemon::open_camera(&cfg, clock.clone()).await?;
         let tof = crhf_daemon::open_tof(&cfg, clock.clone()).await?;
         let heave = if cli.use_platform {

@@ -5,7 +5,8 @@ use super::judge::{check_legs, detection, output_summary};
 use super::{FaultRow, Injection, Peer, RowResult, INJECT_AT_S};
 use anyhow::Context;
 use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
-use crhf_daemon::fault_sources::{CameraFaults, SteppableClock};
+use crhf_clock::MockClock;
+use crhf_daemon::fault_sources::CameraFaults;
 use crhf_daemon::mock_bench::{live_bench, LiveBench, LiveFaults, MockBenchArgs, PeerTarget};
 use crhf_daemon::pipeline;
 use crhf_hw_mocks::autopilot_mock::AutopilotMock;
@@ -72,7 +73,7 @@ fn inject(
     tof: &[TofMock],
     stewart: &StewartMock,
     camera: Option<&CameraFaults>,
-    clock: Option<&SteppableClock>,
+    clock: Option<&MockClock>,
     autopilot: Option<&AutopilotMock>,
 ) {
     match inj {
@@ -175,7 +176,7 @@ async fn run_row_async(
     let run_now = {
         let c = clock.clone();
         move || match &c {
-            Some(c) => crhf_devices::Clock::now_s(c.as_ref()),
+            Some(c) => crhf_clock::Clock::now_s(c.as_ref()),
             None => epoch.elapsed().as_secs_f64(),
         }
     };
