@@ -105,7 +105,7 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     .unwrap_err();
     assert_eq!(
         crhf_cli::exit_code_for(&e),
-        crhf_devices::exit::VALIDATION_FAILED
+        crhf_platform::error::VALIDATION_FAILED
     );
     assert!(format!("{e:#}").contains("on x"), "{e:#}");
 

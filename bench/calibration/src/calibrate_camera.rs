@@ -156,6 +156,7 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
     let toml_path = run.join("run.toml");
     if rd.meta.run.kind != RunKind::CameraCalibration {
         return Err(RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: toml_path,
             line: None,
             field: Some("run.kind".into()),
@@ -167,6 +168,7 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
         .into());
     }
     let board = rd.meta.chessboard().ok_or_else(|| RunDirError {
+        kind: crhf_platform::ErrorKind::BadInput,
         file: toml_path.clone(),
         line: None,
         field: Some("chessboard".into()),
@@ -174,6 +176,7 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
     })?;
     if board.cols < 3 || board.rows < 3 || !(board.square_m > 0.0 && board.square_m.is_finite()) {
         return Err(RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: toml_path,
             line: None,
             field: Some("chessboard".into()),
@@ -257,6 +260,7 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
             .take(5)
             .collect();
         return Err(RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: run.join("frames.csv"),
             line: None,
             field: None,

@@ -115,6 +115,7 @@ pub fn camera_for_run(
         }
         None => {
             let c = run.meta.camera.nominal().ok_or_else(|| RunDirError {
+                kind: crhf_platform::ErrorKind::BadInput,
                 file: run.path.join("run.toml"),
                 line: None,
                 field: Some("camera".into()),
@@ -145,6 +146,7 @@ pub fn pad_specs(
     let mut specs = Vec::new();
     for (i, s) in rig_sec.sensors.iter().enumerate() {
         let color = s.color.clone().ok_or_else(|| RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: file.to_path_buf(),
             line: None,
             field: Some(format!("rig.sensors[{i}].color")),
@@ -156,6 +158,7 @@ pub fn pad_specs(
             .copied()
             .or_else(|| YCbCrRange::for_color(&color))
             .ok_or_else(|| RunDirError {
+                kind: crhf_platform::ErrorKind::BadInput,
                 file: file.to_path_buf(),
                 line: None,
                 field: Some(format!("rig.sensors[{i}].color")),

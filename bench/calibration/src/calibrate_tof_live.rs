@@ -86,6 +86,7 @@ impl LiveCalibConfig {
     /// Check what serde cannot; errors name `calibrate_tof.<key>` in `file`.
     pub fn validate(&self, file: &Path) -> Result<(), RunDirError> {
         let bad = |k: &str, msg: &str| RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: file.to_path_buf(),
             line: None,
             field: Some(format!("calibrate_tof.{k}")),

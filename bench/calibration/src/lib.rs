@@ -30,6 +30,7 @@ impl BenchSections {
         let s: BenchSections = read_toml(path)?;
         if let Some(v) = &s.validate {
             v.check().map_err(|(k, m)| RunDirError {
+                kind: crhf_platform::ErrorKind::BadInput,
                 file: path.to_path_buf(),
                 line: None,
                 field: Some(format!("validate.{k}")),

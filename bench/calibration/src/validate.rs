@@ -5,6 +5,7 @@
 use anyhow::Context;
 use crhf_daemon::config::DaemonConfig;
 use crhf_daemon::mock_bench::MockBenchArgs;
+use crhf_platform::{ErrorKind, KindedError};
 use crhf_runs::report::{accuracy, format_table, MethodAccuracy};
 use serde::Deserialize;
 use std::path::PathBuf;
@@ -245,7 +246,9 @@ pub fn format_verdict(v: &Verdict) -> String {
     s
 }
 
-/// `crhf validate` judged the calibration not good enough (exit code [`crhf_devices::exit::VALIDATION_FAILED`]).
+/// `crhf validate` judged the calibration not good enough: this crate's one error type, of kind
+/// [`ErrorKind::ValidationFailed`] (exit code [`crhf_platform::error::VALIDATION_FAILED`]); every
+/// other failure here is a lower crate's error with context.
 #[derive(Debug, thiserror::Error)]
 #[error("validation FAILED for `{method}` on {}: see {}", failing.join(", "), report.display())]
 pub struct ValidationFailed {
@@ -255,6 +258,12 @@ pub struct ValidationFailed {
     pub failing: Vec<String>,
     /// The verdict file written in the run directory.
     pub report: PathBuf,
+}
+
+impl KindedError for ValidationFailed {
+    fn error_kind(&self) -> ErrorKind {
+        ErrorKind::ValidationFailed
+    }
 }
 
 /// What `crhf validate` measured.

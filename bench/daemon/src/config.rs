@@ -4,6 +4,7 @@
 use crate::target_stream::MavlinkConfig;
 use crhf_devices::camera::CameraFormat;
 use crhf_estimator::frame::EstimatorOptions;
+use crhf_platform::ErrorKind;
 use crhf_runs::rundir::{read_toml, RunDirError, TagSection};
 use crhf_runs::synth::SceneArgs;
 use serde::Deserialize;
@@ -287,6 +288,7 @@ fn check_top_level_keys(path: &Path, foreign: &[&str]) -> Result<(), RunDirError
         let mut known: Vec<&str> = DAEMON_KEYS.iter().chain(foreign).copied().collect();
         known.sort_unstable();
         return Err(RunDirError {
+            kind: ErrorKind::BadInput,
             file: path.to_path_buf(),
             line: line.map(|i| i + 1),
             field: Some(key.clone()),
@@ -298,6 +300,7 @@ fn check_top_level_keys(path: &Path, foreign: &[&str]) -> Result<(), RunDirError
 
 fn bad(file: &Path, key: &str, msg: impl Into<String>) -> RunDirError {
     RunDirError {
+        kind: ErrorKind::BadInput,
         file: file.to_path_buf(),
         line: None,
         field: Some(key.to_string()),

@@ -4,7 +4,6 @@
 pub mod ascii_mm;
 pub mod benewake;
 pub mod camera;
-pub mod exit;
 pub mod fly;
 pub mod probe;
 pub mod sim;
@@ -144,6 +143,17 @@ pub struct DeviceError {
     device: String,
     kind: DeviceErrorKind,
     detail: String,
+}
+
+/// A bad address or configuration is bad input; every other device failure means the device is
+/// unavailable.
+impl crhf_platform::KindedError for DeviceError {
+    fn error_kind(&self) -> crhf_platform::ErrorKind {
+        match self.kind {
+            DeviceErrorKind::Config => crhf_platform::ErrorKind::BadInput,
+            _ => crhf_platform::ErrorKind::Unavailable,
+        }
+    }
 }
 
 impl DeviceError {
@@ -322,27 +332,3 @@ pub fn open_serial(addr: &Address) -> Result<tokio_serial::SerialStream, DeviceE
 
 /// A shared handle to a clock.
 pub type SharedClock = Arc<dyn Clock>;
-
-/// Exit code for a device, platform or profile error in an error chain (`None`: not one of ours).
-pub fn exit_code_for_cause(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
-    use crate::exit;
-    if cause
-        .downcast_ref::<crhf_platform::motion::ProfileError>()
-        .is_some()
-        || cause
-            .downcast_ref::<crhf_platform::motion::ProfileViolation>()
-            .is_some()
-        || cause
-            .downcast_ref::<crhf_platform::stewart::GeometryError>()
-            .is_some()
-        || cause
-            .downcast_ref::<crhf_bridge::address::AddressError>()
-            .is_some()
-    {
-        return Some(exit::DATA_ERR);
-    }
-    cause.downcast_ref::<DeviceError>().map(|d| match d.kind() {
-        DeviceErrorKind::Config => exit::DATA_ERR,
-        _ => exit::UNAVAILABLE,
-    })
-}

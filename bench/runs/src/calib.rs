@@ -107,6 +107,7 @@ impl CalibFile {
         let c: CalibFile = read_toml(path)?;
         if c.camera.nominal().is_none() {
             return Err(RunDirError {
+                kind: crhf_platform::ErrorKind::BadInput,
                 file: path.to_path_buf(),
                 line: None,
                 field: Some("camera".into()),
@@ -117,6 +118,7 @@ impl CalibFile {
             let field = format!("tof[{i}]");
             if t.sensor == 0 || t.sensor as usize > c.rig.sensors.len() {
                 return Err(RunDirError {
+                    kind: crhf_platform::ErrorKind::BadInput,
                     file: path.to_path_buf(),
                     line: None,
                     field: Some(format!("{field}.sensor")),
@@ -129,6 +131,7 @@ impl CalibFile {
             }
             TofTable::from_columns(t.sensor, t.d_m.clone(), t.u_px.clone(), t.v_px.clone())
                 .map_err(|e| RunDirError {
+                    kind: crhf_platform::ErrorKind::BadInput,
                     file: path.to_path_buf(),
                     line: None,
                     field: Some(field),
@@ -185,6 +188,7 @@ pub fn tag_spec(
         .as_ref()
         .or_else(|| calib.and_then(|c| c.tag.as_ref()))
         .ok_or_else(|| RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: run_toml.to_path_buf(),
             line: None,
             field: Some("tag".into()),
@@ -205,6 +209,7 @@ pub fn load_camera_toml(path: &Path) -> Result<CameraModel, RunDirError> {
     }
     let c: CameraOnly = read_toml(path)?;
     c.camera.nominal().ok_or_else(|| RunDirError {
+        kind: crhf_platform::ErrorKind::BadInput,
         file: path.to_path_buf(),
         line: None,
         field: Some("camera".into()),

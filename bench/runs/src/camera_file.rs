@@ -19,60 +19,16 @@ pub mod yaml;
 pub use camera_toml::{read_camera_toml, write_camera_toml};
 pub use opencv::write_opencv_yaml;
 
+use crate::rundir::RunDirError;
 use crhf_estimator::CameraModel;
+use crhf_platform::ErrorKind;
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// An error reading, writing or importing a camera file, naming the file and field at fault.
-#[derive(Debug, thiserror::Error)]
-pub enum CameraFileError {
-    /// The file could not be read or written.
-    #[error("{}: {msg}", path.display())]
-    Io {
-        /// File.
-        path: PathBuf,
-        /// What failed.
-        msg: String,
-    },
-    /// The file is not valid TOML/YAML.
-    #[error("{}:{line}: {msg}", path.display())]
-    Syntax {
-        /// File.
-        path: PathBuf,
-        /// 1-based line.
-        line: usize,
-        /// What is wrong.
-        msg: String,
-    },
-    /// A required field is missing or malformed.
-    #[error("{}: field `{field}`: {msg}", path.display())]
-    Field {
-        /// File.
-        path: PathBuf,
-        /// Field at fault.
-        field: String,
-        /// What is wrong.
-        msg: String,
-    },
-    /// The file describes a model we do not support.
-    #[error("{}: unsupported camera model: {msg}", path.display())]
-    Unsupported {
-        /// File.
-        path: PathBuf,
-        /// Which model and why.
-        msg: String,
-    },
-    /// The file is none of the known formats.
-    #[error(
-        "{}: not a camera file this tool knows (camera.toml, OpenCV YAML with camera_matrix and \
-         distortion_coefficients, ROS camera_info YAML, Kalibr camchain YAML)",
-        path.display()
-    )]
-    UnknownFormat {
-        /// File.
-        path: PathBuf,
-    },
-}
+/// Errors here are [`RunDirError`]s naming the file and field at fault, of kind
+/// [`ErrorKind::Other`]: a bad camera file has always exited 1, not 65 like other bad input
+/// (README's table), and this keeps it so.
+const KIND: ErrorKind = ErrorKind::Other;
 
 /// Metadata of a calibration, `[calibration]` of camera.toml (every field optional).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -142,23 +98,63 @@ pub fn utc_now() -> String {
     )
 }
 
-fn io_err(path: &Path, what: &str, e: impl std::fmt::Display) -> CameraFileError {
-    CameraFileError::Io {
-        path: path.to_path_buf(),
+fn io_err(path: &Path, what: &str, e: impl std::fmt::Display) -> RunDirError {
+    RunDirError {
+        kind: KIND,
+        file: path.to_path_buf(),
+        line: None,
+        field: None,
         msg: format!("{what}: {e}"),
     }
 }
 
-fn field_err(path: &Path, field: &str, msg: impl Into<String>) -> CameraFileError {
-    CameraFileError::Field {
-        path: path.to_path_buf(),
-        field: field.to_string(),
+fn field_err(path: &Path, field: &str, msg: impl Into<String>) -> RunDirError {
+    RunDirError {
+        kind: KIND,
+        file: path.to_path_buf(),
+        line: None,
+        field: Some(field.to_string()),
         msg: msg.into(),
     }
 }
 
+/// The file is not valid TOML or YAML at `line`.
+fn syntax_err(path: &Path, line: usize, msg: impl Into<String>) -> RunDirError {
+    RunDirError {
+        kind: KIND,
+        file: path.to_path_buf(),
+        line: Some(line),
+        field: None,
+        msg: msg.into(),
+    }
+}
+
+/// The file describes a camera model we do not support.
+fn unsupported(path: &Path, msg: impl std::fmt::Display) -> RunDirError {
+    RunDirError {
+        kind: KIND,
+        file: path.to_path_buf(),
+        line: None,
+        field: None,
+        msg: format!("unsupported camera model: {msg}"),
+    }
+}
+
+/// The file is none of the known formats.
+fn unknown_format(path: &Path) -> RunDirError {
+    RunDirError {
+        kind: KIND,
+        file: path.to_path_buf(),
+        line: None,
+        field: None,
+        msg: "not a camera file this tool knows (camera.toml, OpenCV YAML with camera_matrix and \
+              distortion_coefficients, ROS camera_info YAML, Kalibr camchain YAML)"
+            .into(),
+    }
+}
+
 /// Check a camera's numbers, naming the field at fault.
-fn validate(path: &Path, c: &CameraModel) -> Result<(), CameraFileError> {
+fn validate(path: &Path, c: &CameraModel) -> Result<(), RunDirError> {
     if c.width == 0 || c.height == 0 {
         return Err(field_err(
             path,
@@ -227,7 +223,7 @@ pub struct Imported {
 }
 
 /// Read any supported camera file: camera.toml, OpenCV YAML, ROS camera_info or Kalibr camchain.
-pub fn import_camera(path: &Path, opts: &ImportOptions) -> Result<Imported, CameraFileError> {
+pub fn import_camera(path: &Path, opts: &ImportOptions) -> Result<Imported, RunDirError> {
     let text = std::fs::read_to_string(path).map_err(|e| io_err(path, "cannot read", e))?;
     let trimmed = text.trim_start();
     let is_toml = path.extension().is_some_and(|e| e == "toml")
@@ -241,14 +237,8 @@ pub fn import_camera(path: &Path, opts: &ImportOptions) -> Result<Imported, Came
             meta,
         });
     }
-    let doc = yaml::parse(&text).map_err(|(line, msg)| CameraFileError::Syntax {
-        path: path.to_path_buf(),
-        line,
-        msg,
-    })?;
-    let top = doc.as_map().ok_or_else(|| CameraFileError::UnknownFormat {
-        path: path.to_path_buf(),
-    })?;
+    let doc = yaml::parse(&text).map_err(|(line, msg)| syntax_err(path, line, msg))?;
+    let top = doc.as_map().ok_or_else(|| unknown_format(path))?;
     // Kalibr: camN maps with camera_model.
     let kalibr_keys: Vec<&str> = top
         .iter()
@@ -290,10 +280,10 @@ mod tests {
         let p = d.path().join("x.yaml");
         std::fs::write(&p, "foo: 1\nbar: [1, 2\n").unwrap();
         let e = import_camera(&p, &ImportOptions::default()).unwrap_err();
-        assert!(matches!(e, CameraFileError::Syntax { line: 2, .. }), "{e}");
+        assert_eq!((e.line, e.kind), (Some(2), ErrorKind::Other), "{e}");
         std::fs::write(&p, "foo: 1\n").unwrap();
         let e = import_camera(&p, &ImportOptions::default()).unwrap_err();
-        assert!(matches!(e, CameraFileError::UnknownFormat { .. }), "{e}");
+        assert!(e.msg.starts_with("not a camera file"), "{e}");
         std::fs::write(
             &p,
             "camera_matrix: [500, 0, 320, 0, 500, 240, 0, 0, 1]\ndist_coeffs: [0.1, 0, 0, 0, 0]\n",

@@ -60,6 +60,7 @@ pub fn setup(
                 run.path.display()
             );
             let cam = run.meta.camera.nominal().ok_or_else(|| RunDirError {
+                kind: crhf_platform::ErrorKind::BadInput,
                 file: run.path.join("run.toml"),
                 line: None,
                 field: Some("camera".into()),

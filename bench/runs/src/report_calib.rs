@@ -340,6 +340,7 @@ pub fn read_views_csv(path: &Path) -> Result<Vec<ViewError>, RunDirError> {
     let mut lines = text.lines();
     if lines.next().map(str::trim) != Some(VIEWS_CSV_HEADER) {
         return Err(RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: path.to_path_buf(),
             line: Some(1),
             field: None,
@@ -352,6 +353,7 @@ pub fn read_views_csv(path: &Path) -> Result<Vec<ViewError>, RunDirError> {
             continue;
         }
         let bad = |field: &str, msg: String| RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: path.to_path_buf(),
             line: Some(i + 2),
             field: Some(field.into()),

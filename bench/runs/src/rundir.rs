@@ -20,13 +20,18 @@ pub use schema::{
 pub use writers::{pose_fields, CsvAppender, PosesWriter, RunDirWriter};
 
 use crhf_estimator::{Image, PixelFormat};
+use crhf_platform::{ErrorKind, KindedError};
 use std::fmt;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-/// An error in a run directory, naming the file and, where known, the line and field.
+/// An error in a file this crate reads or writes (a run directory, calib.toml, a camera file, a
+/// config read through [`read_toml`]), naming the file and, where known, the line and field: the
+/// crate's one error type, its [`ErrorKind`] giving the exit code.
 #[derive(Debug, thiserror::Error)]
 pub struct RunDirError {
+    /// What kind of failure (bad input for everything but camera files, see `camera_file`).
+    pub kind: ErrorKind,
     /// File at fault.
     pub file: PathBuf,
     /// 1-based line, when the fault is in a line.
@@ -35,6 +40,12 @@ pub struct RunDirError {
     pub field: Option<String>,
     /// What is wrong.
     pub msg: String,
+}
+
+impl KindedError for RunDirError {
+    fn error_kind(&self) -> ErrorKind {
+        self.kind
+    }
 }
 
 impl fmt::Display for RunDirError {
@@ -54,6 +65,7 @@ impl RunDirError {
     /// Error about a whole file.
     pub fn file(file: &Path, msg: impl Into<String>) -> Self {
         Self {
+            kind: ErrorKind::BadInput,
             file: file.to_path_buf(),
             line: None,
             field: None,
@@ -63,6 +75,7 @@ impl RunDirError {
     /// Error about one field of one line.
     pub fn at(file: &Path, line: usize, field: &str, msg: impl Into<String>) -> Self {
         Self {
+            kind: ErrorKind::BadInput,
             file: file.to_path_buf(),
             line: Some(line),
             field: Some(field.to_string()),
@@ -134,6 +147,7 @@ impl RunDir {
         };
         if meta.run.kind != RunKind::CameraCalibration && meta.rig.is_none() {
             return Err(RunDirError {
+                kind: ErrorKind::BadInput,
                 file: path.join("run.toml"),
                 line: None,
                 field: Some("rig".into()),
@@ -164,6 +178,7 @@ pub fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunDi
             .span()
             .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
         RunDirError {
+            kind: ErrorKind::BadInput,
             file: path.to_path_buf(),
             line,
             field: None,

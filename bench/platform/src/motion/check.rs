@@ -84,7 +84,7 @@ pub fn check_profile(
     profile: &Profile,
     stewart: &Stewart,
     check_hz: f64,
-) -> Result<CheckReport, ProfileViolation> {
+) -> Result<CheckReport, crate::Error> {
     let dt = 1.0 / check_hz.max(1.0);
     let n = (profile.duration() / dt).ceil() as usize;
     let mut report = CheckReport {
@@ -100,12 +100,12 @@ pub fn check_profile(
     let curvature_mm = 0.5 * leg_acceleration_bound(stewart) * (dt / 2.0).powi(2) * 1000.0;
     let fail = |t: f64, v: Violation| {
         let k = profile.segment_at(t);
-        ProfileViolation {
+        crate::Error::Violation(ProfileViolation {
             t_s: t,
             segment: k + 1,
             kind: profile.segments()[k].kind,
             violation: v,
-        }
+        })
     };
     // The platform starts at home: a profile starting elsewhere would jump there in one step.
     let start = profile.sample(0.0).pose;
@@ -244,11 +244,19 @@ to = {{}}"#,
         assert!(r.min_clearance > 10.0);
     }
 
+    /// The violation a failed check reports.
+    fn violation(r: Result<CheckReport, crate::Error>) -> ProfileViolation {
+        match r {
+            Err(crate::Error::Violation(v)) => v,
+            other => panic!("expected a violation, got {other:?}"),
+        }
+    }
+
     #[test]
     fn too_fast_names_axis_time_and_excess() {
         // 20 mm at 1 s period: 0.126 m/s peak … and 0.79 m/s² peak: the acceleration limit is hit first?
         // No: 1.5 m/s² allows it; make it 0.5 s: 0.25 m/s > 0.15 m/s.
-        let e = check_profile(&sines(0.02, 0.0, 0.5), &stewart(), CHECK_HZ).unwrap_err();
+        let e = violation(check_profile(&sines(0.02, 0.0, 0.5), &stewart(), CHECK_HZ));
         assert_eq!(e.segment, 1);
         match e.violation {
             Violation::Velocity { axis, value, limit } => {
@@ -264,7 +272,7 @@ to = {{}}"#,
     #[test]
     fn too_far_names_the_leg() {
         // 90 mm heave is beyond the 400–560 mm stroke (±80 mm along the legs).
-        let e = check_profile(&sines(0.09, 0.0, 8.0), &stewart(), CHECK_HZ).unwrap_err();
+        let e = violation(check_profile(&sines(0.09, 0.0, 8.0), &stewart(), CHECK_HZ));
         assert!(
             matches!(e.violation, Violation::Leg { quantity: LegQuantity::LengthMm, limit, .. } if limit == 560.0),
             "{e}"

@@ -423,7 +423,7 @@ fn read_csv_track(path: &Path) -> Result<Table, String> {
 
 impl Profile {
     /// Read a profile file (CSV segments are found relative to it).
-    pub fn load(path: &Path) -> Result<Profile, ProfileError> {
+    pub fn load(path: &Path) -> Result<Profile, crate::Error> {
         let text = std::fs::read_to_string(path).map_err(|e| ProfileError {
             file: path.display().to_string(),
             message: e.to_string(),
@@ -433,13 +433,13 @@ impl Profile {
     }
 
     /// Parse profile text; `dir` resolves CSV files, `origin` names the file in errors.
-    pub fn from_toml(text: &str, dir: &Path, origin: &str) -> Result<Profile, ProfileError> {
+    pub fn from_toml(text: &str, dir: &Path, origin: &str) -> Result<Profile, crate::Error> {
         let err = |message: String| ProfileError {
             file: origin.to_string(),
             message,
         };
         let spec: ProfileSpec = toml::from_str(text).map_err(|e| err(e.to_string()))?;
-        Profile::build(&spec, dir).map_err(err)
+        Ok(Profile::build(&spec, dir).map_err(err)?)
     }
 
     /// Build from a parsed spec.
@@ -777,8 +777,9 @@ time_scale = 0.4"#,
             "<test>",
         )
         .unwrap_err();
+        let e = e.to_string();
         assert!(
-            e.message.contains("deck.csv:3") && e.message.contains("does not increase"),
+            e.contains("deck.csv:3") && e.contains("does not increase"),
             "{e}"
         );
     }

@@ -145,22 +145,26 @@ impl Default for StewartConfig {
 
 impl StewartConfig {
     /// Read and validate a TOML file.
-    pub fn load(path: &Path) -> Result<Self, GeometryError> {
+    pub fn load(path: &Path) -> Result<Self, crate::Error> {
         let text = std::fs::read_to_string(path).map_err(|source| GeometryError::Read {
             path: path.display().to_string(),
             source,
         })?;
-        Self::from_toml(&text).map_err(|e| match e {
+        Ok(Self::parse(&text).map_err(|e| match e {
             GeometryError::Parse { message, .. } => GeometryError::Parse {
                 path: path.display().to_string(),
                 message,
             },
             other => other,
-        })
+        })?)
     }
 
     /// Parse and validate TOML text.
-    pub fn from_toml(text: &str) -> Result<Self, GeometryError> {
+    pub fn from_toml(text: &str) -> Result<Self, crate::Error> {
+        Ok(Self::parse(text)?)
+    }
+
+    fn parse(text: &str) -> Result<Self, GeometryError> {
         let cfg: StewartConfig = toml::from_str(text).map_err(|e| GeometryError::Parse {
             path: "<platform toml>".into(),
             message: e.to_string(),

@@ -71,7 +71,7 @@ const FK_TOL_M: f64 = 1e-12;
 
 impl Stewart {
     /// Build from a validated config; computes the default home height where none is given.
-    pub fn new(config: StewartConfig) -> Result<Self, GeometryError> {
+    pub fn new(config: StewartConfig) -> Result<Self, crate::Error> {
         config.validate()?;
         let base = config.base.points();
         let platform = config.platform.points();

@@ -1,8 +1,9 @@
 //! camera.toml: our own camera file, `[camera]` (exactly `rundir::CameraSection` with every
 //! field present) and the optional `[calibration]` metadata.
 
-use super::{field_err, io_err, validate, CalibrationMeta, CameraFileError};
+use super::{field_err, io_err, syntax_err, validate, CalibrationMeta};
 use crate::rundir::CameraSection;
+use crate::rundir::RunDirError;
 use crhf_estimator::CameraModel;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -38,7 +39,7 @@ pub fn write_camera_toml(
     path: &Path,
     camera: &CameraModel,
     meta: Option<&CalibrationMeta>,
-) -> Result<(), CameraFileError> {
+) -> Result<(), RunDirError> {
     validate(path, camera)?;
     let doc = CameraTomlOut {
         camera: CameraTable {
@@ -63,7 +64,7 @@ pub fn write_camera_toml(
 /// Read camera.toml: the camera and its `[calibration]` metadata.
 pub fn read_camera_toml(
     path: &Path,
-) -> Result<(CameraModel, Option<CalibrationMeta>), CameraFileError> {
+) -> Result<(CameraModel, Option<CalibrationMeta>), RunDirError> {
     let text = std::fs::read_to_string(path).map_err(|e| io_err(path, "cannot read", e))?;
     parse_camera_toml(path, &text)
 }
@@ -71,14 +72,13 @@ pub fn read_camera_toml(
 pub(super) fn parse_camera_toml(
     path: &Path,
     text: &str,
-) -> Result<(CameraModel, Option<CalibrationMeta>), CameraFileError> {
-    let doc: CameraTomlIn = toml::from_str(text).map_err(|e| CameraFileError::Syntax {
-        path: path.to_path_buf(),
-        line: e
+) -> Result<(CameraModel, Option<CalibrationMeta>), RunDirError> {
+    let doc: CameraTomlIn = toml::from_str(text).map_err(|e| {
+        let line = e
             .span()
             .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1)
-            .unwrap_or(0),
-        msg: e.message().to_string(),
+            .unwrap_or(0);
+        syntax_err(path, line, e.message())
     })?;
     let c = &doc.camera;
     let need = |v: Option<f64>, f: &str| {

@@ -3,7 +3,8 @@
 
 use super::opencv::numbers;
 use super::yaml;
-use super::{field_err, validate, CameraFileError, CameraFormat, ImportOptions, Imported};
+use super::{field_err, unsupported, validate, CameraFormat, ImportOptions, Imported};
+use crate::rundir::RunDirError;
 use crhf_estimator::CameraModel;
 use std::path::Path;
 
@@ -12,7 +13,7 @@ pub(super) fn import_kalibr(
     doc: &yaml::Value,
     cams: &[&str],
     opts: &ImportOptions,
-) -> Result<Imported, CameraFileError> {
+) -> Result<Imported, RunDirError> {
     let name = opts.kalibr_camera.as_deref().unwrap_or("cam0");
     let cam = doc.get(name).ok_or_else(|| {
         field_err(
@@ -30,13 +31,13 @@ pub(super) fn import_kalibr(
         .and_then(|v| v.as_str())
         .unwrap_or("");
     if model != "pinhole" {
-        return Err(CameraFileError::Unsupported {
-            path: path.to_path_buf(),
-            msg: format!(
+        return Err(unsupported(
+            path,
+            format!(
                 "{name}: camera_model `{model}`; only `pinhole` (with radtan distortion) maps onto \
                  OpenCV's model (omni, ds, eucm do not)"
             ),
-        });
+        ));
     }
     let dmodel = cam
         .get("distortion_model")
@@ -74,9 +75,9 @@ pub(super) fn import_kalibr(
         }
         "none" => [0.0; 5],
         other => {
-            return Err(CameraFileError::Unsupported {
-                path: path.to_path_buf(),
-                msg: format!(
+            return Err(unsupported(
+                path,
+                format!(
                     "{name}: distortion_model `{other}`; only `radtan` (OpenCV's k1 k2 p1 p2) is \
                      supported{}",
                     if other == "equidistant" {
@@ -85,7 +86,7 @@ pub(super) fn import_kalibr(
                         ""
                     }
                 ),
-            })
+            ))
         }
     };
     let res = cam

@@ -2,8 +2,9 @@
 //! hold a 3×3 camera matrix and OpenCV's distortion coefficients.
 
 use super::yaml;
-use super::{field_err, io_err, validate, CalibrationMeta, CameraFileError, CameraFormat};
-use super::{ImportOptions, Imported};
+use super::{field_err, io_err, unsupported, validate, CalibrationMeta, CameraFormat};
+use super::{unknown_format, ImportOptions, Imported};
+use crate::rundir::RunDirError;
 use crhf_estimator::CameraModel;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -14,7 +15,7 @@ pub fn write_opencv_yaml(
     path: &Path,
     camera: &CameraModel,
     rms_px: Option<f64>,
-) -> Result<(), CameraFileError> {
+) -> Result<(), RunDirError> {
     validate(path, camera)?;
     let f = |v: f64| format!("{v:?}");
     let mut s = String::from("%YAML:1.0\n---\n");
@@ -40,11 +41,7 @@ pub fn write_opencv_yaml(
     std::fs::write(path, s).map_err(|e| io_err(path, "cannot write", e))
 }
 
-pub(super) fn numbers(
-    path: &Path,
-    field: &str,
-    v: &yaml::Value,
-) -> Result<Vec<f64>, CameraFileError> {
+pub(super) fn numbers(path: &Path, field: &str, v: &yaml::Value) -> Result<Vec<f64>, RunDirError> {
     let seq = v
         .as_seq()
         .ok_or_else(|| field_err(path, field, "expected a list of numbers"))?;
@@ -57,7 +54,7 @@ pub(super) fn numbers(
 }
 
 /// Matrix data: an OpenCV/ROS `{rows, cols, data}` map, or a bare list.
-fn matrix(path: &Path, field: &str, v: &yaml::Value) -> Result<Vec<f64>, CameraFileError> {
+fn matrix(path: &Path, field: &str, v: &yaml::Value) -> Result<Vec<f64>, RunDirError> {
     match v.get("data") {
         Some(d) => {
             let data = numbers(path, &format!("{field}.data"), d)?;
@@ -80,20 +77,20 @@ fn matrix(path: &Path, field: &str, v: &yaml::Value) -> Result<Vec<f64>, CameraF
 }
 
 /// The five OpenCV coefficients from 4, 5 or more; more only if the extra ones are zero.
-fn five_coefficients(path: &Path, field: &str, d: &[f64]) -> Result<[f64; 5], CameraFileError> {
+fn five_coefficients(path: &Path, field: &str, d: &[f64]) -> Result<[f64; 5], RunDirError> {
     let mut out = [0.0; 5];
     match d.len() {
         0 => {}
         4 | 5 => out[..d.len()].copy_from_slice(d),
         n if n > 5 && d[5..].iter().all(|v| *v == 0.0) => out.copy_from_slice(&d[..5]),
         n => {
-            return Err(CameraFileError::Unsupported {
-                path: path.to_path_buf(),
-                msg: format!(
+            return Err(unsupported(
+                path,
+                format!(
                     "`{field}` has {n} coefficients with non-zero terms beyond k3 (rational, \
                      thin-prism or tilted model); only OpenCV's 5-term plumb_bob model is supported"
                 ),
-            })
+            ))
         }
     }
     Ok(out)
@@ -109,7 +106,7 @@ fn image_size(
     path: &Path,
     doc: &yaml::Value,
     opts: &ImportOptions,
-) -> Result<(u32, u32), CameraFileError> {
+) -> Result<(u32, u32), RunDirError> {
     let get = |names: &[&str]| lookup(doc, names).and_then(|(v, _)| v.as_f64());
     let w = get(&["image_width", "width", "imageWidth"]);
     let h = get(&["image_height", "height", "imageHeight"]);
@@ -145,7 +142,7 @@ pub(super) fn import_matrix_yaml(
     doc: &yaml::Value,
     format: CameraFormat,
     opts: &ImportOptions,
-) -> Result<Imported, CameraFileError> {
+) -> Result<Imported, RunDirError> {
     let (kv, kname) = lookup(
         doc,
         &[
@@ -156,9 +153,7 @@ pub(super) fn import_matrix_yaml(
             "Camera_Matrix",
         ],
     )
-    .ok_or_else(|| CameraFileError::UnknownFormat {
-        path: path.to_path_buf(),
-    })?;
+    .ok_or_else(|| unknown_format(path))?;
     let k = matrix(path, &kname, kv)?;
     if k.len() != 9 {
         return Err(field_err(
@@ -171,9 +166,9 @@ pub(super) fn import_matrix_yaml(
         match model {
             "plumb_bob" | "rational_polynomial" | "radtan" => {}
             other => {
-                return Err(CameraFileError::Unsupported {
-                    path: path.to_path_buf(),
-                    msg: format!(
+                return Err(unsupported(
+                    path,
+                    format!(
                         "distortion_model `{other}`: only plumb_bob (OpenCV's k1 k2 p1 p2 k3) is \
                          supported{}",
                         if other == "equidistant" {
@@ -182,7 +177,7 @@ pub(super) fn import_matrix_yaml(
                             ""
                         }
                     ),
-                })
+                ))
             }
         }
     }
@@ -209,13 +204,13 @@ pub(super) fn import_matrix_yaml(
     };
     if k[1] != 0.0 {
         // OpenCV's model has no skew; refuse rather than silently drop it.
-        return Err(CameraFileError::Unsupported {
-            path: path.to_path_buf(),
-            msg: format!(
+        return Err(unsupported(
+            path,
+            format!(
                 "camera matrix has skew K[0][1] = {}; the OpenCV model has none",
                 k[1]
             ),
-        });
+        ));
     }
     if k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || (k[8] - 1.0).abs() > 1e-12 {
         return Err(field_err(
@@ -319,7 +314,7 @@ mod tests {
         );
         std::fs::write(&p, text.replace("plumb_bob", "equidistant")).unwrap();
         let e = import_camera(&p, &ImportOptions::default()).unwrap_err();
-        assert!(matches!(e, CameraFileError::Unsupported { .. }), "{e}");
+        assert!(e.msg.starts_with("unsupported camera model: "), "{e}");
         assert!(e.to_string().contains("equidistant"), "{e}");
     }
 }

@@ -3,6 +3,7 @@
 
 use super::{read_text, RunDirError};
 use crhf_estimator::Pose;
+use crhf_platform::ErrorKind;
 use std::path::Path;
 
 /// One row of frames.csv.
@@ -109,6 +110,7 @@ fn parse_csv<'a>(
     let cols: Vec<&str> = hdr.1.split(',').map(str::trim).collect();
     if cols.len() < header.len() || cols[..header.len()] != *header {
         return Err(RunDirError {
+            kind: ErrorKind::BadInput,
             file: path.to_path_buf(),
             line: Some(hdr.0),
             field: None,
@@ -135,6 +137,7 @@ fn parse_csv<'a>(
                 continue;
             }
             return Err(RunDirError {
+                kind: ErrorKind::BadInput,
                 file: path.to_path_buf(),
                 line: Some(i + 1),
                 field: None,

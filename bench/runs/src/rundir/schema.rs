@@ -2,6 +2,7 @@
 
 use super::{read_toml, RunDirError};
 use crhf_estimator::CameraModel;
+use crhf_platform::ErrorKind;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -206,6 +207,7 @@ impl RunToml {
 pub fn read_run_toml(path: &Path) -> Result<RunToml, RunDirError> {
     let meta: RunToml = read_toml(path)?;
     let field_err = |field: &str, msg: String| RunDirError {
+        kind: ErrorKind::BadInput,
         file: path.to_path_buf(),
         line: None,
         field: Some(field.to_string()),
