@@ -5,8 +5,9 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
 
-/// Where a device (or a MAVLink peer) is reached.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// Where a device (or a MAVLink peer) is reached; in config files, the string form.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Deserialize)]
+#[serde(try_from = "String")]
 pub enum Address {
     /// A serial port: `serial:/dev/ttyUSB0:115200`.
     Serial {
@@ -263,6 +264,14 @@ impl FromStr for Address {
             }),
             other => Err(AddressError::UnknownScheme(other.to_string())),
         }
+    }
+}
+
+impl TryFrom<String> for Address {
+    type Error = AddressError;
+
+    fn try_from(s: String) -> Result<Self, AddressError> {
+        s.parse()
     }
 }
 

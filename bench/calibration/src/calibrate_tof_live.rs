@@ -982,7 +982,7 @@ pub fn run_live(cli: &TofCalibCli) -> anyhow::Result<()> {
         cfg.tof
             .iter()
             .enumerate()
-            .map(|(i, t)| format!("tof {} {} ({})", i + 1, t.address, t.protocol)),
+            .map(|(i, t)| format!("tof {} {} ({})", i + 1, t.address, t.driver.protocol)),
     );
     let setup = LiveSetup {
         camera,

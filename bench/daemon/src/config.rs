@@ -2,7 +2,10 @@
 //! naming the file, line and key (unknown keys rejected). See docs/bench.toml and docs/daemon.md.
 
 use crate::target_stream::MavlinkConfig;
+use crhf_bridge::address::Address;
+use crhf_devices::benewake::DistanceUnit;
 use crhf_devices::camera::CameraFormat;
+use crhf_devices::{TofConfig, TofProtocol};
 use crhf_estimator::frame::EstimatorOptions;
 use crhf_platform::ErrorKind;
 use crhf_runs::rundir::{read_toml, RunDirError, TagSection};
@@ -21,7 +24,7 @@ pub struct DaemonConfig {
     /// The camera (absent with `[sim]`).
     #[serde(default)]
     pub camera: Option<CameraConfig>,
-    /// ToF sensors, in rig order (sensor 1 first).
+    /// ToF sensors, in rig order (sensor 1 first; each entry's `driver.sensor` is its number).
     #[serde(default)]
     pub tof: Vec<TofEntry>,
     /// The Stewart platform (optional: without it the daemon only streams).
@@ -150,7 +153,7 @@ impl SimBenchConfig {
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
     /// `v4l2:/dev/video0`, or `replay:RUN_DIR` to feed a recording's frames.
-    pub address: String,
+    pub address: Address,
     /// GREY, YUYV or MJPG (V4L2).
     #[serde(default = "default_format")]
     pub format: CameraFormat,
@@ -182,34 +185,51 @@ fn yes() -> bool {
     true
 }
 
-/// One `[[tof]]` sensor.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// One `[[tof]]` sensor: where it is and the driver settings its table gives.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(from = "TofTable")]
 pub struct TofEntry {
     /// `serial:/dev/ttyUSB0:115200`.
-    pub address: String,
-    /// `benewake` (9-byte frames) or `ascii` (millimetre lines).
-    #[serde(default = "default_protocol")]
-    pub protocol: String,
-    /// Benewake output unit: `cm` or `mm`.
-    #[serde(default = "default_unit")]
-    pub unit: String,
-    /// Benewake strength floor.
-    #[serde(default = "default_floor")]
-    pub strength_floor: u16,
-    /// Readings at or beyond this are out of range (m); default per protocol.
-    #[serde(default)]
-    pub max_range_m: Option<f64>,
+    pub address: Address,
+    /// [`TofConfig::new`]'s defaults for the protocol, with the keys the table sets.
+    pub driver: TofConfig,
 }
 
-fn default_protocol() -> String {
-    "benewake".into()
+/// The keys of a `[[tof]]` table as written; every default is [`TofConfig::new`]'s.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TofTable {
+    /// The sensor's address.
+    address: Address,
+    /// `benewake` (9-byte frames, the default) or `ascii` (millimetre lines).
+    #[serde(default)]
+    protocol: TofProtocol,
+    /// Benewake output unit: `cm` or `mm`.
+    unit: Option<DistanceUnit>,
+    /// Benewake strength floor.
+    strength_floor: Option<u16>,
+    /// Readings at or beyond this are out of range (m).
+    max_range_m: Option<f64>,
 }
-fn default_unit() -> String {
-    "cm".into()
-}
-fn default_floor() -> u16 {
-    100
+
+impl From<TofTable> for TofEntry {
+    fn from(t: TofTable) -> Self {
+        // Numbered by its place in the file once the whole list is read (`DaemonConfig::load`).
+        let mut driver = TofConfig::new(1, t.protocol);
+        if let Some(u) = t.unit {
+            driver.unit = u;
+        }
+        if let Some(f) = t.strength_floor {
+            driver.strength_floor = f;
+        }
+        if let Some(m) = t.max_range_m {
+            driver.max_range_m = m;
+        }
+        TofEntry {
+            address: t.address,
+            driver,
+        }
+    }
 }
 
 /// `[stewart]`.
@@ -217,7 +237,7 @@ fn default_floor() -> u16 {
 #[serde(deny_unknown_fields)]
 pub struct StewartSection {
     /// `serial:/dev/ttyUSB4:115200`.
-    pub address: String,
+    pub address: Address,
     /// Platform geometry TOML (default: the built-in bench platform).
     #[serde(default)]
     pub platform: Option<PathBuf>,
@@ -298,6 +318,44 @@ fn check_top_level_keys(path: &Path, foreign: &[&str]) -> Result<(), RunDirError
     Ok(())
 }
 
+/// The dotted key a TOML error on `line` is about (`tof[0].unit`, `camera.address`; a table's
+/// own name on its header line), from the table headers above the line and its `key =`.
+fn key_at(text: &str, line: usize) -> Option<String> {
+    let mut table = String::new();
+    let mut arrays: Vec<(String, usize)> = Vec::new();
+    for (i, raw) in text.lines().enumerate().take(line) {
+        let l = raw.trim();
+        let here = i + 1 == line;
+        if let Some(rest) = l.strip_prefix("[[") {
+            let name = rest.split("]]").next().unwrap_or("").trim().to_string();
+            let n = match arrays.iter_mut().find(|(a, _)| *a == name) {
+                Some((_, n)) => {
+                    *n += 1;
+                    *n
+                }
+                None => {
+                    arrays.push((name.clone(), 0));
+                    0
+                }
+            };
+            table = format!("{name}[{n}]");
+        } else if let Some(rest) = l.strip_prefix('[') {
+            table = rest.split(']').next().unwrap_or("").trim().to_string();
+        } else if here {
+            let key = l.split_once('=').map(|(k, _)| k.trim().trim_matches('"'));
+            return match key {
+                Some(k) if !k.is_empty() && table.is_empty() => Some(k.to_string()),
+                Some(k) if !k.is_empty() => Some(format!("{table}.{k}")),
+                _ => (!table.is_empty()).then_some(table),
+            };
+        }
+        if here {
+            return (!table.is_empty()).then_some(table);
+        }
+    }
+    None
+}
+
 fn bad(file: &Path, key: &str, msg: impl Into<String>) -> RunDirError {
     RunDirError {
         kind: ErrorKind::BadInput,
@@ -319,7 +377,17 @@ impl DaemonConfig {
     /// own in the same bench.toml (they parse and check them themselves).
     pub fn load_beside(path: &Path, foreign: &[&str]) -> Result<Self, RunDirError> {
         check_top_level_keys(path, foreign)?;
-        let mut c: DaemonConfig = read_toml(path)?;
+        let mut c: DaemonConfig = read_toml(path).map_err(|mut e| {
+            // A value serde refused (an address, protocol, unit, …): name its key too.
+            if let (None, Some(line)) = (&e.field, e.line) {
+                let text = std::fs::read_to_string(path).unwrap_or_default();
+                e.field = key_at(&text, line);
+            }
+            e
+        })?;
+        for (i, t) in c.tof.iter_mut().enumerate() {
+            t.driver.sensor = u8::try_from(i + 1).unwrap_or(u8::MAX);
+        }
         let base = path.parent().unwrap_or(Path::new("."));
         let fix = |p: &mut PathBuf| {
             if p.is_relative() {
@@ -347,11 +415,6 @@ impl DaemonConfig {
 
     /// Check values serde cannot: every error names its key.
     pub fn validate(&self, file: &Path) -> Result<(), RunDirError> {
-        use crhf_bridge::address::Address;
-        let addr = |key: &str, s: &str| -> Result<Address, RunDirError> {
-            s.parse::<Address>()
-                .map_err(|e| bad(file, key, e.to_string()))
-        };
         if let Some(sim) = &self.sim {
             sim.check()
                 .map_err(|(k, m)| bad(file, &format!("sim.{k}"), m))?;
@@ -380,7 +443,7 @@ impl DaemonConfig {
                 ))
             }
         };
-        match addr("camera.address", &camera.address)? {
+        match &camera.address {
             Address::V4l2 { .. } | Address::Replay { .. } => {}
             other => {
                 return Err(bad(
@@ -408,26 +471,16 @@ impl DaemonConfig {
             ));
         }
         for (i, t) in self.tof.iter().enumerate() {
-            let k = |f: &str| format!("tof[{i}].{f}");
-            addr(&k("address"), &t.address)?;
-            t.protocol
-                .parse::<crhf_devices::TofProtocol>()
-                .map_err(|e| bad(file, &k("protocol"), e))?;
-            if t.unit != "cm" && t.unit != "mm" {
+            let m = t.driver.max_range_m;
+            if !(m > 0.0 && m.is_finite()) {
                 return Err(bad(
                     file,
-                    &k("unit"),
-                    format!("{:?} is not cm or mm", t.unit),
+                    &format!("tof[{i}].max_range_m"),
+                    "must be positive",
                 ));
-            }
-            if let Some(m) = t.max_range_m {
-                if !(m > 0.0 && m.is_finite()) {
-                    return Err(bad(file, &k("max_range_m"), "must be positive"));
-                }
             }
         }
         if let Some(s) = &self.stewart {
-            addr("stewart.address", &s.address)?;
             if !(s.camera_height_m > 0.0 && s.camera_height_m.is_finite()) {
                 return Err(bad(file, "stewart.camera_height_m", "must be positive"));
             }
@@ -444,11 +497,6 @@ impl DaemonConfig {
 
     /// Checks of the sections every bench has (real or `[sim]`): MAVLink, status, duration, estimator.
     fn validate_outputs(&self, file: &Path) -> Result<(), RunDirError> {
-        use crhf_bridge::address::Address;
-        let addr = |key: &str, s: &str| -> Result<Address, RunDirError> {
-            s.parse::<Address>()
-                .map_err(|e| bad(file, key, e.to_string()))
-        };
         if let Some(m) = &self.mavlink {
             let a = m.address.as_deref().ok_or_else(|| {
                 bad(
@@ -457,7 +505,8 @@ impl DaemonConfig {
                     "missing (udpout:HOST:PORT, udpin:…, serial:…)",
                 )
             })?;
-            addr("mavlink.address", a)?;
+            a.parse::<Address>()
+                .map_err(|e| bad(file, "mavlink.address", e.to_string()))?;
             m.validate()
                 .map_err(|e| bad(file, "mavlink", e.to_string()))?;
         }
@@ -513,15 +562,33 @@ dir = "runs/x"
         let c = load(GOOD).unwrap();
         assert!(c.calib.ends_with("calib.toml") && c.calib.is_absolute());
         assert_eq!(c.camera.as_ref().unwrap().format, CameraFormat::Grey);
-        assert_eq!(c.tof[0].unit, "mm");
+        let t = &c.tof[0];
+        assert_eq!(t.address.to_string(), "serial:/dev/ttyUSB0:115200");
+        assert_eq!(t.driver.unit, DistanceUnit::Mm);
+        // Every key not given is TofConfig::new's default, and the sensor is numbered by place.
+        let mut expect = TofConfig::new(1, TofProtocol::Benewake);
+        expect.unit = DistanceUnit::Mm;
+        assert_eq!(t.driver, expect);
+        assert!(matches!(
+            c.stewart.as_ref().unwrap().address,
+            Address::Serial { baud: 115200, .. }
+        ));
         assert_eq!(c.record.frames_every, 1);
     }
 
     #[test]
     fn docs_example_is_valid() {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/bench.toml");
-        let text = std::fs::read_to_string(&p).unwrap();
-        load(&text).unwrap();
+        // Its [validate] and [calibrate_tof] belong to crhf-calibration (its `SECTIONS`, a crate
+        // above this one), which reads them itself; on their own they are refused.
+        let e = DaemonConfig::load(&p).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("calibrate_tof"), "{e}");
+        let c = DaemonConfig::load_beside(&p, &["validate", "calibrate_tof"]).unwrap();
+        assert_eq!(c.tof.len(), 4);
+        assert_eq!(
+            c.tof.iter().map(|t| t.driver.sensor).collect::<Vec<_>>(),
+            [1, 2, 3, 4]
+        );
     }
 
     #[test]
@@ -535,5 +602,66 @@ dir = "runs/x"
         assert_eq!(e.field.as_deref(), Some("camera.address"));
         let e = load(&GOOD.replace("udpout:127.0.0.1:14550", "carrier-pigeon")).unwrap_err();
         assert_eq!(e.field.as_deref(), Some("mavlink.address"));
+    }
+
+    /// The 1-based line of `text` that contains `needle`.
+    fn line_of(text: &str, needle: &str) -> usize {
+        text.lines().position(|l| l.contains(needle)).unwrap() + 1
+    }
+
+    #[test]
+    fn a_bad_typed_value_is_reported_with_its_file_line_and_key() {
+        let text = GOOD.replace("unit = \"mm\"", "unit = \"mm\"\nprotocol = \"lidar\"");
+        let e = load(&text).unwrap_err();
+        assert_eq!(e.line, Some(line_of(&text, "lidar")), "{e}");
+        assert_eq!(e.field.as_deref(), Some("tof[0].protocol"), "{e}");
+        assert!(e.msg.contains("benewake or ascii"), "{e}");
+        assert!(e.file.ends_with("bench.toml"), "{e}");
+        assert_eq!(e.kind, ErrorKind::BadInput);
+        // A second sensor's bad address: its own index, its own line, the parser's reason.
+        let text = GOOD.replace(
+            "unit = \"mm\"\n",
+            "unit = \"mm\"\n[[tof]]\naddress = \"serial:/dev/ttyUSB1\"\n",
+        );
+        let e = load(&text).unwrap_err();
+        assert_eq!(e.line, Some(line_of(&text, "ttyUSB1")), "{e}");
+        assert_eq!(e.field.as_deref(), Some("tof[1].address"), "{e}");
+        assert!(e.msg.contains("baud"), "{e}");
+        let text = GOOD.replace("v4l2:/dev/video0", "v4l2:");
+        let e = load(&text).unwrap_err();
+        assert_eq!(e.line, Some(line_of(&text, "v4l2:")), "{e}");
+        assert!(
+            e.to_string().contains(&format!(
+                "bench.toml:{}: field `camera.address`: v4l2: address is missing its path",
+                line_of(&text, "v4l2:")
+            )),
+            "{e}"
+        );
+        // A missing key is reported at its table.
+        let text = GOOD.replace("address = \"serial:/dev/ttyUSB4:115200\"\n", "");
+        let e = load(&text).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("stewart"), "{e}");
+        assert!(e.msg.contains("address"), "{e}");
+    }
+
+    #[test]
+    fn tof_defaults_are_the_drivers_and_sensors_are_numbered_in_order() {
+        let text = GOOD.replace(
+            "unit = \"mm\"\n",
+            "unit = \"mm\"\n[[tof]]\naddress = \"serial:/dev/ttyUSB1:115200\"\nprotocol = \"ascii\"\n",
+        );
+        let c = load(&text).unwrap();
+        assert_eq!(c.tof.len(), 2);
+        let mut ascii = TofConfig::new(2, TofProtocol::Ascii);
+        assert_eq!(c.tof[1].driver, ascii);
+        ascii.max_range_m = 3.0;
+        let c = load(&text.replace(
+            "protocol = \"ascii\"",
+            "protocol = \"ascii\"\nmax_range_m = 3.0",
+        ))
+        .unwrap();
+        assert_eq!(c.tof[1].driver, ascii);
+        let e = load(&text.replace("protocol = \"ascii\"", "max_range_m = -1.0")).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("tof[1].max_range_m"), "{e}");
     }
 }

@@ -16,7 +16,7 @@ pub mod target_stream;
 use anyhow::Context;
 use config::DaemonConfig;
 use crhf_bridge::address::Address;
-use crhf_devices::{MonotonicClock, SharedClock, StewartDriverConfig, TofConfig};
+use crhf_devices::{MonotonicClock, SharedClock, StewartDriverConfig};
 use crhf_estimator::frame::TagSpec;
 use crhf_runs::calib::CalibFile;
 use crhf_runs::rundir::{CameraSection, RunKind, RunSection, RunToml, TagSection};
@@ -142,7 +142,7 @@ pub async fn open_camera(
         .camera
         .as_ref()
         .context("no [camera] in the config (a [sim] bench runs under `crhf validate`)")?;
-    match c.address.parse::<Address>()? {
+    match c.address.clone() {
         Address::Replay { path } => {
             let run = crhf_runs::rundir::RunDir::open(std::path::Path::new(&path))?;
             Ok(Box::new(sources::ReplaySource::new(
@@ -179,19 +179,8 @@ pub async fn open_tof(
 ) -> anyhow::Result<Vec<(u8, Box<dyn crhf_devices::RangeSource>)>> {
     let mut tof: Vec<(u8, Box<dyn crhf_devices::RangeSource>)> = Vec::new();
     for (i, t) in cfg.tof.iter().enumerate() {
-        let sensor = i as u8 + 1;
-        let mut tc = TofConfig::new(sensor, t.protocol.parse().map_err(anyhow::Error::msg)?);
-        tc.unit = if t.unit == "mm" {
-            crhf_devices::benewake::DistanceUnit::Mm
-        } else {
-            crhf_devices::benewake::DistanceUnit::Cm
-        };
-        tc.strength_floor = t.strength_floor;
-        if let Some(m) = t.max_range_m {
-            tc.max_range_m = m;
-        }
-        let addr: Address = t.address.parse()?;
-        let d = crhf_devices::sim::open_range_sensor(&addr, tc, clock.clone())
+        let sensor = t.driver.sensor;
+        let d = crhf_devices::sim::open_range_sensor(&t.address, t.driver.clone(), clock.clone())
             .await
             .with_context(|| format!("tof[{i}] {}", t.address))?;
         tof.push((sensor, Box::new(d)));
@@ -271,9 +260,8 @@ pub async fn run_config(
                 }
                 None => None,
             };
-            let addr: Address = s.address.parse()?;
             let d = crhf_devices::sim::open_stewart(
-                &addr,
+                &s.address,
                 geom,
                 StewartDriverConfig::default(),
                 clock.clone(),

@@ -133,13 +133,32 @@ pub enum BenewakeItem {
     Response(CommandFrame),
 }
 
-/// The sensor's distance unit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+/// The sensor's distance unit; in config files `cm` or `mm`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Deserialize)]
+#[serde(try_from = "String")]
 pub enum DistanceUnit {
     /// Centimetres (factory default).
     Cm,
     /// Millimetres.
     Mm,
+}
+
+impl std::str::FromStr for DistanceUnit {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "cm" => Ok(DistanceUnit::Cm),
+            "mm" => Ok(DistanceUnit::Mm),
+            other => Err(format!("{other:?} is not cm or mm")),
+        }
+    }
+}
+
+impl TryFrom<String> for DistanceUnit {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, String> {
+        s.parse()
+    }
 }
 
 impl DistanceUnit {

@@ -18,13 +18,31 @@ use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::time::Instant;
 use tokio_util::codec::Decoder;
 
-/// Which wire protocol the sensor speaks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+/// Which wire protocol the sensor speaks; in config files `benewake` (the default) or `ascii`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Deserialize)]
+#[serde(try_from = "String")]
 pub enum TofProtocol {
     /// Benewake 9-byte frames (TFmini, TFmini-S, TFmini Plus, TF-Luna).
+    #[default]
     Benewake,
     /// ASCII millimetre lines.
     Ascii,
+}
+
+impl TryFrom<String> for TofProtocol {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, String> {
+        s.parse()
+    }
+}
+
+impl std::fmt::Display for TofProtocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            TofProtocol::Benewake => "benewake",
+            TofProtocol::Ascii => "ascii",
+        })
+    }
 }
 
 impl std::str::FromStr for TofProtocol {

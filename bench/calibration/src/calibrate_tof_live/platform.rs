@@ -103,8 +103,7 @@ pub(super) async fn open_platform_heave(
         .as_ref()
         .context("--use-platform needs a [stewart] section in the config")?;
     let geom = crhf_devices::probe::load_platform(s.platform.as_deref())?;
-    let addr: crhf_bridge::address::Address = s.address.parse()?;
-    let d = crhf_devices::sim::open_stewart(&addr, geom, heave_driver_config(), clock.clone())
+    let d = crhf_devices::sim::open_stewart(&s.address, geom, heave_driver_config(), clock.clone())
         .await
         .with_context(|| format!("stewart {}", s.address))?;
     Ok(Box::new(StewartHeave::new(d, clock).await?))
