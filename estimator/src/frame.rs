@@ -11,7 +11,8 @@ use crate::pose::Pose;
 use crate::tof::TofTable;
 use serde::{Deserialize, Serialize};
 
-/// The tag being tracked.
+/// The tag being tracked: the one tag model (run.toml's `[tag]` is this type, and the renderer's
+/// `TagConfig` holds one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TagSpec {
     /// AprilTag family.

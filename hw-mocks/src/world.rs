@@ -37,6 +37,7 @@ use crate::scene::{
     named_colour, Colour, Pad, PadFloor, PlanarTexture, SceneError, TagBoard, TagBoardColours,
     FLOOR_GRAY,
 };
+use crhf_estimator::frame::TagSpec;
 use crhf_estimator::pose::from_euler_rpy;
 use crhf_estimator::{CameraModel, Image, Pose};
 use nalgebra::{Point3, Translation3, UnitQuaternion};
@@ -264,29 +265,36 @@ impl DeckMotion for RisingCamera {
     }
 }
 
-/// The tag on the flight deck.
+/// The tag on the flight deck: the estimator's tag (family, id, size; the one tag model every
+/// run.toml, config and estimator shares) on its board. Written flat: `family`, `id`, `size_m`,
+/// `board_size_m`, `colours`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct TagConfig {
-    /// AprilTag family name.
-    pub family: String,
-    /// Tag id.
-    pub id: u32,
-    /// Edge of the black border square, metres.
-    pub size_m: f64,
+    /// The tag: AprilTag family, id and edge of the black border square (m).
+    #[serde(flatten)]
+    pub spec: TagSpec,
     /// Edge of the light-gray square board carrying the tag, metres.
+    #[serde(default = "default_board_size_m")]
     pub board_size_m: f64,
     /// Colours of tag and board.
+    #[serde(default)]
     pub colours: TagBoardColours,
+}
+
+fn default_board_size_m() -> f64 {
+    0.6
 }
 
 impl Default for TagConfig {
     fn default() -> Self {
         Self {
-            family: "tag36h11".into(),
-            id: 3,
-            size_m: 0.2,
-            board_size_m: 0.6,
+            spec: TagSpec {
+                family: "tag36h11".into(),
+                id: 3,
+                size_m: 0.2,
+            },
+            board_size_m: default_board_size_m(),
             colours: TagBoardColours::default(),
         }
     }
@@ -506,9 +514,9 @@ impl World {
         motion: Box<dyn DeckMotion>,
     ) -> Result<Self, WorldError> {
         let board = TagBoard::from_family_name(
-            &tag.family,
-            tag.id,
-            tag.size_m,
+            &tag.spec.family,
+            tag.spec.id,
+            tag.spec.size_m,
             tag.board_size_m,
             tag.colours,
         )?;
@@ -803,6 +811,32 @@ impl ExactSizeIterator for Frames<'_> {}
 mod tests {
     use super::*;
     use crhf_estimator::pose::tilt;
+
+    #[test]
+    fn tag_config_holds_the_estimators_tag_and_is_written_flat() {
+        let t = TagConfig::default();
+        let text = toml::to_string(&t).unwrap();
+        assert!(
+            text.starts_with("family = \"tag36h11\"\nid = 3\nsize_m = 0.2\nboard_size_m = 0.6\n"),
+            "{text}"
+        );
+        assert_eq!(toml::from_str::<TagConfig>(&text).unwrap(), t);
+        let small: TagConfig =
+            toml::from_str("family = \"tag36h11\"\nid = 5\nsize_m = 0.1\n").unwrap();
+        assert_eq!(
+            small.spec,
+            TagSpec {
+                family: "tag36h11".into(),
+                id: 5,
+                size_m: 0.1
+            }
+        );
+        assert_eq!((small.board_size_m, small.colours), (0.6, t.colours));
+        let e =
+            toml::from_str::<TagConfig>("family = \"tag36h11\"\nid = 5\nsize_m = 0.1\nsize = 1\n")
+                .unwrap_err();
+        assert!(e.to_string().contains("unknown field `size`"), "{e}");
+    }
 
     #[test]
     fn builtin_deck_stays_in_its_documented_envelope() {

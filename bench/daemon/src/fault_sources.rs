@@ -660,8 +660,8 @@ mod tests {
         }
         let clock: SharedClock = Arc::new(MonotonicClock::new());
         let (f, h) = FaultyFrames::new(Render(sim.clone(), 0), clock);
-        let mut f = f.with_tag_region(tag_region_from_world(sim.clone(), tag.size_m, 1.3));
-        let mut det = Detector::new(&tag.family, &DetectorOptions::default()).unwrap();
+        let mut f = f.with_tag_region(tag_region_from_world(sim.clone(), tag.spec.size_m, 1.3));
+        let mut det = Detector::new(&tag.spec.family, &DetectorOptions::default()).unwrap();
         rt().block_on(async {
             let seen = f.next_frame().await.unwrap();
             assert_eq!(det.detect(&seen.image).len(), 1, "tag visible before");

@@ -19,7 +19,7 @@ use crhf_bridge::address::Address;
 use crhf_devices::{MonotonicClock, SharedClock, StewartDriverConfig};
 use crhf_estimator::frame::TagSpec;
 use crhf_runs::calib::CalibFile;
-use crhf_runs::rundir::{CameraSection, RunKind, RunSection, RunToml, TagSection};
+use crhf_runs::rundir::{CameraSection, RunKind, RunSection, RunToml};
 use pipeline::{Devices, PipelineConfig};
 use recorder::FrameRecording;
 use std::path::PathBuf;
@@ -100,11 +100,7 @@ pub fn stop_on_signals() -> watch::Receiver<bool> {
 pub fn run_meta(calib: &CalibFile, tag: &TagSpec, description: String) -> RunToml {
     RunToml {
         camera: calib.camera.clone(),
-        tag: Some(TagSection {
-            family: tag.family.clone(),
-            id: tag.id,
-            size_m: tag.size_m,
-        }),
+        tag: Some(tag.clone()),
         rig: Some(calib.rig.clone()),
         run: RunSection {
             kind: RunKind::Flight,
@@ -223,16 +219,11 @@ pub async fn run_config(
             calib.camera.height
         );
     }
-    let tag_section = cfg
+    let tag: TagSpec = cfg
         .tag
         .clone()
         .or_else(|| calib_file.tag.clone())
         .with_context(|| format!("no [tag] in the config nor in {}", cfg.calib.display()))?;
-    let tag = TagSpec {
-        family: tag_section.family.clone(),
-        id: tag_section.id,
-        size_m: tag_section.size_m,
-    };
     if cfg.tof.len() != calib.rig.len() {
         tracing::warn!(
             "{} [[tof]] sensors configured, the rig has {}: the missing ones count as lost",

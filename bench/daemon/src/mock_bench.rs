@@ -15,7 +15,6 @@ use crhf_devices::{
     MonotonicClock, RangeSource, SharedClock, StewartDriver, StewartDriverConfig, TofConfig,
     TofDriver, TofProtocol,
 };
-use crhf_estimator::frame::TagSpec;
 use crhf_hw_mocks::autopilot_mock::{AutopilotKind, AutopilotMock, AutopilotMockConfig};
 use crhf_hw_mocks::device_state::{MockClock, MockWorld};
 use crhf_hw_mocks::stewart_mock::{StewartFault, StewartMock};
@@ -352,11 +351,7 @@ pub async fn record_tof_calibration_live(
     let tag_cfg = TagConfig::default();
     let meta = crhf_runs::rundir::RunToml {
         camera: crhf_runs::rundir::CameraSection::from_model(&camera),
-        tag: Some(crhf_runs::rundir::TagSection {
-            family: tag_cfg.family.clone(),
-            id: tag_cfg.id,
-            size_m: tag_cfg.size_m,
-        }),
+        tag: Some(tag_cfg.spec.clone()),
         rig: Some(rig.clone()),
         run: crhf_runs::rundir::RunSection {
             kind: crhf_runs::rundir::RunKind::TofCalibration,
@@ -388,11 +383,7 @@ pub async fn record_tof_calibration_live(
         clock,
         calib,
         calib_file: None,
-        tag: TagSpec {
-            family: tag_cfg.family.clone(),
-            id: tag_cfg.id,
-            size_m: tag_cfg.size_m,
-        },
+        tag: tag_cfg.spec,
         opts: crhf_estimator::frame::EstimatorOptions::default(),
         mavlink: None,
         profile: None,
@@ -503,11 +494,7 @@ pub async fn live_bench(
     let calib_file = CalibFile::load(calib_path)?;
     let calib = calib_file.calibration();
     let tag_cfg = TagConfig::default();
-    let tag = TagSpec {
-        family: tag_cfg.family.clone(),
-        id: tag_cfg.id,
-        size_m: tag_cfg.size_m,
-    };
+    let tag = tag_cfg.spec.clone();
 
     // One epoch for the host clock and every mock: world time = run time.
     let epoch = Instant::now();

@@ -197,11 +197,7 @@ pub fn measure(a: &ThroughputArgs) -> anyhow::Result<Throughput> {
         tables: vec![None; rig.len()],
         rig,
     };
-    let tag = TagSpec {
-        family: tag_cfg.family.clone(),
-        id: tag_cfg.id,
-        size_m: tag_cfg.size_m,
-    };
+    let tag = tag_cfg.spec.clone();
     let mut opts = EstimatorOptions::default();
     opts.detector.quad_decimate = a.quad_decimate;
     let images: Vec<Image> = frames.iter().map(|f| f.1.clone()).collect();

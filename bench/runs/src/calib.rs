@@ -194,11 +194,7 @@ pub fn tag_spec(
             field: Some("tag".into()),
             msg: "missing [tag] (family, id, size_m)".into(),
         })?;
-    Ok(TagSpec {
-        family: t.family.clone(),
-        id: t.id,
-        size_m: t.size_m,
-    })
+    Ok(t.clone())
 }
 
 /// Load a camera file: a `[camera]` table with width, height, fx, fy, cx, cy, distortion.

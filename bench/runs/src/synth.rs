@@ -3,7 +3,6 @@
 
 use crate::rundir::{
     CameraSection, RangeRow, RigSection, RunDirWriter, RunKind, RunSection, RunToml, SensorSpec,
-    TagSection,
 };
 use anyhow::Context;
 use crhf_hw_mocks::render::OutputFormat;
@@ -273,11 +272,7 @@ fn meta_for(
 ) -> RunToml {
     RunToml {
         camera: CameraSection::from_model(world.camera()),
-        tag: tag.map(|t| TagSection {
-            family: t.family.clone(),
-            id: t.id,
-            size_m: t.size_m,
-        }),
+        tag: tag.map(|t| t.spec.clone()),
         rig: Some(rig_section(world, colours)),
         run: RunSection {
             kind,

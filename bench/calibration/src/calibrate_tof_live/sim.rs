@@ -10,7 +10,6 @@ use anyhow::Context;
 use crhf_devices::{DeviceError, SharedClock};
 use crhf_hw_mocks::movable_rig::{MovableRig, RigMotion};
 use crhf_hw_mocks::world::World;
-use crhf_runs::rundir::TagSection;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -140,16 +139,11 @@ pub async fn guided_on_mocks(
     };
     devices.push("rig mover: simulated rig".into());
     let frames = crhf_daemon::sources::SyntheticSource::new(sim, clock.clone(), args.scene.rate);
-    let tag = crhf_hw_mocks::world::TagConfig::default();
     let setup = LiveSetup {
         camera,
         intrinsics_from: "nominal (simulated camera)".into(),
         rig: rig_section,
-        tag: Some(TagSection {
-            family: tag.family.clone(),
-            id: tag.id,
-            size_m: tag.size_m,
-        }),
+        tag: Some(crhf_hw_mocks::world::TagConfig::default().spec),
         pads: PadOverrides::default(),
         rig_file: cal_dir.join("run.toml"),
         run_dir: cal_dir.to_path_buf(),

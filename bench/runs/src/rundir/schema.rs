@@ -65,16 +65,8 @@ impl CameraSection {
     }
 }
 
-/// `[tag]` of run.toml.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct TagSection {
-    /// AprilTag family, e.g. `tag36h11`.
-    pub family: String,
-    /// Tag id.
-    pub id: u32,
-    /// Edge of the black border square, m.
-    pub size_m: f64,
-}
+/// `[tag]` of run.toml (and of calib.toml and bench.toml): the estimator's tag model itself.
+pub type TagSection = crhf_estimator::frame::TagSpec;
 
 /// A beam direction, written `dir = [x, y, z]` or `dir = { x, y, z }`.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
