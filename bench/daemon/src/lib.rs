@@ -17,10 +17,10 @@ use anyhow::Context;
 use config::DaemonConfig;
 use crhf_bridge::address::Address;
 use crhf_clock::{MonotonicClock, SharedClock};
-use crhf_devices::{StewartDriverConfig, TofConfig};
+use crhf_devices::StewartDriverConfig;
 use crhf_estimator::frame::TagSpec;
 use crhf_runs::calib::CalibFile;
-use crhf_runs::rundir::{CameraSection, RunKind, RunSection, RunToml, TagSection};
+use crhf_runs::rundir::{CameraSection, RunKind, RunSection, RunToml};
 use pipeline::{Devices, PipelineConfig};
 use recorder::FrameRecording;
 use std::path::PathBuf;
@@ -101,11 +101,7 @@ pub fn stop_on_signals() -> watch::Receiver<bool> {
 pub fn run_meta(calib: &CalibFile, tag: &TagSpec, description: String) -> RunToml {
     RunToml {
         camera: calib.camera.clone(),
-        tag: Some(TagSection {
-            family: tag.family.clone(),
-            id: tag.id,
-            size_m: tag.size_m,
-        }),
+        tag: Some(tag.clone()),
         rig: Some(calib.rig.clone()),
         run: RunSection {
             kind: RunKind::Flight,
@@ -143,7 +139,7 @@ pub async fn open_camera(
         .camera
         .as_ref()
         .context("no [camera] in the config (a [sim] bench runs under `crhf validate`)")?;
-    match c.address.parse::<Address>()? {
+    match c.address.clone() {
         Address::Replay { path } => {
             let run = crhf_runs::rundir::RunDir::open(std::path::Path::new(&path))?;
             Ok(Box::new(sources::ReplaySource::new(
@@ -180,19 +176,8 @@ pub async fn open_tof(
 ) -> anyhow::Result<Vec<(u8, Box<dyn crhf_devices::RangeSource>)>> {
     let mut tof: Vec<(u8, Box<dyn crhf_devices::RangeSource>)> = Vec::new();
     for (i, t) in cfg.tof.iter().enumerate() {
-        let sensor = i as u8 + 1;
-        let mut tc = TofConfig::new(sensor, t.protocol.parse().map_err(anyhow::Error::msg)?);
-        tc.unit = if t.unit == "mm" {
-            crhf_devices::benewake::DistanceUnit::Mm
-        } else {
-            crhf_devices::benewake::DistanceUnit::Cm
-        };
-        tc.strength_floor = t.strength_floor;
-        if let Some(m) = t.max_range_m {
-            tc.max_range_m = m;
-        }
-        let addr: Address = t.address.parse()?;
-        let d = crhf_devices::sim::open_range_sensor(&addr, tc, clock.clone())
+        let sensor = t.driver.sensor;
+        let d = crhf_devices::sim::open_range_sensor(&t.address, t.driver.clone(), clock.clone())
             .await
             .with_context(|| format!("tof[{i}] {}", t.address))?;
         tof.push((sensor, Box::new(d)));
@@ -235,16 +220,11 @@ pub async fn run_config(
             calib.camera.height
         );
     }
-    let tag_section = cfg
+    let tag: TagSpec = cfg
         .tag
         .clone()
         .or_else(|| calib_file.tag.clone())
         .with_context(|| format!("no [tag] in the config nor in {}", cfg.calib.display()))?;
-    let tag = TagSpec {
-        family: tag_section.family.clone(),
-        id: tag_section.id,
-        size_m: tag_section.size_m,
-    };
     if cfg.tof.len() != calib.rig.len() {
         tracing::warn!(
             "{} [[tof]] sensors configured, the rig has {}: the missing ones count as lost",
@@ -272,9 +252,8 @@ pub async fn run_config(
                 }
                 None => None,
             };
-            let addr: Address = s.address.parse()?;
             let d = crhf_devices::sim::open_stewart(
-                &addr,
+                &s.address,
                 geom,
                 StewartDriverConfig::default(),
                 clock.clone(),

@@ -85,6 +85,7 @@ impl LiveCalibConfig {
     /// Check what serde cannot; errors name `calibrate_tof.<key>` in `file`.
     pub fn validate(&self, file: &Path) -> Result<(), RunDirError> {
         let bad = |k: &str, msg: &str| RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
             file: file.to_path_buf(),
             line: None,
             field: Some(format!("calibrate_tof.{k}")),
@@ -291,7 +292,7 @@ pub(crate) fn run_live(cli: &TofCalibCli) -> anyhow::Result<()> {
         cfg.tof
             .iter()
             .enumerate()
-            .map(|(i, t)| format!("tof {} {} ({})", i + 1, t.address, t.protocol)),
+            .map(|(i, t)| format!("tof {} {} ({})", i + 1, t.address, t.driver.protocol)),
     );
     let setup = LiveSetup {
         camera,
