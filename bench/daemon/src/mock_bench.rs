@@ -10,6 +10,8 @@ use crate::sim_world::{camera_from_home, PlatformTrack, SimWorld, SimWorldRef, T
 use crate::sources::SyntheticSource;
 use anyhow::Context;
 use crhf_bridge::address::Address;
+use crhf_bridge::dialect::{MavBool, MavMessage, LANDING_TARGET_DATA, TIMESYNC_DATA};
+use crhf_bridge::mavlink::MavlinkReader;
 use crhf_devices::sim::{stewart_mock_config, FkWorld};
 use crhf_devices::{
     MonotonicClock, RangeSource, SharedClock, StewartDriver, StewartDriverConfig, TofConfig,
@@ -89,7 +91,7 @@ fn parse_at(s: &str) -> Result<(u8, f64), String> {
 }
 
 /// How the loopback peer judges each LANDING_TARGET, independently of the daemon: its own clock
-/// (the run's epoch), the simulator's truth, its own decoding of the MAVLink 2 bytes.
+/// (the run's epoch), the simulator's truth, the messages as the MAVLink crate decodes them.
 #[derive(Clone)]
 pub struct PeerCheck {
     /// The run clock's epoch (`time_usec` is on this clock: the peer answers no TIMESYNC).
@@ -119,8 +121,8 @@ pub struct PeerTarget {
     pub error_m: f64,
 }
 
-/// A loopback MAVLink peer: counts LANDING_TARGET (id 149) MAVLink 2 frames arriving on UDP and,
-/// given a [`PeerCheck`], judges each one.
+/// A loopback MAVLink peer: counts LANDING_TARGET messages arriving on UDP and, given a
+/// [`PeerCheck`], judges each one.
 pub struct LoopbackPeer {
     port: u16,
     landing_targets: Arc<AtomicU64>,
@@ -128,53 +130,43 @@ pub struct LoopbackPeer {
     stop: Arc<std::sync::atomic::AtomicBool>,
 }
 
-/// LANDING_TARGET's payload, MAVLink 2 trailing zeros restored: time_usec u64, angle_x, angle_y,
-/// distance, size_x, size_y f32, target_num, frame u8, then the extensions x, y, z, q[4] f32,
-/// type, position_valid u8.
-const LANDING_TARGET_LEN: usize = 60;
-
-fn f32_at(p: &[u8], i: usize) -> f32 {
-    f32::from_le_bytes([p[i], p[i + 1], p[i + 2], p[i + 3]])
+/// Our clock minus the peer's (s), from a TIMESYNC request of ours (`ts1` = our clock in ns,
+/// `tc1 = 0`) received at `t_recv_s` on the peer's clock: what an autopilot maps `time_usec`
+/// through. `None` for anything else (a reply).
+fn timesync_offset(ts: &TIMESYNC_DATA, t_recv_s: f64) -> Option<f64> {
+    (ts.tc1 == 0 && ts.ts1 > 0).then_some(ts.ts1 as f64 * 1e-9 - t_recv_s)
 }
 
-/// Our clock minus the peer's (s), as the last TIMESYNC request of ours said (`ts1` = our clock, in
-/// ns): what an autopilot maps `time_usec` through. Zero until one arrives (same epoch).
-fn timesync_offset(payload: &[u8], t_recv_s: f64) -> Option<f64> {
-    let mut p = [0u8; 16];
-    let n = payload.len().min(16);
-    p[..n].copy_from_slice(&payload[..n]);
-    let tc1 = i64::from_le_bytes(p[..8].try_into().ok()?);
-    let ts1 = i64::from_le_bytes(p[8..16].try_into().ok()?);
-    (tc1 == 0 && ts1 > 0).then_some(ts1 as f64 * 1e-9 - t_recv_s)
-}
-
-fn judge(payload: &[u8], check: &PeerCheck, ours_minus_peer_s: f64) -> PeerTarget {
-    let mut p = [0u8; LANDING_TARGET_LEN];
-    let n = payload.len().min(LANDING_TARGET_LEN);
-    p[..n].copy_from_slice(&payload[..n]);
+/// One LANDING_TARGET judged on the peer's clock (the run's epoch, shifted by the last
+/// TIMESYNC) against the simulator's truth at its capture time.
+fn judge(lt: &LANDING_TARGET_DATA, check: &PeerCheck, ours_minus_peer_s: f64) -> PeerTarget {
     let t_recv_s = check.epoch.elapsed().as_secs_f64();
-    let mut t = [0u8; 8];
-    t.copy_from_slice(&p[..8]);
-    let t_capture_s = u64::from_le_bytes(t) as f64 * 1e-6;
-    let floats: Vec<f32> = [8, 12, 16, 20, 24, 30, 34, 38, 42, 46, 50, 54]
-        .iter()
-        .map(|&i| f32_at(&p, i))
-        .collect();
-    let distance = f32_at(&p, 16) as f64;
+    let t_capture_s = lt.time_usec as f64 * 1e-6;
+    let floats = [
+        lt.angle_x,
+        lt.angle_y,
+        lt.distance,
+        lt.size_x,
+        lt.size_y,
+        lt.x,
+        lt.y,
+        lt.z,
+        lt.q[0],
+        lt.q[1],
+        lt.q[2],
+        lt.q[3],
+    ];
+    let distance = lt.distance as f64;
     let age = t_recv_s + ours_minus_peer_s - t_capture_s;
     let stale = !(age >= -1e-3 && age <= check.max_age_s);
     // Truth at the capture time on the world's clock, in body axes as the ardupilot profile sends.
     let t_world = t_capture_s - ours_minus_peer_s;
     let truth = check.world.world.truth(t_world).translation.vector;
     let want = crhf_bridge::frames::Mount::default().body_from_camera * truth;
-    let got = nalgebra::Vector3::new(
-        f32_at(&p, 30) as f64,
-        f32_at(&p, 34) as f64,
-        f32_at(&p, 38) as f64,
-    );
+    let got = nalgebra::Vector3::new(lt.x as f64, lt.y as f64, lt.z as f64);
     let error_m = (got - want).norm();
     let invalid = floats.iter().any(|v| !v.is_finite())
-        || p[59] != 1
+        || lt.position_valid != MavBool::MAV_BOOL_TRUE
         || (distance - truth.norm()).abs() > check.tolerance_m
         || error_m.is_nan()
         || error_m > check.tolerance_m;
@@ -188,60 +180,68 @@ fn judge(payload: &[u8], check: &PeerCheck, ours_minus_peer_s: f64) -> PeerTarge
     }
 }
 
+/// What the peer thread shares with its handle.
+#[derive(Clone)]
+struct PeerShared {
+    landing_targets: Arc<AtomicU64>,
+    received: Arc<std::sync::Mutex<Vec<PeerTarget>>>,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+}
+
+/// The peer thread: every datagram decoded by the bridge crate's MAVLink reader (a datagram may
+/// carry several frames), TIMESYNC requests tracked, LANDING_TARGETs counted and judged.
+fn serve_peer(sock: std::net::UdpSocket, check: Option<PeerCheck>, shared: PeerShared) {
+    let mut buf = [0u8; 2048];
+    let mut ours_minus_peer = 0.0;
+    while !shared.stop.load(Ordering::SeqCst) {
+        let Ok(len) = sock.recv(&mut buf) else {
+            continue;
+        };
+        let mut reader = MavlinkReader::new(&buf[..len]);
+        while let Ok((_, msg)) = reader.read_any_message::<MavMessage>() {
+            match (&msg, &check) {
+                (MavMessage::TIMESYNC(ts), Some(c)) => {
+                    if let Some(o) = timesync_offset(ts, c.epoch.elapsed().as_secs_f64()) {
+                        ours_minus_peer = o;
+                    }
+                }
+                (MavMessage::LANDING_TARGET(lt), c) => {
+                    shared.landing_targets.fetch_add(1, Ordering::Relaxed);
+                    if let Some(c) = c {
+                        let t = judge(lt, c, ours_minus_peer);
+                        shared
+                            .received
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner())
+                            .push(t);
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+}
+
 impl LoopbackPeer {
     /// Listen on a free UDP port of 127.0.0.1.
     pub fn start(check: Option<PeerCheck>) -> anyhow::Result<Self> {
         let sock = std::net::UdpSocket::bind("127.0.0.1:0").context("binding the loopback peer")?;
         sock.set_read_timeout(Some(Duration::from_millis(100)))?;
         let port = sock.local_addr()?.port();
-        let landing_targets = Arc::new(AtomicU64::new(0));
-        let received = Arc::new(std::sync::Mutex::new(Vec::new()));
-        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let (n, s, rx) = (landing_targets.clone(), stop.clone(), received.clone());
+        let shared = PeerShared {
+            landing_targets: Arc::new(AtomicU64::new(0)),
+            received: Arc::new(std::sync::Mutex::new(Vec::new())),
+            stop: Arc::new(std::sync::atomic::AtomicBool::new(false)),
+        };
+        let s = shared.clone();
         std::thread::Builder::new()
             .name("mavlink-peer".into())
-            .spawn(move || {
-                let mut buf = [0u8; 2048];
-                let mut ours_minus_peer = 0.0;
-                while !s.load(Ordering::SeqCst) {
-                    let Ok(len) = sock.recv(&mut buf) else {
-                        continue;
-                    };
-                    let mut i = 0;
-                    // A datagram may carry several frames: walk them by their length byte.
-                    while i + 10 <= len {
-                        if buf[i] != 0xFD {
-                            i += 1;
-                            continue;
-                        }
-                        let plen = buf[i + 1] as usize;
-                        let signed = buf[i + 2] & 1 != 0;
-                        let msgid = buf[i + 7] as u32
-                            | (buf[i + 8] as u32) << 8
-                            | (buf[i + 9] as u32) << 16;
-                        let end = (i + 10 + plen).min(len);
-                        if let (111, Some(c)) = (msgid, &check) {
-                            let t = c.epoch.elapsed().as_secs_f64();
-                            if let Some(o) = timesync_offset(&buf[i + 10..end], t) {
-                                ours_minus_peer = o;
-                            }
-                        }
-                        if msgid == 149 {
-                            n.fetch_add(1, Ordering::Relaxed);
-                            if let Some(c) = &check {
-                                let t = judge(&buf[i + 10..end], c, ours_minus_peer);
-                                rx.lock().unwrap_or_else(|p| p.into_inner()).push(t);
-                            }
-                        }
-                        i += 12 + plen + if signed { 13 } else { 0 };
-                    }
-                }
-            })?;
+            .spawn(move || serve_peer(sock, check, s))?;
         Ok(LoopbackPeer {
             port,
-            landing_targets,
-            received,
-            stop,
+            landing_targets: shared.landing_targets,
+            received: shared.received,
+            stop: shared.stop,
         })
     }
 
@@ -409,7 +409,7 @@ pub async fn record_tof_calibration_live(
         Devices {
             frames: Box::new(frames),
             tof,
-            stewart: None,
+            stewart: None::<StewartDriver>,
         },
         pcfg,
         crate::stop_on_signals(),
@@ -493,7 +493,6 @@ pub async fn live_bench(
     flight_dir: Option<&Path>,
     faults: LiveFaults<'_>,
 ) -> anyhow::Result<LiveBench> {
-    let tof_links = faults.tof_links;
     let stewart = crhf_devices::probe::load_platform(None)?;
     let profile = load_profile(args.profile.as_deref())?;
     if !faults.profile_checked {
@@ -501,117 +500,31 @@ pub async fn live_bench(
     }
     let duration = args.duration.unwrap_or(profile.duration() + 2.0);
     let calib_file = CalibFile::load(calib_path)?;
-    let calib = calib_file.calibration();
     let tag_cfg = TagConfig::default();
     let tag = TagSpec {
         family: tag_cfg.family.clone(),
         id: tag_cfg.id,
         size_m: tag_cfg.size_m,
     };
-
-    // One epoch for the host clock and every mock: world time = run time.
-    let epoch = Instant::now();
-    let base: SharedClock = Arc::new(MonotonicClock::since(epoch));
-    let steppable = faults
-        .camera_and_clock
-        .then(|| SteppableClock::new(base.clone()));
-    let clock: SharedClock = match &steppable {
-        Some(c) => c.clone(),
-        None => base,
-    };
+    let clocks = BenchClocks::new(faults.camera_and_clock);
     let mount = camera_from_home(args.height);
-    let track = Arc::new(PlatformTrack::default());
-    let wcfg = args.scene.world_config()?;
-    let world = World::flight(
-        &wcfg,
-        &tag_cfg,
-        Box::new(TrackedDeck {
-            track: track.clone(),
-            camera_from_home: mount,
-        }),
-    )
-    .context("building the simulated world")?;
-    let sim = Arc::new(SimWorld { world, track });
-    let mock_world: Arc<dyn MockWorld> =
-        Arc::new(FkWorld::new(SimWorldRef(sim.clone()), stewart.clone()));
-
-    // Stewart controller mock on a PTY, the real driver on the other end.
-    let smock = StewartMock::spawn(
-        stewart_mock_config(&stewart),
-        mock_world.clone(),
-        MockClock::since(epoch),
-    )
-    .context("starting the Stewart mock")?;
-    let saddr = Address::Serial {
-        path: smock.path().to_string(),
-        baud: 115_200,
-    };
-    let driver = StewartDriver::open(
-        &saddr,
-        stewart.clone(),
-        StewartDriverConfig::default(),
-        clock.clone(),
+    let (sim, mock_world) = flight_world(args, &tag_cfg, mount, &stewart)?;
+    let (stewart_mock, driver) = stewart_bench(&stewart, &mock_world, &clocks).await?;
+    let (tof_mocks, tof) = tof_bench(
+        args,
+        calib_file.calibration().rig.len(),
+        &mock_world,
+        clocks.epoch,
+        &clocks.run,
+        faults.tof_links,
     )
     .await?;
-
-    // Four Benewake sensors in mm on PTYs.
-    let (tof_mocks, tof) =
-        tof_bench(args, calib.rig.len(), &mock_world, epoch, &clock, tof_links).await?;
-
-    // SPEC §9: nothing older than two frame periods goes on the wire.
+    // Nothing older than two frame periods goes on the wire (docs/mavlink.md, time).
     let max_age_s = 2.0 / args.scene.rate;
-    let autopilot = match faults.autopilot {
-        Some(kind) => {
-            let mut c = AutopilotMockConfig::new(kind);
-            c.epoch = Some(epoch);
-            c.stale_age_s = max_age_s + 0.005;
-            c.truth_tolerance_m = 0.02;
-            // The vehicle hovers level at the origin (the default track): body FRD = local NED,
-            // so both profiles' x y z are the camera → tag vector in body axes.
-            let w = sim.clone();
-            c.truth = Some(Arc::new(move |t_s: f64| {
-                let v = crhf_bridge::frames::Mount::default().body_from_camera
-                    * w.world.truth(t_s).translation.vector;
-                Some([v.x, v.y, v.z])
-            }));
-            Some(AutopilotMock::spawn(c).context("starting the mock autopilot")?)
-        }
-        None => None,
-    };
-    let peer = if args.mavlink.is_none() && autopilot.is_none() {
-        Some(LoopbackPeer::start(Some(PeerCheck {
-            epoch,
-            // UDP on the loopback adds well under a millisecond.
-            max_age_s: max_age_s + 0.005,
-            world: sim.clone(),
-            tolerance_m: 0.02,
-        }))?)
-    } else {
-        None
-    };
-    let address = match (&args.mavlink, &peer, &autopilot) {
-        (Some(a), _, _) => a.clone(),
-        (None, _, Some(ap)) => ap.address(),
-        (None, Some(p), None) => format!("udpout:127.0.0.1:{}", p.port),
-        (None, None, None) => unreachable!("a peer is started when no address is given"),
-    };
-    let mut mav = crate::target_stream::MavlinkConfig::default();
-    mav.profile = args
-        .autopilot
-        .parse()
-        .map_err(|e| anyhow::anyhow!("--autopilot: {e}"))?;
-    mav.address = Some(address);
-    mav.max_age_s = max_age_s;
-
-    let synthetic = SyntheticSource::new(sim.clone(), clock.clone(), args.scene.rate);
-    let (frames, camera_faults): (Box<dyn crhf_devices::FrameSource>, _) =
-        if faults.camera_and_clock {
-            let (f, h) = FaultyFrames::new(synthetic, clock.clone());
-            let f = f.with_tag_region(tag_region_from_world(sim.clone(), tag.size_m, 1.3));
-            (Box::new(f), Some(h))
-        } else {
-            (Box::new(synthetic), None)
-        };
+    let peers = mavlink_peer(args, faults.autopilot, &sim, clocks.epoch, max_age_s)?;
+    let mav = mavlink_config(args, &peers, max_age_s)?;
+    let (frames, camera_faults) =
+        camera(args, &sim, &clocks.run, tag.size_m, faults.camera_and_clock);
     let meta = crate::run_meta(
         &calib_file,
         &tag,
@@ -623,8 +536,8 @@ pub async fn live_bench(
         ),
     );
     let cfg = PipelineConfig {
-        clock: clock.clone(),
-        calib,
+        clock: clocks.run.clone(),
+        calib: calib_file.calibration(),
         calib_file: Some(calib_file),
         tag,
         opts: crhf_estimator::frame::EstimatorOptions::default(),
@@ -648,16 +561,189 @@ pub async fn live_bench(
         },
         cfg,
         tof_mocks,
-        stewart_mock: smock,
-        peer,
+        stewart_mock,
+        peer: peers.loopback,
         world: sim,
         stewart,
-        epoch,
+        epoch: clocks.epoch,
         duration_s: duration,
         camera_faults,
-        clock: steppable,
-        autopilot,
+        clock: clocks.steppable,
+        autopilot: peers.autopilot,
     })
+}
+
+/// The live bench's clocks: one epoch for the host clock and every mock (world time = run time),
+/// and the run clock the devices and the pipeline read (steppable when faults are injected).
+struct BenchClocks {
+    epoch: Instant,
+    run: SharedClock,
+    steppable: Option<Arc<SteppableClock>>,
+}
+
+impl BenchClocks {
+    fn new(steppable: bool) -> Self {
+        let epoch = Instant::now();
+        let base: SharedClock = Arc::new(MonotonicClock::since(epoch));
+        let steppable = steppable.then(|| SteppableClock::new(base.clone()));
+        let run: SharedClock = match &steppable {
+            Some(c) => c.clone(),
+            None => base,
+        };
+        BenchClocks {
+            epoch,
+            run,
+            steppable,
+        }
+    }
+}
+
+/// The simulated flight: the deck where the Stewart mock's legs put it, under the camera `mount`
+/// above home; and the same world as the serial mocks see it (forward kinematics of the legs).
+fn flight_world(
+    args: &MockBenchArgs,
+    tag_cfg: &TagConfig,
+    mount: crhf_estimator::Pose,
+    stewart: &crhf_platform::stewart::Stewart,
+) -> anyhow::Result<(Arc<SimWorld>, Arc<dyn MockWorld>)> {
+    let track = Arc::new(PlatformTrack::default());
+    let wcfg = args.scene.world_config()?;
+    let world = World::flight(
+        &wcfg,
+        tag_cfg,
+        Box::new(TrackedDeck {
+            track: track.clone(),
+            camera_from_home: mount,
+        }),
+    )
+    .context("building the simulated world")?;
+    let sim = Arc::new(SimWorld { world, track });
+    let mock_world: Arc<dyn MockWorld> =
+        Arc::new(FkWorld::new(SimWorldRef(sim.clone()), stewart.clone()));
+    Ok((sim, mock_world))
+}
+
+/// The Stewart controller mock on a PTY, with the real driver on the other end.
+async fn stewart_bench(
+    stewart: &crhf_platform::stewart::Stewart,
+    mock_world: &Arc<dyn MockWorld>,
+    clocks: &BenchClocks,
+) -> anyhow::Result<(StewartMock, StewartDriver)> {
+    let smock = StewartMock::spawn(
+        stewart_mock_config(stewart),
+        mock_world.clone(),
+        MockClock::since(clocks.epoch),
+    )
+    .context("starting the Stewart mock")?;
+    let saddr = Address::Serial {
+        path: smock.path().to_string(),
+        baud: 115_200,
+    };
+    let driver = StewartDriver::open(
+        &saddr,
+        stewart.clone(),
+        StewartDriverConfig::default(),
+        clocks.run.clone(),
+    )
+    .await?;
+    Ok((smock, driver))
+}
+
+/// Who the feed goes to: the `--mavlink` address, a mock autopilot, or the judging loopback peer.
+struct Peers {
+    autopilot: Option<AutopilotMock>,
+    loopback: Option<LoopbackPeer>,
+    address: Address,
+}
+
+/// Start the mock autopilot (when asked for) or, without `--mavlink`, the judging loopback peer.
+fn mavlink_peer(
+    args: &MockBenchArgs,
+    autopilot: Option<AutopilotKind>,
+    sim: &Arc<SimWorld>,
+    epoch: Instant,
+    max_age_s: f64,
+) -> anyhow::Result<Peers> {
+    let autopilot = match autopilot {
+        Some(kind) => {
+            let mut c = AutopilotMockConfig::new(kind);
+            c.epoch = Some(epoch);
+            c.stale_age_s = max_age_s + 0.005;
+            c.truth_tolerance_m = 0.02;
+            // The vehicle hovers level at the origin (the default track): body FRD = local NED,
+            // so both profiles' x y z are the camera → tag vector in body axes.
+            let w = sim.clone();
+            c.truth = Some(Arc::new(move |t_s: f64| {
+                let v = crhf_bridge::frames::Mount::default().body_from_camera
+                    * w.world.truth(t_s).translation.vector;
+                Some([v.x, v.y, v.z])
+            }));
+            Some(AutopilotMock::spawn(c).context("starting the mock autopilot")?)
+        }
+        None => None,
+    };
+    let loopback = if args.mavlink.is_none() && autopilot.is_none() {
+        Some(LoopbackPeer::start(Some(PeerCheck {
+            epoch,
+            // UDP on the loopback adds well under a millisecond.
+            max_age_s: max_age_s + 0.005,
+            world: sim.clone(),
+            tolerance_m: 0.02,
+        }))?)
+    } else {
+        None
+    };
+    let address = match (&args.mavlink, &loopback, &autopilot) {
+        (Some(a), _, _) => a.parse().context("--mavlink")?,
+        (None, _, Some(ap)) => ap
+            .address()
+            .parse()
+            .context("the mock autopilot's address")?,
+        (None, Some(p), None) => Address::UdpOut {
+            host: "127.0.0.1".into(),
+            port: p.port,
+        },
+        (None, None, None) => unreachable!("a peer is started when no address is given"),
+    };
+    Ok(Peers {
+        autopilot,
+        loopback,
+        address,
+    })
+}
+
+/// The `[mavlink]` table of the live bench: `--autopilot`, the peer's address, `max_age_s`.
+fn mavlink_config(
+    args: &MockBenchArgs,
+    peers: &Peers,
+    max_age_s: f64,
+) -> anyhow::Result<crate::target_stream::MavlinkConfig> {
+    let mut mav = crate::target_stream::MavlinkConfig::default();
+    mav.profile = args
+        .autopilot
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--autopilot: {e}"))?;
+    mav.address = Some(peers.address.to_string());
+    mav.max_age_s = max_age_s;
+    Ok(mav)
+}
+
+/// The synthetic camera over the world; with `faults`, wrapped in [`FaultyFrames`] (tag
+/// occlusion placed from the world's truth).
+fn camera(
+    args: &MockBenchArgs,
+    sim: &Arc<SimWorld>,
+    clock: &SharedClock,
+    tag_size_m: f64,
+    faults: bool,
+) -> (Box<dyn crhf_devices::FrameSource>, Option<CameraFaults>) {
+    let synthetic = SyntheticSource::new(sim.clone(), clock.clone(), args.scene.rate);
+    if !faults {
+        return (Box::new(synthetic), None);
+    }
+    let (f, h) = FaultyFrames::new(synthetic, clock.clone());
+    let f = f.with_tag_region(tag_region_from_world(sim.clone(), tag_size_m, 1.3));
+    (Box::new(f), Some(h))
 }
 
 /// Fly the live mocked bench: returns the daemon's report and the peer's LANDING_TARGET count.
@@ -686,26 +772,49 @@ pub async fn fly_live_with(
         devices,
         mut cfg,
         tof_mocks,
-        stewart_mock: smock,
+        stewart_mock,
         peer,
         epoch,
-        duration_s: duration,
+        duration_s,
         ..
     } = live_bench(args, calib_path, Some(flight_dir), LiveFaults::default()).await?;
-    let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
-    let pb = crhf_runs::progress::bar((duration * 10.0).round() as u64, "flying");
-    let pb2 = pb.clone();
-    let t0 = clock.now_s();
-    let clock2 = clock.clone();
-    cfg.on_status = Some(Box::new(move |l: &str| {
-        pb2.set_position(((clock2.now_s() - t0) * 10.0).max(0.0) as u64);
-        pb2.suspend(|| eprintln!("{l}"));
-    }));
     cfg.opts = opts;
-    let pcfg = cfg;
+    let clear_progress = show_progress(&mut cfg, epoch, duration_s);
+    // The mocks live until the flight is over (dropping one closes its PTY).
+    let (tof_mocks, stewart_mock) = (Arc::new(tof_mocks), Arc::new(stewart_mock));
+    let drills = fault_drills(args, &tof_mocks, &stewart_mock);
+    let report = pipeline::run(devices, cfg, crate::stop_on_signals()).await;
+    clear_progress();
+    for d in drills {
+        d.abort();
+    }
+    let report = report?;
+    // Let the last datagrams land before reading the peer's count.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let received = peer.as_ref().map(LoopbackPeer::landing_targets);
+    Ok((report, received))
+}
 
-    // Fault drills.
-    let tof_mocks = Arc::new(tof_mocks);
+/// A progress bar over the flight, moved by each status line (printed above it); call what it
+/// returns to clear it.
+fn show_progress(cfg: &mut PipelineConfig, epoch: Instant, duration_s: f64) -> impl FnOnce() {
+    let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
+    let pb = crhf_runs::progress::bar((duration_s * 10.0).round() as u64, "flying");
+    let bar = pb.clone();
+    let t0 = clock.now_s();
+    cfg.on_status = Some(Box::new(move |l: &str| {
+        bar.set_position(((clock.now_s() - t0) * 10.0).max(0.0) as u64);
+        bar.suspend(|| eprintln!("{l}"));
+    }));
+    move || pb.finish_and_clear()
+}
+
+/// The `--kill-tof` and `--kill-stewart` drills: each pulls its cable at its time into the flight.
+fn fault_drills(
+    args: &MockBenchArgs,
+    tof_mocks: &Arc<Vec<TofMock>>,
+    stewart_mock: &Arc<StewartMock>,
+) -> Vec<tokio::task::JoinHandle<()>> {
     let mut drills = Vec::new();
     for &(s, at) in &args.kill_tof {
         let m = tof_mocks.clone();
@@ -717,25 +826,13 @@ pub async fn fly_live_with(
             }
         }));
     }
-    let smock = Arc::new(smock);
     if let Some(at) = args.kill_stewart {
-        let m = smock.clone();
+        let m = stewart_mock.clone();
         drills.push(tokio::spawn(async move {
             tokio::time::sleep(Duration::from_secs_f64(at)).await;
             tracing::warn!("fault drill: pulling the Stewart controller's cable");
             m.inject(StewartFault::Disconnect);
         }));
     }
-
-    let stop = crate::stop_on_signals();
-    let report = pipeline::run(devices, pcfg, stop).await;
-    pb.finish_and_clear();
-    for d in drills {
-        d.abort();
-    }
-    let report = report?;
-    // Let the last datagrams land before reading the peer's count.
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let received = peer.as_ref().map(LoopbackPeer::landing_targets);
-    Ok((report, received))
+    drills
 }
