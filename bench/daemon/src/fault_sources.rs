@@ -716,8 +716,8 @@ mod tests {
         let mock = AutopilotMock::spawn(cfg).unwrap();
         let clock = SteppableClock::new(Arc::new(MonotonicClock::new()));
         let mut stream = TargetStream::connect_with_clock(
-            &mock.address(),
-            "ardupilot",
+            &mock.address().parse().unwrap(),
+            crhf_bridge::Profile::Ardupilot,
             &MavlinkConfig::default(),
             clock.clone(),
         )

@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod fault_sources;
+pub mod gate;
 pub mod health;
 pub mod latest;
 pub mod mock_bench;

@@ -1,35 +1,38 @@
-//! Streams landing-target estimates to an autopilot over MAVLink: the one path replay and the daemon share.
-//! No paper equations; all MAVLink logic (frames, profiles, TIMESYNC, gating) lives in `crhf-bridge`.
+//! Streams landing-target estimates to an autopilot over MAVLink: the transport replay and the
+//! daemon share, behind the one target gate (`crate::gate`). No paper equations; all MAVLink
+//! logic (frames, profiles, TIMESYNC, wire checks) lives in `crhf-bridge`.
 //!
 //! # Use
 //!
-//! `crhf replay RUN --calib calib.toml --mavlink ADDR --autopilot P [--realtime]`:
+//! The daemon's send stage (`pipeline/send.rs`) and `crhf replay RUN --mavlink ADDR --autopilot
+//! P` (`replay_stream.rs`) both do this, with the clock capture times are on:
 //!
 //! ```ignore
-//! use crhf_daemon::target_stream::{MavlinkConfig, ReplayPacer, TargetStream};
+//! use crhf_daemon::gate::{GateConfig, Refusal, TargetGate};
+//! use crhf_daemon::target_stream::{MavlinkConfig, TargetStream};
 //! let cfg = MavlinkConfig::default();              // or the daemon TOML's [mavlink] table
-//! let mut stream = TargetStream::connect(&args.mavlink, &args.autopilot, &cfg)?;
-//! stream.set_tag_size(Some(run.tag.size_m));
-//! let mut pacer = ReplayPacer::new(args.realtime);
-//! for frame in frames {
-//!     // --realtime: waits until the frame's recorded time comes round, so the autopilot
-//!     // sees the flight at its own pace; otherwise re-stamps the frame "captured now".
-//!     let capture_t_s = pacer.capture_time(&stream, frame.t_s);
-//!     let est = estimator.process(&frame)?;                  // the same code as live
-//!     stream.send(capture_t_s, &est.pose, est.valid, est.range_m, stream.now_s());
+//! let mut stream = TargetStream::connect_with_clock(&address, profile, &cfg, clock.clone())?;
+//! stream.set_tag_size(Some(tag.size_m));
+//! let mut gate = TargetGate::new(GateConfig::new(&cfg, &estimator_options));
+//! for e in estimates {
+//!     let now = clock.now_s();
+//!     let judged = gate.judge(&e, now);             // mode, staleness, coasting, degradation
+//!     if !matches!(judged.verdict, Err(Refusal::Stale { .. })) {
+//!         stream.send_estimate(&judged.for_bridge(&e), now);
+//!     }
 //! }
-//! eprintln!("{}", stream.stats());                           // includes the PLND_LAG hint
+//! eprintln!("{}", stream.stats());                  // includes the PLND_LAG hint
 //! ```
 //!
-//! The live daemon does the same with its own run clock ([`TargetStream::connect_with_clock`])
-//! and the frame's capture timestamp. Vehicle state (PX4 profiles) always comes from the
-//! link, live, which is why a replay needs `--realtime` or re-stamping: recorded times do not
-//! line up with the vehicle's present. Without `--realtime`, frames faster than the rate cap
-//! (default 50 Hz) are thinned by it, exactly as the daemon would.
+//! Vehicle state (PX4 profiles) always comes from the link, live: a replay stamps frames with
+//! their recorded capture times on a replayed clock, and needs `--realtime` for PX4
+//! (docs/mavlink.md, "Replay streaming").
 
 use anyhow::Context;
+use crhf_bridge::address::Address;
+use crhf_bridge::link::{Link, SerialLink, UdpLink};
 use crhf_bridge::runner::SubmitOutcome;
-use crhf_bridge::{Bridge, BridgeStats, Clock, Degradation, Profile, TargetEstimate};
+use crhf_bridge::{Bridge, BridgeStats, Clock, Degradation, Profile, Signer, TargetEstimate};
 use crhf_devices::Clock as BenchClock;
 use nalgebra::Isometry3;
 use std::fmt;
@@ -124,16 +127,24 @@ impl fmt::Display for StreamStats {
 
 impl TargetStream {
     /// Open `address` (`udpout:`, `udpin:`, `serial:`) for autopilot `profile`
-    /// (`ardupilot`, `px4`, `px4-vte`; overrides `opts.profile`), clock starting now.
+    /// (`ardupilot`, `px4`, `px4-vte`; overrides `opts.profile`), clock starting now: the
+    /// convenience for strings from a command line, each named in its error.
     pub fn connect(address: &str, profile: &str, opts: &MavlinkConfig) -> anyhow::Result<Self> {
+        let address: Address = address
+            .parse()
+            .with_context(|| format!("--mavlink {address:?}"))?;
+        let profile: Profile = profile
+            .parse()
+            .with_context(|| format!("--autopilot {profile:?}"))?;
         let clock: Arc<dyn Clock> = Arc::new(crhf_bridge::MonotonicClock::new());
-        Self::open(address, profile, opts, clock)
+        Self::open(&address, profile, opts, clock)
     }
 
-    /// As [`Self::connect`], stamping with the daemon's run clock.
+    /// Open `address` for `profile` (overrides `opts.profile`), stamping with `clock` (the
+    /// daemon's run clock, a replay's replayed clock).
     pub fn connect_with_clock(
-        address: &str,
-        profile: &str,
+        address: &Address,
+        profile: Profile,
         opts: &MavlinkConfig,
         clock: Arc<dyn BenchClock>,
     ) -> anyhow::Result<Self> {
@@ -141,21 +152,20 @@ impl TargetStream {
     }
 
     fn open(
-        address: &str,
-        profile: &str,
+        address: &Address,
+        profile: Profile,
         opts: &MavlinkConfig,
         clock: Arc<dyn Clock>,
     ) -> anyhow::Result<Self> {
-        let profile: Profile = profile
-            .parse()
-            .with_context(|| format!("--autopilot {profile:?}"))?;
         let cfg = MavlinkConfig {
             profile,
             address: Some(address.to_string()),
             ..opts.clone()
         };
-        let bridge = Bridge::connect(address, cfg, clock)
-            .with_context(|| format!("starting the MAVLink bridge on {address}"))?;
+        let started =
+            open_link(address, &cfg).and_then(|link| Ok(Bridge::start(link, cfg, clock)?));
+        let bridge =
+            started.with_context(|| format!("starting the MAVLink bridge on {address}"))?;
         Ok(TargetStream {
             bridge,
             address: address.to_string(),
@@ -214,6 +224,21 @@ impl TargetStream {
     }
 }
 
+/// The link `address` names, signed when `[mavlink] signing_key_file` is set (docs/security.md).
+fn open_link(address: &Address, cfg: &MavlinkConfig) -> anyhow::Result<Box<dyn Link>> {
+    let signer = match &cfg.signing_key_file {
+        Some(path) => Some(Signer::from_key_file(path, cfg.signing_link_id)?),
+        None => None,
+    };
+    Ok(match address {
+        Address::UdpOut { .. } | Address::UdpIn { .. } => {
+            Box::new(UdpLink::open(address)?.with_signer(signer))
+        }
+        Address::Serial { .. } => Box::new(SerialLink::open(address)?.with_signer(signer)),
+        other => anyhow::bail!("{other}: not a MAVLink address (udpout:, udpin: or serial:)"),
+    })
+}
+
 /// Maps a replayed run's recorded frame times onto the stream's clock.
 #[derive(Debug, Clone)]
 pub struct ReplayPacer {
@@ -258,7 +283,7 @@ mod tests {
     use crhf_bridge::mavlink::{self, MavHeader, MavlinkVersion};
     use crhf_bridge::Suppressed;
     use std::net::UdpSocket;
-    use std::time::Instant;
+    use std::time::{Duration, Instant};
 
     /// A minimal autopilot written with the mavlink crate directly (the Python peer in
     /// tests/ is the independent check; this one only proves the glue is wired).
@@ -373,6 +398,43 @@ mod tests {
             .err()
             .unwrap();
         assert!(format!("{e:#}").contains("udpout:nowhere"), "{e:#}");
+    }
+
+    #[test]
+    fn typed_connect_refuses_an_address_that_is_not_mavlink() {
+        let clock: Arc<dyn BenchClock> = Arc::new(crhf_devices::MonotonicClock::new());
+        let camera = Address::V4l2 {
+            path: "/dev/video0".into(),
+        };
+        let e = TargetStream::connect_with_clock(
+            &camera,
+            Profile::Ardupilot,
+            &MavlinkConfig::default(),
+            clock.clone(),
+        )
+        .err()
+        .unwrap();
+        let e = format!("{e:#}");
+        assert!(
+            e.contains("v4l2:/dev/video0") && e.contains("not a MAVLink address"),
+            "{e}"
+        );
+        // A typed UDP address opens, with the profile as given (not the config's).
+        let s = TargetStream::connect_with_clock(
+            &Address::UdpOut {
+                host: "127.0.0.1".into(),
+                port: 9,
+            },
+            Profile::Px4,
+            &MavlinkConfig::default(),
+            clock,
+        )
+        .unwrap();
+        let st = s.stats();
+        assert_eq!(
+            (st.profile, st.address.as_str()),
+            (Profile::Px4, "udpout:127.0.0.1:9")
+        );
     }
 
     #[test]

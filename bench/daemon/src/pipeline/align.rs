@@ -1,0 +1,413 @@
+//! The align stage: one task per ToF sensor (readings, health, a lost port reopened), one task
+//! feeding every reading to the estimator crate's `RangeAligner` exactly as `crhf replay` feeds
+//! ranges.csv, and the estimator's wait for a frame's ranges to be all in. No paper equations.
+
+use super::stats::{lock, Stats};
+use super::{q6, RecordTx};
+use crate::health::HealthKind;
+use crate::recorder::Record;
+use crhf_devices::{RangeReading, RangeSource, RangeStatus, SharedClock};
+use crhf_estimator::align::RangeAligner;
+use crhf_runs::rundir::RangeRow;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+/// Slack after the alignment window before a frame is estimated without a sensor's next reading.
+pub(super) const ALIGN_SLACK_S: f64 = 0.03;
+
+/// A raw reading for the fused method's range filter: sensor index, time, distance.
+pub(super) type RawReading = (usize, f64, Option<f64>);
+
+/// The aligner plus what is needed to know when a frame's ranges are all in.
+pub(super) struct AlignState {
+    pub(super) aligner: RangeAligner,
+    /// Raw readings not yet given to the fused method's range filter.
+    pub(super) raw: Vec<RawReading>,
+    /// How far past a frame's time the range filter looks (s).
+    pub(super) lead_s: f64,
+    pub(super) last_valid: Vec<f64>,
+    pub(super) last_any: Vec<f64>,
+    pub(super) dead: Vec<bool>,
+}
+
+/// The aligner shared by the range task (writer) and the estimator (reader).
+pub(super) type SharedAlign = Arc<Mutex<AlignState>>;
+
+impl AlignState {
+    /// An aligner for `nsens` sensors over `window_s`, the range filter looking `lead_s` ahead;
+    /// sensors numbered in `present` (1-based) are live, the others count as lost from the start.
+    pub(super) fn new(nsens: usize, window_s: f64, lead_s: f64, present: &[u8]) -> Self {
+        let mut dead = vec![true; nsens];
+        for s in present {
+            if let Some(d) = dead.get_mut((*s as usize).wrapping_sub(1)) {
+                *d = false;
+            }
+        }
+        AlignState {
+            aligner: RangeAligner::new(nsens, window_s),
+            raw: Vec::new(),
+            lead_s: lead_s.max(0.0),
+            last_valid: vec![f64::NEG_INFINITY; nsens],
+            last_any: vec![f64::NEG_INFINITY; nsens],
+            dead,
+        }
+    }
+
+    /// Every reading that `RangeAligner::at(t)` or the range filter (up to t + lead) can use has
+    /// arrived, or cannot arrive any more.
+    pub(super) fn ready(&self, t: f64, now: f64) -> bool {
+        let w = self.aligner.window_s;
+        let lead = self.lead_s;
+        if now > t + w.max(lead) + ALIGN_SLACK_S {
+            return true;
+        }
+        (0..self.dead.len()).all(|s| {
+            self.dead[s]
+                || ((self.last_valid[s] > t || self.last_any[s] > t + w)
+                    && self.last_any[s] > t + lead)
+        })
+    }
+
+    /// The raw readings up to `horizon`, in time order (arrival order at equal times), as
+    /// `crhf replay` feeds them from ranges.csv.
+    pub(super) fn take_raw(&mut self, horizon: f64) -> Vec<RawReading> {
+        let mut out: Vec<RawReading> = Vec::new();
+        self.raw.retain(|r| {
+            if r.1 <= horizon {
+                out.push(*r);
+                false
+            } else {
+                true
+            }
+        });
+        out.sort_by(|a, b| a.1.total_cmp(&b.1));
+        out
+    }
+
+    /// Take one reading (already rounded as ranges.csv holds it).
+    fn push(&mut self, idx: usize, t: f64, d: Option<f64>) {
+        self.aligner.push(idx, t, d);
+        self.raw.push((idx, t, d));
+        self.last_any[idx] = self.last_any[idx].max(t);
+        if d.is_some() {
+            self.last_valid[idx] = self.last_valid[idx].max(t);
+        }
+    }
+}
+
+/// Wait until frame time `t`'s ranges are all in (or cannot come), then take them: the aligned
+/// range per sensor and the raw readings up to t + lead for the range filter.
+pub(super) fn ranges_for_frame(
+    align: &SharedAlign,
+    t: f64,
+    clock: &SharedClock,
+) -> (Vec<Option<f64>>, Vec<RawReading>) {
+    while !lock(align).ready(t, clock.now_s()) {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut a = lock(align);
+    let lead = a.lead_s;
+    (a.aligner.all_at(t), a.take_raw(t + lead))
+}
+
+/// What a ToF task tells the range task.
+enum RangeMsg {
+    Reading(RangeReading),
+    Lost(u8),
+    Back(u8),
+}
+
+/// First and longest pause between attempts to reopen a lost ToF port.
+const REOPEN_BACKOFF: (Duration, Duration) =
+    (Duration::from_millis(50), Duration::from_millis(250));
+
+/// The running align stage: one task per sensor and the range task.
+pub(super) struct RangeTasks {
+    sensors: Vec<JoinHandle<()>>,
+    aligner: JoinHandle<()>,
+}
+
+impl RangeTasks {
+    /// Wait for every sensor task (stopped by their stop watch), then the range task.
+    pub(super) async fn join(self) {
+        for t in self.sensors {
+            let _ = t.await;
+        }
+        let _ = self.aligner.await;
+    }
+}
+
+/// Start the align stage: a task per sensor in `tof`, stopped by `stop`, feeding `align`.
+pub(super) fn spawn(
+    tof: Vec<(u8, Box<dyn RangeSource>)>,
+    align: SharedAlign,
+    stop: watch::Receiver<bool>,
+    stats: Arc<Stats>,
+    clock: SharedClock,
+    rec: RecordTx,
+) -> RangeTasks {
+    let nsens = lock(&align).dead.len();
+    let (rtx, rrx) = tokio::sync::mpsc::unbounded_channel::<RangeMsg>();
+    let mut sensors = Vec::new();
+    for (sensor, src) in tof {
+        let (rtx, stop) = (rtx.clone(), stop.clone());
+        let (stats, clock) = (stats.clone(), clock.clone());
+        sensors.push(tokio::spawn(tof_task(sensor, src, rtx, stop, stats, clock)));
+    }
+    drop(rtx);
+    let aligner = tokio::spawn(range_task(rrx, align, nsens, stats, rec));
+    RangeTasks { sensors, aligner }
+}
+
+/// Every reading into the aligner (and ranges.csv); lost and returning sensors marked.
+async fn range_task(
+    mut rrx: tokio::sync::mpsc::UnboundedReceiver<RangeMsg>,
+    align: SharedAlign,
+    nsens: usize,
+    stats: Arc<Stats>,
+    rec: RecordTx,
+) {
+    let mut last_prune = f64::NEG_INFINITY;
+    while let Some(m) = rrx.recv().await {
+        match m {
+            RangeMsg::Reading(r) => {
+                let idx = (r.sensor as usize).wrapping_sub(1);
+                if idx >= nsens {
+                    continue;
+                }
+                let t = q6(r.t_s);
+                if t - last_prune > 1.0 {
+                    // Frames prune the aligner as they go; with the camera gone, bound it here
+                    // (only readings far older than any frame still to come).
+                    last_prune = t;
+                    let mut a = lock(&align);
+                    let horizon = t - 2.0;
+                    a.aligner.forget_before(horizon);
+                    a.raw.retain(|r| r.1 >= horizon);
+                }
+                let d = if r.status == RangeStatus::Valid {
+                    r.distance_m.map(q6)
+                } else {
+                    None
+                };
+                lock(&align).push(idx, t, d);
+                if idx < 4 {
+                    stats.tof_readings[idx].fetch_add(1, Ordering::Relaxed);
+                    if d.is_some() {
+                        stats.tof_valid[idx].fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                if let Some(tx) = &rec {
+                    let _ = tx.send(Record::Range(RangeRow {
+                        t_s: t,
+                        sensor: r.sensor,
+                        d_m: d,
+                        strength: r.strength.map(f64::from),
+                    }));
+                }
+            }
+            RangeMsg::Lost(s) | RangeMsg::Back(s) => {
+                let back = matches!(m, RangeMsg::Back(_));
+                let idx = (s as usize).wrapping_sub(1);
+                if let Some(d) = lock(&align).dead.get_mut(idx) {
+                    *d = !back;
+                }
+                if idx < 4 {
+                    stats.tof_lost[idx].store(!back, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+}
+
+/// One ToF sensor: readings to the aligner, health events (silent, resynchronising, lost,
+/// back), and a lost port reopened at its configured path with exponential backoff.
+async fn tof_task(
+    sensor: u8,
+    mut src: Box<dyn RangeSource>,
+    rtx: tokio::sync::mpsc::UnboundedSender<RangeMsg>,
+    mut stop: watch::Receiver<bool>,
+    stats: Arc<Stats>,
+    clock: SharedClock,
+) {
+    let name = format!("tof{sensor}");
+    let health = &stats.health;
+    let mut degraded = false;
+    let mut resync = src.resync_count().unwrap_or(0);
+    loop {
+        let r = tokio::select! {
+            biased;
+            _ = stop.changed() => return,
+            r = src.next_reading() => r,
+        };
+        match r {
+            Ok(r) => {
+                let n = src.resync_count().unwrap_or(0);
+                if n > resync {
+                    health.push(
+                        &clock,
+                        &name,
+                        HealthKind::Degraded,
+                        format!("{} bytes/frames dropped resynchronising", n - resync),
+                    );
+                    degraded = true;
+                    resync = n;
+                }
+                match r.status {
+                    RangeStatus::Valid if degraded => {
+                        health.push(
+                            &clock,
+                            &name,
+                            HealthKind::Recovered,
+                            "valid readings again".into(),
+                        );
+                        degraded = false;
+                    }
+                    RangeStatus::NoData if !degraded => {
+                        health.push(
+                            &clock,
+                            &name,
+                            HealthKind::Degraded,
+                            "no valid reading within the no-data timeout".into(),
+                        );
+                        degraded = true;
+                    }
+                    _ => {}
+                }
+                if rtx.send(RangeMsg::Reading(r)).is_err() {
+                    return;
+                }
+            }
+            Err(e) => {
+                health.push(
+                    &clock,
+                    &name,
+                    HealthKind::Lost,
+                    format!("{e}; degrading to the remaining sensors"),
+                );
+                let _ = rtx.send(RangeMsg::Lost(sensor));
+                let Some((reopened, tries)) = reopen(sensor, src, &mut stop).await else {
+                    return;
+                };
+                src = reopened;
+                resync = src.resync_count().unwrap_or(0);
+                // Back once a valid reading comes (the port alone proves nothing).
+                degraded = true;
+                health.push(
+                    &clock,
+                    &name,
+                    HealthKind::Degraded,
+                    format!("port reopened after {tries} attempts"),
+                );
+                let _ = rtx.send(RangeMsg::Back(sensor));
+            }
+        }
+    }
+}
+
+/// Reopen a lost sensor's port with exponential backoff: the new source and the attempts it
+/// took; `None` when it cannot be reopened or the stage is stopping.
+async fn reopen(
+    sensor: u8,
+    src: Box<dyn RangeSource>,
+    stop: &mut watch::Receiver<bool>,
+) -> Option<(Box<dyn RangeSource>, u32)> {
+    // A source that cannot be reopened says so at once (the attempt itself is dropped unpolled).
+    drop(src.reopen()?);
+    let mut wait = REOPEN_BACKOFF.0;
+    let mut tries = 0u32;
+    loop {
+        tokio::select! {
+            biased;
+            _ = stop.changed() => return None,
+            _ = tokio::time::sleep(wait) => {}
+        }
+        tries += 1;
+        let attempt = src.reopen()?;
+        match attempt.await {
+            Ok(s) => return Some((s, tries)),
+            Err(e) => {
+                if tries == 1 || tries.is_multiple_of(20) {
+                    tracing::debug!("ToF sensor {sensor}: reopen attempt {tries}: {e}");
+                }
+                wait = (wait * 2).min(REOPEN_BACKOFF.1);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state() -> AlignState {
+        AlignState::new(2, 0.05, 0.012, &[1, 2])
+    }
+
+    #[test]
+    fn a_frame_waits_for_every_sensors_next_reading() {
+        let mut a = state();
+        let t = 1.0;
+        assert!(!a.ready(t, 1.0));
+        a.last_valid[0] = 1.02;
+        a.last_any[0] = 1.02;
+        assert!(
+            !a.ready(t, 1.02),
+            "sensor 2 has not reported past the frame"
+        );
+        a.last_valid[1] = 1.005;
+        a.last_any[1] = 1.005;
+        assert!(
+            !a.ready(t, 1.02),
+            "sensor 2 not yet past the range filter's lead"
+        );
+        a.last_any[1] = 1.013;
+        assert!(a.ready(t, 1.02));
+        // A lost sensor is not waited for; a silent one only until the window and slack pass.
+        let b = AlignState::new(2, 0.05, 0.012, &[]);
+        assert!(b.ready(t, 1.0));
+        let c = state();
+        assert!(!c.ready(t, 1.0 + 0.05 + ALIGN_SLACK_S));
+        assert!(c.ready(t, 1.0 + 0.051 + ALIGN_SLACK_S));
+    }
+
+    #[test]
+    fn sensors_missing_from_the_bench_count_as_lost() {
+        let a = AlignState::new(4, 0.05, 0.0, &[1, 3, 9]);
+        assert_eq!(a.dead, vec![false, true, false, true]);
+    }
+
+    #[test]
+    fn raw_readings_come_out_in_time_order_up_to_the_horizon() {
+        let mut a = state();
+        a.raw = vec![
+            (0, 1.00, Some(1.0)),
+            (1, 0.99, Some(2.0)),
+            (0, 1.02, None),
+            (1, 1.01, Some(2.1)),
+        ];
+        let got = a.take_raw(1.012);
+        assert_eq!(
+            got,
+            vec![
+                (1, 0.99, Some(2.0)),
+                (0, 1.00, Some(1.0)),
+                (1, 1.01, Some(2.1))
+            ]
+        );
+        assert_eq!(a.raw, vec![(0, 1.02, None)]);
+    }
+
+    #[test]
+    fn a_reading_moves_its_sensors_marks() {
+        let mut a = state();
+        a.push(0, 1.0, Some(1.5));
+        a.push(0, 1.01, None);
+        assert_eq!((a.last_valid[0], a.last_any[0]), (1.0, 1.01));
+        assert_eq!(a.raw.len(), 2);
+        assert_eq!(a.aligner.all_at(1.0)[0], Some(1.5));
+    }
+}

@@ -1,0 +1,98 @@
+//! The detect stage: the AprilTag detector on its own thread, taking the newest frame from the
+//! capture slot (overlapping the wait for the previous frame's ranges and its solve), and the
+//! corner gate that drops a detection jumping off its track (a corrupt image) before the
+//! estimator's tracker sees it. No paper equations.
+
+use super::capture::FrameSlot;
+use super::stats::Stats;
+use crate::health::{CornerGate, HealthKind, JumpVerdict};
+use crhf_devices::{CapturedFrame, SharedClock};
+use crhf_estimator::apriltag::{Detector, DetectorOptions, TagDetection};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// The tracked tag in one image: best decision margin among detections with its id (as replay).
+pub fn detect_tag(
+    det: &mut Detector,
+    img: &crhf_estimator::Image,
+    id: u32,
+) -> Option<TagDetection> {
+    det.detect(img)
+        .into_iter()
+        .filter(|d| d.id == id)
+        .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
+}
+
+/// One detected frame: number, frame, the tag's detection, the time detection took.
+pub(super) type Detected = (u64, CapturedFrame, Option<TagDetection>, Duration);
+
+/// The detector loop: frames from `latest` until it closes, detections to `out` in frame order.
+/// The detector is created here, on the thread that uses it (docs/architecture.md, step 3).
+pub(super) fn run_detector(
+    latest: &FrameSlot,
+    family: &str,
+    opts: &DetectorOptions,
+    tag_id: u32,
+    out: mpsc::SyncSender<Detected>,
+) -> anyhow::Result<()> {
+    let mut det = Detector::new(family, opts)?;
+    while let Some((n, f)) = latest.take() {
+        let t0 = Instant::now();
+        let d = detect_tag(&mut det, &f.image, tag_id);
+        if out.send((n, f, d, t0.elapsed())).is_err() {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// The corner gate with the health events it raises (dropping, back on track, re-anchored).
+#[derive(Default)]
+pub(super) struct Screen {
+    gate: CornerGate,
+    dropping: bool,
+}
+
+impl Screen {
+    /// Frame `n` at `t`: its detection if the corners stay on their track, else `None`.
+    pub(super) fn check(
+        &mut self,
+        n: u64,
+        t: f64,
+        det: Option<TagDetection>,
+        tag_size_m: f64,
+        stats: &Stats,
+        clock: &SharedClock,
+    ) -> Option<TagDetection> {
+        let d = det?;
+        match self.gate.check(t, &d.corners, tag_size_m) {
+            JumpVerdict::Accepted => {
+                if self.dropping {
+                    stats.health.push(
+                        clock,
+                        "camera",
+                        HealthKind::Recovered,
+                        format!("frame {n}: tag corners on their track again"),
+                    );
+                    self.dropping = false;
+                }
+                Some(d)
+            }
+            JumpVerdict::Refused { off_px, gate_px } => {
+                stats.health.push(clock, "camera", HealthKind::Degraded, format!("frame {n}: tag corners {off_px:.0} px off their track (gate {gate_px:.0} px): corrupt image, detection dropped"));
+                self.dropping = true;
+                None
+            }
+            JumpVerdict::Reanchored(k) => {
+                stats.health.push(
+                    clock,
+                    "camera",
+                    HealthKind::Recovered,
+                    format!("frame {n}: tag track re-anchored after {k} dropped detections"),
+                );
+                self.dropping = false;
+                Some(d)
+            }
+        }
+    }
+}
