@@ -1,20 +1,34 @@
 //! `crhf replay RUN --mavlink ADDR --autopilot P [--realtime]`: stream a replayed flight to an
-//! autopilot (or SITL) through [`TargetStream`], the path the live daemon uses (SPEC §7, §8).
+//! autopilot (or SITL) through the one target gate (`crate::gate`) and [`TargetStream`], as the
+//! live daemon sends it (docs/mavlink.md, "Replay streaming").
 //!
 //! Every frame is estimated exactly as in an offline replay (the same `replay_frames`), its
-//! poses.csv rows are written as usual, and the chosen method's estimate is offered to the
-//! stream, which sends nothing for invalid, stale or rate-capped estimates (and, for PX4, when
-//! the link has no fresh vehicle state). Without `--realtime` each frame is stamped "captured
-//! now", so frames go out as fast as they are estimated (thinned by the rate cap); with it the
-//! recording's pace is kept, so a SITL vehicle sees the flight in its own time.
+//! poses.csv rows are written as usual, and the flown method's target is judged by the gate —
+//! plane-only never sent, predictions only within `max_degradation` and the coasting limit, the
+//! daemon's staleness rule — before the bridge's own checks. Each frame keeps its recorded
+//! capture time: the stream runs on a [`ReplayClock`] on the recording's timeline, and answers
+//! TIMESYNC on it. Without `--realtime` that clock steps to each frame's time as the frame is
+//! offered (frames go out as fast as they are estimated, thinned by the rate cap); with it the
+//! clock runs at the recording's pace from its first frame. Profiles that pair the target with
+//! live vehicle state (`px4`, `px4-vte`) need `--realtime`: a stepped clock has no present to
+//! pair with.
 
-use crate::target_stream::{MavlinkConfig, ReplayPacer, StreamStats, TargetStream};
+use crate::gate::{Fly, GateConfig, Refusal, TargetGate};
+use crate::target_stream::{MavlinkConfig, StreamStats, TargetStream};
 use anyhow::Context;
+use crhf_bridge::address::Address;
+use crhf_bridge::Profile;
+use crhf_devices::Clock;
 use crhf_runs::replay::{
     default_threads, pose_rows, replay_frames, replay_to_file, setup, ReplaySummary,
 };
 use crhf_runs::rundir::{PosesWriter, RunDir, RunKind};
+use std::collections::BTreeMap;
+use std::fmt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
 
 /// Arguments of `crhf replay`.
 #[derive(clap::Args, Debug)]
@@ -47,11 +61,13 @@ pub struct StreamArgs {
     /// Autopilot profile: `ardupilot`, `px4` or `px4-vte` (see docs/mavlink.md).
     #[arg(long, requires = "mavlink")]
     pub autopilot: Option<String>,
-    /// Keep the recording's pace instead of sending as fast as frames are estimated.
+    /// Keep the recording's pace instead of sending as fast as frames are estimated (needed for
+    /// `px4` and `px4-vte`, which pair each target with live vehicle state).
     #[arg(long, requires = "mavlink")]
     pub realtime: bool,
-    /// The method whose estimate is flown on (a poses.csv method name).
-    #[arg(long, default_value = "fused", requires = "mavlink")]
+    /// The estimate flown on: `daemon` (fused, else CRHF, else ATDA, as the live daemon), or one
+    /// poses.csv method alone: `fused`, `crhf`, `atda`.
+    #[arg(long, default_value = "daemon", requires = "mavlink")]
     pub fly: String,
     /// `[mavlink]` options (TOML: sysid, compid, mount, rate cap, max age …); default: built-in.
     #[arg(long, requires = "mavlink")]
@@ -73,7 +89,94 @@ pub fn load_mavlink_config(path: &Path) -> anyhow::Result<MavlinkConfig> {
         .with_context(|| format!("{}: [mavlink]", path.display()))
 }
 
-/// Replay `run_path` into `out` (poses.csv) and stream the `args.fly` estimates to `args.mavlink`.
+/// A replayed run's own timeline, which the stream stamps and answers TIMESYNC on, so every
+/// frame goes out with its recorded capture time and nothing is stamped later than that.
+#[derive(Debug)]
+pub struct ReplayClock {
+    /// Runs at the recording's pace (`--realtime`) from the moment the first frame came round.
+    paced: bool,
+    started: OnceLock<Instant>,
+    /// The first frame's time (paced) or the latest frame's (stepped), as f64 bits.
+    t_bits: AtomicU64,
+}
+
+impl ReplayClock {
+    /// `--realtime`: at `first_t_s` until the first frame comes round, then at the recording's
+    /// pace.
+    pub fn paced(first_t_s: f64) -> Self {
+        ReplayClock {
+            paced: true,
+            started: OnceLock::new(),
+            t_bits: AtomicU64::new(first_t_s.to_bits()),
+        }
+    }
+
+    /// Without `--realtime`: at `first_t_s` until a later frame comes round.
+    pub fn stepped(first_t_s: f64) -> Self {
+        ReplayClock {
+            paced: false,
+            started: OnceLock::new(),
+            t_bits: AtomicU64::new(first_t_s.to_bits()),
+        }
+    }
+
+    /// The frame recorded at `t_s` comes round: paced, wait until the clock reaches it (its
+    /// first call starts the clock); stepped, move the clock to it (never back). Returns the
+    /// clock's time then.
+    pub fn frame_at(&self, t_s: f64) -> f64 {
+        if self.paced {
+            self.started.get_or_init(Instant::now);
+            let wait = t_s - self.now_s();
+            if wait > 0.0 {
+                std::thread::sleep(Duration::from_secs_f64(wait));
+            }
+        } else {
+            let _ = self
+                .t_bits
+                .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |b| {
+                    (t_s > f64::from_bits(b)).then_some(t_s.to_bits())
+                });
+        }
+        self.now_s()
+    }
+}
+
+impl Clock for ReplayClock {
+    fn now_s(&self) -> f64 {
+        let t = f64::from_bits(self.t_bits.load(Ordering::SeqCst));
+        match self.started.get() {
+            Some(start) => t + start.elapsed().as_secs_f64(),
+            None => t,
+        }
+    }
+}
+
+/// What a replay stream did: the gate's refusals and the stream's own line.
+#[derive(Debug, Clone)]
+pub struct ReplayStreamStats {
+    /// Frames the gate refused, by `Refusal::key`.
+    pub refused: BTreeMap<&'static str, u64>,
+    /// The stream: sent, not sent by the bridge (by reason), TIMESYNC, latency.
+    pub stream: StreamStats,
+}
+
+impl fmt::Display for ReplayStreamStats {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.stream)?;
+        if !self.refused.is_empty() {
+            let parts: Vec<String> = self
+                .refused
+                .iter()
+                .map(|(k, n)| format!("{k} {n}"))
+                .collect();
+            write!(f, "; refused by the gate: {}", parts.join(", "))?;
+        }
+        Ok(())
+    }
+}
+
+/// Replay `run_path` into `out` (poses.csv) and stream the `args.fly` targets to `args.mavlink`
+/// through the gate, each stamped with its frame's recorded capture time.
 pub fn replay_and_stream(
     run_path: &Path,
     calib: Option<&Path>,
@@ -81,12 +184,30 @@ pub fn replay_and_stream(
     out: &Path,
     threads: usize,
     args: &StreamArgs,
-) -> anyhow::Result<(ReplaySummary, StreamStats)> {
-    let address = args.mavlink.as_deref().context("--mavlink is required")?;
-    let profile = args
+) -> anyhow::Result<(ReplaySummary, ReplayStreamStats)> {
+    let address: Address = args
+        .mavlink
+        .as_deref()
+        .context("--mavlink is required")?
+        .parse()
+        .context("--mavlink")?;
+    let profile_name = args
         .autopilot
         .as_deref()
         .context("--autopilot is required")?;
+    let profile: Profile = profile_name
+        .parse()
+        .with_context(|| format!("--autopilot {profile_name:?}"))?;
+    let fly: Fly = args
+        .fly
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--fly: {e}"))?;
+    if profile != Profile::Ardupilot && !args.realtime {
+        anyhow::bail!(
+            "--autopilot {profile}: this profile pairs each target with the vehicle's state at \
+             its capture time, which a replay only has at the recording's pace: add --realtime"
+        );
+    }
     let run = RunDir::open(run_path)?;
     if run.meta.run.kind == RunKind::CameraCalibration {
         anyhow::bail!(
@@ -99,35 +220,38 @@ pub fn replay_and_stream(
         None => MavlinkConfig::default(),
     };
     let s = setup(&run, calib, options)?;
-    let tag_size = s.tag.size_m;
-    let mut stream = TargetStream::connect(address, profile, &cfg)?;
-    stream.set_tag_size(Some(tag_size));
-    let mut pacer = ReplayPacer::new(args.realtime);
+    let mut gate = TargetGate::new(GateConfig {
+        fly,
+        ..GateConfig::new(&cfg, &s.opts)
+    });
+    let first_t_s = run.frames.first().map_or(0.0, |f| f.t_s);
+    let clock = Arc::new(if args.realtime {
+        ReplayClock::paced(first_t_s)
+    } else {
+        ReplayClock::stepped(first_t_s)
+    });
+    let mut stream = TargetStream::connect_with_clock(&address, profile, &cfg, clock.clone())?;
+    stream.set_tag_size(Some(s.tag.size_m));
     let mut w = PosesWriter::create(out, true)?;
-    let mut method_seen = false;
     let summary = replay_frames(&run, s, threads, |f, e| {
-        let capture_t_s = pacer.capture_time(&stream, f.t_s);
-        let rows = pose_rows(f, e);
-        for r in &rows {
+        for r in &pose_rows(f, e) {
             w.row(r)?;
         }
-        if let Some(r) = rows.iter().find(|r| r.method == args.fly) {
-            method_seen = true;
-            if let Some(pose) = &r.pose {
-                let now = stream.now_s();
-                stream.send(capture_t_s, pose, r.valid, e.range_m, now);
-            }
+        let now = clock.frame_at(e.t_s);
+        let judged = gate.judge(e, now);
+        if !matches!(judged.verdict, Err(Refusal::Stale { .. })) {
+            stream.send_estimate(&judged.for_bridge(e), now);
         }
         Ok(())
     })?;
     w.flush()?;
-    if !method_seen && summary.frames > 0 {
-        anyhow::bail!(
-            "--fly {}: the estimator produced no such method (poses.csv methods: crhf, atda, fused)",
-            args.fly
-        );
-    }
-    Ok((summary, stream.stats()))
+    Ok((
+        summary,
+        ReplayStreamStats {
+            refused: gate.refused().clone(),
+            stream: stream.stats(),
+        },
+    ))
 }
 
 /// Run `crhf replay`.
@@ -174,4 +298,86 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     }
     println!("wrote {}", out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stepped_clock_moves_to_each_frame_and_never_back() {
+        let c = ReplayClock::stepped(3.0);
+        assert_eq!(c.now_s(), 3.0);
+        assert_eq!(c.frame_at(3.05), 3.05);
+        assert_eq!(c.frame_at(3.02), 3.05, "never back");
+        let t0 = Instant::now();
+        assert_eq!(c.frame_at(10.0), 10.0);
+        assert!(t0.elapsed() < Duration::from_millis(30), "never waits");
+        std::thread::sleep(Duration::from_millis(20));
+        assert_eq!(c.now_s(), 10.0, "stands still between frames");
+    }
+
+    #[test]
+    fn a_paced_clock_runs_from_the_first_frame_and_waits_for_the_next() {
+        let c = ReplayClock::paced(3.0);
+        std::thread::sleep(Duration::from_millis(20));
+        assert_eq!(c.now_s(), 3.0, "waits for the first frame");
+        let first = c.frame_at(3.0);
+        assert!((3.0..3.02).contains(&first), "{first}");
+        let t0 = Instant::now();
+        let now = c.frame_at(3.06);
+        assert!(
+            t0.elapsed() >= Duration::from_millis(55),
+            "{:?}",
+            t0.elapsed()
+        );
+        assert!((3.06..3.5).contains(&now), "{now}");
+        // A frame already due is not waited for.
+        let t1 = Instant::now();
+        assert!(c.frame_at(3.01) >= 3.06);
+        assert!(t1.elapsed() < Duration::from_millis(30));
+    }
+
+    #[test]
+    fn px4_profiles_need_realtime_and_bad_names_are_named() {
+        let d = tempfile::tempdir().unwrap();
+        let args = |autopilot: &str, realtime: bool, fly: &str| StreamArgs {
+            mavlink: Some("udpout:127.0.0.1:9".into()),
+            autopilot: Some(autopilot.into()),
+            realtime,
+            fly: fly.into(),
+            mavlink_config: None,
+        };
+        let out = d.path().join("poses.csv");
+        let run = d.path().join("no-such-run");
+        for p in ["px4", "px4-vte"] {
+            let e = replay_and_stream(&run, None, None, &out, 1, &args(p, false, "daemon"))
+                .unwrap_err();
+            assert!(format!("{e:#}").contains("--realtime"), "{e:#}");
+        }
+        // With --realtime it gets as far as the run directory.
+        let e =
+            replay_and_stream(&run, None, None, &out, 1, &args("px4", true, "daemon")).unwrap_err();
+        assert!(format!("{e:#}").contains("no-such-run"), "{e:#}");
+        let e = replay_and_stream(
+            &run,
+            None,
+            None,
+            &out,
+            1,
+            &args("ardupilot", false, "plane"),
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("--fly"), "{e:#}");
+        let e = replay_and_stream(
+            &run,
+            None,
+            None,
+            &out,
+            1,
+            &args("betaflight", false, "crhf"),
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("betaflight"), "{e:#}");
+    }
 }

@@ -37,7 +37,6 @@ use crhf_devices::Clock as BenchClock;
 use nalgebra::Isometry3;
 use std::fmt;
 use std::sync::Arc;
-use std::time::Duration;
 
 /// The `[mavlink]` table of the daemon's TOML (serde, unknown fields rejected).
 pub use crhf_bridge::BridgeConfig as MavlinkConfig;
@@ -239,43 +238,6 @@ fn open_link(address: &Address, cfg: &MavlinkConfig) -> anyhow::Result<Box<dyn L
     })
 }
 
-/// Maps a replayed run's recorded frame times onto the stream's clock.
-#[derive(Debug, Clone)]
-pub struct ReplayPacer {
-    realtime: bool,
-    shift_s: Option<f64>,
-}
-
-impl ReplayPacer {
-    /// `realtime`: keep the recording's pace; otherwise stamp each frame when it is read.
-    pub fn new(realtime: bool) -> Self {
-        ReplayPacer {
-            realtime,
-            shift_s: None,
-        }
-    }
-
-    /// For a frame recorded at `recorded_t_s`, given the stream clock `now_s`: the capture
-    /// time to stamp it with and how long to wait before processing it.
-    pub fn plan(&mut self, recorded_t_s: f64, now_s: f64) -> (f64, f64) {
-        if !self.realtime {
-            return (now_s, 0.0);
-        }
-        let shift = *self.shift_s.get_or_insert(now_s - recorded_t_s);
-        let capture = recorded_t_s + shift;
-        (capture, (capture - now_s).max(0.0))
-    }
-
-    /// The capture time for a recorded frame, sleeping first in realtime mode.
-    pub fn capture_time(&mut self, stream: &TargetStream, recorded_t_s: f64) -> f64 {
-        let (capture, wait) = self.plan(recorded_t_s, stream.now_s());
-        if wait > 0.0 {
-            std::thread::sleep(Duration::from_secs_f64(wait));
-        }
-        capture
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -435,21 +397,6 @@ mod tests {
             (st.profile, st.address.as_str()),
             (Profile::Px4, "udpout:127.0.0.1:9")
         );
-    }
-
-    #[test]
-    fn pacer_keeps_the_recorded_pace_or_restamps() {
-        let mut rt = ReplayPacer::new(true);
-        // First frame recorded at 3.0 s, replay starts at stream time 10.0 s.
-        assert_eq!(rt.plan(3.0, 10.0), (10.0, 0.0));
-        // Next frame 50 ms later in the recording, asked for 10 ms after: wait 40 ms.
-        let (c, w) = rt.plan(3.05, 10.01);
-        assert!((c - 10.05).abs() < 1e-12 && (w - 0.04).abs() < 1e-12);
-        // Processing fell behind: no wait, the stamp stays on the recorded pace.
-        assert_eq!(rt.plan(3.10, 10.2), (10.1, 0.0));
-        let mut fast = ReplayPacer::new(false);
-        assert_eq!(fast.plan(3.0, 10.0), (10.0, 0.0));
-        assert_eq!(fast.plan(3.05, 10.001), (10.001, 0.0));
     }
 
     #[test]
