@@ -519,7 +519,7 @@ pub async fn live_bench(
         faults.tof_links,
     )
     .await?;
-    // Nothing older than two frame periods goes on the wire (docs/mavlink.md, time).
+    // Nothing older than two frame periods goes on the wire (docs/daemon.md, soak).
     let max_age_s = 2.0 / args.scene.rate;
     let peers = mavlink_peer(args, faults.autopilot, &sim, clocks.epoch, max_age_s)?;
     let mav = mavlink_config(args, &peers, max_age_s)?;
