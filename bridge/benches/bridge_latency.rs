@@ -1,4 +1,4 @@
-//! Benchmark: the bridge's share of capture → LANDING_TARGET on the wire (SPEC §9 "+2 ms").
+//! Benchmark: the bridge's share of capture → LANDING_TARGET on the wire (docs/targets.md "+2 ms").
 //! Prints submit → datagram-received latency beside raw UDP send → receive, same run, same sockets.
 
 use crhf_bridge::dialect::{MavMessage, ATTITUDE_DATA, LOCAL_POSITION_NED_DATA};
@@ -148,7 +148,7 @@ fn main() {
         m
     );
     println!(
-        "SPEC §9 budget for the bridge: 2 ms at p99 → {} (p99 {:.3} ms)",
+        "docs/targets.md budget for the bridge: 2 ms at p99 → {} (p99 {:.3} ms)",
         if lat.1 <= 2e-3 { "met" } else { "NOT met" },
         lat.1 * 1e3
     );

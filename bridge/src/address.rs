@@ -1,4 +1,4 @@
-//! Device addresses as strings, parsed in one place for the whole project (SPEC §2, §7).
+//! Device addresses as strings, parsed in one place for the whole project (docs/architecture.md, docs/mavlink.md).
 //! No paper equations: `serial:PATH:BAUD`, `udpout:HOST:PORT`, `udpin:HOST:PORT`, `sim:KIND?k=v`, `v4l2:PATH`, `replay:PATH`.
 
 use std::collections::BTreeMap;

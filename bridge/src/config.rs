@@ -1,4 +1,4 @@
-//! The bridge's configuration: identity, output profile, camera mounting, gating (SPEC §7).
+//! The bridge's configuration: identity, output profile, camera mounting, gating (docs/mavlink.md).
 //! No paper equations; degrees and centimetres appear only here, at the config edge.
 
 use serde::{Deserialize, Serialize};
@@ -57,7 +57,7 @@ impl FromStr for Profile {
     }
 }
 
-/// How degraded an estimate is, from best to worst (SPEC §1 "degrade gracefully").
+/// How degraded an estimate is, from best to worst (docs/fusion.md "degrade gracefully").
 ///
 /// The bridge only orders these; what each means is the estimator's business.
 #[derive(

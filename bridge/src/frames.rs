@@ -1,4 +1,4 @@
-//! Frame chain camera → body FRD → local NED, and the LANDING_TARGET angles (SPEC §3, §7).
+//! Frame chain camera → body FRD → local NED, and the LANDING_TARGET angles (docs/conventions.md, docs/mavlink.md).
 //! No paper equations: p_body = R_cb·t_cam + offset, p_ned = p_vehicle + R_nb·p_body.
 
 use crate::config::MountConfig;

@@ -1,4 +1,4 @@
-//! MAVLink bridge: LANDING_TARGET, HEARTBEAT, TIMESYNC out; vehicle state in (SPEC §7).
+//! MAVLink bridge: LANDING_TARGET, HEARTBEAT, TIMESYNC out; vehicle state in (docs/mavlink.md).
 //! Frame chain camera → body FRD → local NED; transports by address.
 pub mod address;
 pub mod config;

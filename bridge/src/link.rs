@@ -1,4 +1,4 @@
-//! MAVLink transports by address: `udpout:HOST:PORT`, `udpin:HOST:PORT`, `serial:DEV:BAUD` (SPEC §7).
+//! MAVLink transports by address: `udpout:HOST:PORT`, `udpin:HOST:PORT`, `serial:DEV:BAUD` (docs/mavlink.md).
 //! No paper equations. Framing is the `mavlink` crate's; sockets and ports are ours, with timeouts.
 
 use crate::address::{Address, AddressError};

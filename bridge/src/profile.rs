@@ -16,7 +16,7 @@ use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 pub struct TargetEstimate {
     /// Image capture time, our monotonic seconds since the run's start.
     pub capture_t_s: f64,
-    /// Tag pose in the camera frame (tag → camera; SPEC §3 axes).
+    /// Tag pose in the camera frame (tag → camera; docs/conventions.md axes).
     pub tag_in_camera: Isometry3<f64>,
     /// The estimator's own validity flag.
     pub valid: bool,

@@ -1,4 +1,4 @@
-//! TIMESYNC offset and round-trip estimator with outlier rejection (SPEC §7, MAVLink TIMESYNC).
+//! TIMESYNC offset and round-trip estimator with outlier rejection (docs/mavlink.md, MAVLink TIMESYNC).
 //! No paper equations: offset = t_remote − (t_send + t_recv)/2 over the fastest round trips.
 
 use std::collections::VecDeque;

@@ -1,6 +1,6 @@
 //! What arrives over MAVLink is untrusted: NaN or huge attitudes and positions, time going
 //! backwards, TIMESYNC garbage, floods, other systems. Whatever comes in, the bridge must not
-//! panic and must never put a non-finite or invalid target on the wire (issue 8, SPEC §7).
+//! panic and must never put a non-finite or invalid target on the wire (issue 8, docs/mavlink.md).
 
 use crhf_bridge::dialect::{
     MavAutopilot, MavBool, MavMessage, MavType, ATTITUDE_DATA, ATTITUDE_QUATERNION_DATA,

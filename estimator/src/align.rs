@@ -1,4 +1,4 @@
-//! Aligning asynchronous ToF readings to a frame's capture time (SPEC §5): linear interpolation
+//! Aligning asynchronous ToF readings to a frame's capture time (docs/run-directory.md): linear interpolation
 //! between the valid readings around it, or the nearest within the window; none → sensor missing.
 
 /// Readings of all sensors, each sorted by time, queried at frame times.

@@ -1,4 +1,4 @@
-//! Safe wrapper over the 29 symbols Debian's libapriltag 3.3.0 exports (SPEC §4), and ATDA.
+//! Safe wrapper over the 29 symbols Debian's libapriltag 3.3.0 exports (docs/architecture.md), and ATDA.
 //! ATDA = the library's `estimate_tag_pose` (homography + orthogonal iteration), the paper's baseline.
 
 use crate::camera::CameraModel;
@@ -241,7 +241,7 @@ impl Default for DetectorOptions {
     }
 }
 
-/// One decoded tag, corners in SPEC §3 pixels (top-left pixel centre at (0, 0)).
+/// One decoded tag, corners in docs/conventions.md pixels (top-left pixel centre at (0, 0)).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TagDetection {
     /// Tag id.
@@ -254,7 +254,7 @@ pub struct TagDetection {
     pub corners: [Point2<f64>; 4],
     /// Tag centre in pixels.
     pub center: Point2<f64>,
-    /// Homography from tag coordinates in [−1, 1]² to SPEC pixels.
+    /// Homography from tag coordinates in [−1, 1]² to pixels as docs/conventions.md defines them.
     pub homography: Matrix3<f64>,
 }
 
@@ -369,7 +369,7 @@ impl Detector {
                         }
                     }
                 }
-                // Shift the homography to SPEC pixels: [1 0 -o; 0 1 -o; 0 0 1] · H.
+                // Shift the homography to pixels as docs/conventions.md defines them: [1 0 -o; 0 1 -o; 0 0 1] · H.
                 let shift = Matrix3::new(1.0, 0.0, -o, 0.0, 1.0, -o, 0.0, 0.0, 1.0);
                 out.push(TagDetection {
                     id: d.id as u32,
@@ -451,7 +451,7 @@ pub fn homography_from_corners(corners: &[Point2<f64>; 4]) -> Option<Matrix3<f64
     Some(m / m[(2, 2)])
 }
 
-/// ATDA: the library's `estimate_tag_pose` for one detection (SPEC §1 item 5).
+/// ATDA: the library's `estimate_tag_pose` for one detection (docs/fusion.md item 5).
 ///
 /// With lens distortion the corners are undistorted first and the homography refit,
 /// so the library sees an ideal pinhole view. Returns `None` if the library fails.

@@ -9,7 +9,7 @@ pub type Distortion = [f64; 5];
 
 /// A calibrated camera: image size, intrinsics and lens distortion.
 ///
-/// Pixel origin: the centre of the top-left pixel is (0, 0), u right, v down (SPEC §3).
+/// Pixel origin: the centre of the top-left pixel is (0, 0), u right, v down (docs/conventions.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CameraModel {
     /// Image width in pixels.
@@ -30,7 +30,7 @@ pub struct CameraModel {
 }
 
 impl CameraModel {
-    /// The paper's camera (SPEC §6): 512×512, K = [458.5 0 258.7735; 0 457.855 252.308].
+    /// The paper's camera (docs/architecture.md): 512×512, K = [458.5 0 258.7735; 0 457.855 252.308].
     pub fn paper_default() -> Self {
         Self {
             width: 512,

@@ -1,5 +1,5 @@
 //! The `fused` method per frame: range filter → joint corner + ToF solve → pose filter, with the
-//! degradation ladder of SPEC §1. Beyond the paper; pure and causal, so the live daemon and
+//! degradation ladder of docs/fusion.md. Beyond the paper; pure and causal, so the live daemon and
 //! replay run exactly this code.
 //!
 //! Per frame:

@@ -1,5 +1,5 @@
 //! Both planar-pose solutions of a tag from its corners (IPPE, Collins & Bartoli 2014): the
-//! homography's Jacobian at the tag centre fixes two rotations; beyond the paper (SPEC §1, the flip).
+//! homography's Jacobian at the tag centre fixes two rotations; beyond the paper (docs/fusion.md, the flip).
 //!
 //! A small planar target seen in perspective has two poses that explain its image almost
 //! equally well: the true one and one tilted the other way about the line of sight. AprilTag's
@@ -214,7 +214,7 @@ pub fn reprojection_rms(
 }
 
 /// Both planar poses of a square tag of edge `tag_size_m` from its four detected corners
-/// (SPEC pixels, detection order), best reprojection first. Solutions with the tag behind the
+/// (pixels as docs/conventions.md defines them, detection order), best reprojection first. Solutions with the tag behind the
 /// camera are dropped.
 pub fn tag_pose_candidates(
     cam: &CameraModel,

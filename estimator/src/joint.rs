@@ -99,7 +99,7 @@ pub struct JointProblem<'a> {
     pub camera: &'a CameraModel,
     /// Edge of the black border square (m).
     pub tag_size_m: f64,
-    /// Detected corners (SPEC pixels, detection order), if the tag was seen.
+    /// Detected corners (pixels as docs/conventions.md defines them, detection order), if the tag was seen.
     pub corners: Option<[Point2<f64>; 4]>,
     /// σ of one corner coordinate (px).
     pub corner_sigma_px: f64,

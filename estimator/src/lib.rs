@@ -1,4 +1,4 @@
-//! CRHF estimator: pure math and vision, no I/O (SPEC §2).
+//! CRHF estimator: pure math and vision, no I/O (docs/architecture.md).
 //! Camera model, pad segmentation, ToF tables, PCHIP, plane, back-projection, Kabsch, Kalman, AprilTag, ATDA.
 #![deny(missing_docs)]
 

@@ -1,4 +1,4 @@
-//! Tag pose in the camera frame and the SPEC §3 angle conventions.
+//! Tag pose in the camera frame and the docs/conventions.md angle conventions.
 //! Quaternions are (w, x, y, z), Hamilton, rotating tag-frame vectors into the camera frame.
 
 use nalgebra::{Isometry3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -21,7 +21,7 @@ pub fn quat_wxyz(pose: &Pose) -> [f64; 4] {
     [s * q.w, s * q.i, s * q.j, s * q.k]
 }
 
-/// Roll, pitch, yaw (radians) with R = Rz(yaw)·Ry(pitch)·Rx(roll) (SPEC §3).
+/// Roll, pitch, yaw (radians) with R = Rz(yaw)·Ry(pitch)·Rx(roll) (docs/conventions.md).
 pub fn euler_rpy(r: &UnitQuaternion<f64>) -> [f64; 3] {
     let (roll, pitch, yaw) = r.euler_angles();
     [roll, pitch, yaw]

@@ -1,4 +1,4 @@
-//! ASCII millimetre lines (`1234\r\n`, SPEC §4): any bytes decode without panicking, with
+//! ASCII millimetre lines (`1234\r\n`, docs/tof-protocol.md): any bytes decode without panicking, with
 //! bounded buffering, and every value read is interpretable.
 #![no_main]
 

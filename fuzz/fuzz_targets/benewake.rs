@@ -1,4 +1,4 @@
-//! Benewake 9-byte frames (SPEC §4): any bytes, in any split, decode without panicking; every
+//! Benewake 9-byte frames (docs/tof-protocol.md): any bytes, in any split, decode without panicking; every
 //! frame yielded has a good checksum and came from the input; counters add up.
 #![no_main]
 

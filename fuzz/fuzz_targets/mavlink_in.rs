@@ -1,4 +1,4 @@
-//! What arrives over MAVLink (SPEC §7, issue 8): arbitrary bytes framed by the `mavlink` crate's
+//! What arrives over MAVLink (docs/mavlink.md, issue 8): arbitrary bytes framed by the `mavlink` crate's
 //! reader, each decoded message handed to the bridge core as if from the link, interleaved
 //! with estimates. No panic, and nothing non-finite ever leaves as a target.
 #![no_main]

@@ -1,4 +1,4 @@
-//! Stewart controller lines (`$…*HH\r\n`, SPEC §4), both directions: the host's decoder of
+//! Stewart controller lines (`$…*HH\r\n`, docs/stewart-protocol.md), both directions: the host's decoder of
 //! controller output and the controller-side decoder of host commands. No panic on any bytes;
 //! every `$LEGS` a decoder accepts carries six finite lengths.
 #![no_main]

@@ -1,4 +1,4 @@
-//! Simulated bench devices and the scene renderer, driven by one world state (SPEC §6).
+//! Simulated bench devices and the scene renderer, driven by one world state (docs/architecture.md).
 //! Mocks speak the real wire protocols over PTYs and UDP.
 
 pub mod autopilot_mock;

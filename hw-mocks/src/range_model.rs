@@ -15,7 +15,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-/// Where a ToF sensor sits and where it looks, in the camera frame (SPEC §3).
+/// Where a ToF sensor sits and where it looks, in the camera frame (docs/conventions.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SensorMount {
@@ -66,7 +66,7 @@ impl SensorMount {
     }
 }
 
-/// The paper's rig (SPEC §6): four sensors at 45° on a 0.137 m radius, in the run files'
+/// The paper's rig (docs/architecture.md): four sensors at 45° on a 0.137 m radius, in the run files'
 /// order: 1 (+x, −y) blue, 2 (+x, +y) green, 3 (−x, +y) yellow, 4 (−x, −y) red.
 pub fn paper_rig() -> Vec<SensorMount> {
     let a = 0.137 * std::f64::consts::FRAC_1_SQRT_2;

@@ -124,7 +124,7 @@ impl Default for TagBoardColours {
 /// An AprilTag printed at the centre of a light-gray square board.
 ///
 /// Cell edge = `tag_size_m / width_at_border`, so the black border square's edge is the tag
-/// size (SPEC §3). The tag centre is at the plane origin; cell (col, row) of the code image
+/// size (docs/conventions.md). The tag centre is at the plane origin; cell (col, row) of the code image
 /// covers x ∈ [(col − tw/2)·cell, (col − tw/2 + 1)·cell], y likewise with row, tw = total width
 /// in cells. The code image carries its own white quiet zone (tag36h11: one cell).
 #[derive(Debug, Clone, PartialEq)]

@@ -1,4 +1,4 @@
-//! A simulated Stewart-platform controller on a PTY speaking SPEC §4's line protocol: follows `$LEGS`
+//! A simulated Stewart-platform controller on a PTY speaking docs/stewart-protocol.md's line protocol: follows `$LEGS`
 //! with a first-order lag and a rate limit, reports `$FB` at 100 Hz, NAKs bad commands, injects faults.
 //! An independent implementation of docs/stewart-protocol.md (it shares no code with the host driver).
 

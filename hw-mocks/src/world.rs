@@ -2,7 +2,7 @@
 //! Gives frames (renderer), ranges (ToF simulation) and the truth pose at any time t; no paper equations.
 //!
 //! The plane's pose is always given in the camera frame (plane frame → camera frame, the tag pose
-//! of SPEC §3): the hovering camera is the reference, the deck moves under it. Scenes:
+//! of docs/conventions.md): the hovering camera is the reference, the deck moves under it. Scenes:
 //! - **flight**: a [`TagBoard`] on a moving deck driven by any [`DeckMotion`] — the built-in
 //!   [`SineDeck::builtin`] dynamic deck, a [`StaticDeck`], a closure, or a motion profile
 //!   (another helper's TOML profiles plug in through the same trait; [`ViewedFrom`] turns a
@@ -100,7 +100,7 @@ fn sum_of(s: &[Sine], t: f64) -> f64 {
 /// A deck moving by sums of sines per axis around a nominal level pose at `nominal_m`.
 ///
 /// Translation = nominal + (Σx, Σy, Σheave) in the camera frame (heave along the optical axis);
-/// rotation = Rz(Σyaw)·Ry(Σpitch)·Rx(Σroll) about the tag centre (SPEC §3 Euler order).
+/// rotation = Rz(Σyaw)·Ry(Σpitch)·Rx(Σroll) about the tag centre (docs/conventions.md Euler order).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SineDeck {

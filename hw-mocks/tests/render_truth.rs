@@ -88,7 +88,7 @@ fn detected_corners_land_on_the_projected_corners() {
     // The detector's own corner noise on clean frames is ≈ 0.1 px RMS (it does not shrink with
     // more supersampling, so it is the library's, not the renderer's). A half-pixel origin
     // slip would show as a 0.5 px mean offset, a scale error as growing errors: the mean
-    // bounds pin the SPEC §3 pixel convention end to end.
+    // bounds pin the docs/conventions.md pixel convention end to end.
     let r = gray(CameraModel::paper_default());
     let b = board();
     for (k, h) in [1.2, 2.0, 3.0].into_iter().enumerate() {

@@ -4,7 +4,7 @@
 It sends HEARTBEAT, TIMESYNC requests, ATTITUDE / ATTITUDE_QUATERNION and
 LOCAL_POSITION_NED like a flight controller, answers the bridge's TIMESYNC requests,
 and checks everything the bridge sends against geometry computed here, independently
-of the Rust code (numpy + scipy rotations, frames re-derived from SPEC §3 and
+of the Rust code (numpy + scipy rotations, frames re-derived from docs/conventions.md and
 docs/mavlink.md):
 
   * HEARTBEAT: type ONBOARD_CONTROLLER, autopilot INVALID, compid 191, our sysid once
@@ -51,7 +51,7 @@ def tag_in_camera(t):
             2.50 + 0.30 * math.sin(0.5 * t),
         ]
     )
-    # Euler R = Rz(yaw) Ry(pitch) Rx(roll), SPEC §3.
+    # Euler R = Rz(yaw) Ry(pitch) Rx(roll), docs/conventions.md.
     yaw, pitch, roll = 0.4 + 0.2 * t, 0.1 * math.sin(t), -0.05
     rot = Rotation.from_euler("ZYX", [yaw, pitch, roll])
     return rot, p

@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
-"""OpenCV's calibrateCamera on a camera-calibration run directory (SPEC §5): the independent bar.
+"""OpenCV's calibrateCamera on a camera-calibration run directory (docs/run-directory.md): the independent bar.
 
 Reads RUN/run.toml ([chessboard] cols, rows, square_m) and RUN/frames.csv, finds corners with
 findChessboardCorners + cornerSubPix (11x11, the usual tutorial settings), calibrates with the
 default 5-coefficient model (k1 k2 p1 p2 k3, skew 0), and prints one JSON object:
 {"views": n, "rms": px, "fx":…, "fy":…, "cx":…, "cy":…, "dist": [k1,k2,p1,p2,k3], "used": [frame…]}
-OpenCV's pixel convention (top-left pixel centre at (0, 0)) is ours (SPEC §3).
+OpenCV's pixel convention (top-left pixel centre at (0, 0)) is ours (docs/conventions.md).
 """
 import csv
 import json

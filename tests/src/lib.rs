@@ -137,7 +137,7 @@ pub fn peer_tag_in_camera(t: f64) -> Isometry3<f64> {
         -0.10 + 0.08 * (0.9 * t).cos(),
         2.50 + 0.30 * (0.5 * t).sin(),
     );
-    // R = Rz(yaw)·Ry(pitch)·Rx(roll), SPEC §3.
+    // R = Rz(yaw)·Ry(pitch)·Rx(roll), docs/conventions.md.
     let q = UnitQuaternion::from_euler_angles(-0.05, 0.1 * t.sin(), 0.4 + 0.2 * t);
     Isometry3::from_parts(p, q)
 }

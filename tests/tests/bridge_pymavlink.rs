@@ -1,5 +1,5 @@
 //! The MAVLink bridge against an independent MAVLink implementation: pymavlink playing the autopilot.
-//! tests/peers/autopilot.py checks every frame and field against its own geometry (SPEC §7).
+//! tests/peers/autopilot.py checks every frame and field against its own geometry (docs/mavlink.md).
 //!
 //! Needs python3 with pymavlink, numpy and scipy (`bash scripts/setup.sh --python`).
 //! Without them these tests FAIL; set CRHF_SKIP_PY=1 to skip them explicitly.

@@ -1,7 +1,7 @@
 //! The daemon against the mocked bench (issue 5): `crhf sim`'s live path — PTY ToF sensors and a
 //! PTY Stewart controller driven by the real drivers, the renderer drawing the deck where the
 //! Stewart mock's legs put it, MAVLink to a loopback UDP peer — checked against simulator truth,
-//! the recording against SPEC §5 and against `crhf replay`, and the fault drills.
+//! the recording against docs/run-directory.md and against `crhf replay`, and the fault drills.
 //!
 //! One test function: the drills share a calibration, and the last one sends this process SIGINT.
 
@@ -62,7 +62,8 @@ fn pose_lines(path: &Path) -> BTreeMap<String, Vec<String>> {
 }
 
 fn check_run_dir(dir: &Path, estimated: u64) -> RunDir {
-    let run = RunDir::open(dir).expect("the recording is a valid SPEC §5 run directory");
+    let run =
+        RunDir::open(dir).expect("the recording is a valid docs/run-directory.md run directory");
     assert_eq!(
         run.frames.len() as u64,
         estimated,

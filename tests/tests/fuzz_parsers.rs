@@ -182,7 +182,7 @@ proptest! {
         let (_keep, run) = mutated_run(file, &muts);
         match RunDir::open(&run) {
             Ok(rd) => {
-                // Accepted: every value the reader kept is finite where SPEC §5 says so.
+                // Accepted: every value the reader kept is finite where docs/run-directory.md says so.
                 prop_assert!(rd.ranges.iter().all(|r| r.t_s.is_finite()));
                 prop_assert!(rd.ranges.iter().all(|r| r.d_m.is_none_or(|d| d.is_finite())));
             }

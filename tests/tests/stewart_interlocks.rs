@@ -84,7 +84,7 @@ struct WireLegs {
 }
 
 /// Parse `LEGS,<seq>,<l1>,…,<l6>` (the mock has already checked `*HH`): our own reading of
-/// SPEC §4, not the host's codec.
+/// docs/stewart-protocol.md, not the host's codec.
 fn parse_legs(index: usize, body: &str) -> Result<WireLegs, String> {
     let f: Vec<&str> = body.split(',').collect();
     if f.len() != 8 || f[0] != "LEGS" {

@@ -487,7 +487,7 @@ pub fn open_camera(
     }
 }
 
-/// Record the captured views as a camera-calibration run directory (SPEC §5).
+/// Record the captured views as a camera-calibration run directory (docs/run-directory.md).
 pub fn write_run(
     dir: &Path,
     cap: &LiveCapture,

@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 /// Options of an offline `crhf calibrate tof` (what [`calibrate`] reads).
 #[derive(Debug, Clone)]
 pub struct TofCalibArgs {
-    /// ToF-calibration run directory (SPEC §5, kind = "tof_calibration").
+    /// ToF-calibration run directory (docs/run-directory.md, kind = "tof_calibration").
     pub run: PathBuf,
     /// Camera intrinsics (camera.toml); default: the run's nominal ones.
     pub camera: Option<PathBuf>,
@@ -48,7 +48,7 @@ impl TofCalibArgs {
 /// Arguments of `crhf calibrate tof`: offline over a run directory, or `--live` guided.
 #[derive(clap::Args, Debug)]
 pub struct TofCalibCli {
-    /// ToF-calibration run directory (SPEC §5, kind = "tof_calibration"); with `--live`, where
+    /// ToF-calibration run directory (docs/run-directory.md, kind = "tof_calibration"); with `--live`, where
     /// the guided session records (default: `[record] dir` of the config with `{time}`, else
     /// `tof-calibration-{time}` beside the config).
     #[arg(required_unless_present = "live")]

@@ -1,4 +1,4 @@
-//! `crhf bench …`: the benchmarks of SPEC §9, each printing its figure beside the baseline
+//! `crhf bench …`: the benchmarks of docs/targets.md, each printing its figure beside the baseline
 //! measured in the same run.
 
 /// Benchmarks.

@@ -1,4 +1,4 @@
-//! `crhf`: the CRHF bench driver and MAVLink bridge (SPEC §8).
+//! `crhf`: the CRHF bench driver and MAVLink bridge (README.md).
 //! One binary, one subcommand per job; `--help` on each.
 
 use clap::{Parser, Subcommand};
@@ -27,7 +27,7 @@ enum Command {
     Sim(sim::SimArgs),
     /// The live daemon on real devices: capture, range, estimate, stream, fly, record.
     Run(daemon::RunArgs),
-    /// Write a synthetic run directory (SPEC §5) from the renderer.
+    /// Write a synthetic run directory (docs/run-directory.md) from the renderer.
     Synth(synth::SynthArgs),
     /// Calibrate the camera (chessboard) or the ToF–camera rig (colour pads).
     #[command(subcommand)]
@@ -44,7 +44,7 @@ enum Command {
     /// Motion profiles: dry-run against the workspace, plot.
     #[command(subcommand)]
     Profile(profile_cmd::ProfileCmd),
-    /// Benchmarks of SPEC §9.
+    /// Benchmarks of docs/targets.md.
     #[command(subcommand)]
     Bench(crhf_cli::benchmarks::BenchCmd),
 }

@@ -148,7 +148,7 @@ impl CameraFaults {
     }
 }
 
-/// Where the tag is in the image at a capture time: a convex polygon in SPEC §3 pixels.
+/// Where the tag is in the image at a capture time: a convex polygon in docs/conventions.md pixels.
 pub type TagRegion = Arc<dyn Fn(f64) -> Option<Vec<[f64; 2]>> + Send + Sync>;
 
 /// The tag's region in the mocked bench's images, from the world's truth pose and camera model:
@@ -327,7 +327,7 @@ fn set_pixel(img: &mut Image, x: usize, y: usize, luma: u8) {
     }
 }
 
-/// Fill a convex polygon (SPEC §3 pixel coordinates: pixel centres at integers) with a flat grey.
+/// Fill a convex polygon (docs/conventions.md pixel coordinates: pixel centres at integers) with a flat grey.
 fn fill_polygon(img: &mut Image, poly: &[[f64; 2]], luma: u8) {
     if poly.len() < 3 || poly.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) {
         fill(img, luma);

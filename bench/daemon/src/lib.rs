@@ -1,5 +1,5 @@
 //! The daemon: `crhf run --config bench.toml` on real devices, and the same pipeline under
-//! `crhf sim` on the mocks (SPEC §2, §4, §5, §8). See docs/daemon.md.
+//! `crhf sim` on the mocks (docs/architecture.md, docs/run-directory.md, README.md). See docs/daemon.md.
 
 pub mod config;
 pub mod fault_sources;

@@ -335,7 +335,7 @@ pub fn pad_rig_section(
 }
 
 /// Record the ToF calibration run live through the same devices: the synthetic camera rising
-/// over the four pads, the PTY ToF mocks ranging the same floor (SPEC §1 step 2).
+/// over the four pads, the PTY ToF mocks ranging the same floor (docs/fusion.md step 2).
 pub async fn record_tof_calibration_live(
     args: &MockBenchArgs,
     cal_dir: &Path,
@@ -408,7 +408,7 @@ pub async fn record_tof_calibration_live(
     .await
 }
 
-/// Dry-run a profile against the platform's workspace (SPEC §4: before the platform moves).
+/// Dry-run a profile against the platform's workspace (docs/architecture.md: before the platform moves).
 pub fn check_profile(
     profile: &Profile,
     stewart: &crhf_platform::stewart::Stewart,

@@ -1,4 +1,4 @@
-//! The recorder thread: writes the SPEC §5 run directory as the daemon runs (frames, optionally
+//! The recorder thread: writes the docs/run-directory.md run directory as the daemon runs (frames, optionally
 //! decimated or off; ranges; FK truth; poses; the MAVLink out log), append-only, flushed to the
 //! OS at a bounded interval and on close, so a killed daemon loses at most that interval.
 

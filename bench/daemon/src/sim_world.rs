@@ -19,7 +19,7 @@ pub fn camera_from_home(height_m: f64) -> Pose {
 }
 
 /// The tag pose in the camera frame for a platform pose (relative to home): a level platform at
-/// home under a level camera gives identity rotation and (0, 0, height) (SPEC §3).
+/// home under a level camera gives identity rotation and (0, 0, height) (docs/conventions.md).
 pub fn tag_in_camera(camera_from_home: &Pose, platform: &Pose6) -> Pose {
     let flip = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
     camera_from_home * platform.isometry() * Pose::from_parts(Translation3::identity(), flip)

@@ -1,4 +1,4 @@
-//! The Stewart-controller line protocol of SPEC §4 as a pure codec in both directions: `$BODY*HH\r\n`
+//! The Stewart-controller line protocol of docs/stewart-protocol.md as a pure codec in both directions: `$BODY*HH\r\n`
 //! with the NMEA checksum (XOR of the bytes between `$` and `*`), sequence numbers, ACK/NAK, `$FB`, `$FAULT`.
 //! No paper equations; docs/stewart-protocol.md is the firmware author's specification.
 

@@ -1,6 +1,6 @@
 //! CRHF math per frame (plane, intrinsics from touch points, back-projection, Kabsch — no tag
 //! detection) beside the AprilTag detector's own time on the same rendered frames.
-//! Target (SPEC §9): ≤ 20 µs per frame. Run: `cargo bench -p crhf-eval --bench crhf_math`.
+//! Target (docs/targets.md): ≤ 20 µs per frame. Run: `cargo bench -p crhf-eval --bench crhf_math`.
 
 use crhf_estimator::apriltag::{Detector, DetectorOptions};
 use crhf_estimator::crhf::{solve_frame, CrhfOptions, RigSensor};

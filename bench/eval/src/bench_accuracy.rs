@@ -1,4 +1,4 @@
-//! `crhf bench accuracy` (SPEC §9): synthesise a scenario matrix (altitude 1.2 / 2 / 3 m; ToF
+//! `crhf bench accuracy` (docs/targets.md): synthesise a scenario matrix (altitude 1.2 / 2 / 3 m; ToF
 //! exact / σ 5 mm / σ 20 mm on a 1 cm grid; blur 0 / 0.8 px; dropouts and outliers; a dead
 //! sensor; no ToF; a 1 s occlusion), calibrate the ToF rig once, replay every scene and print
 //! per-axis MAE and max error for crhf, atda and fused with fused / best-of-others ratios, then

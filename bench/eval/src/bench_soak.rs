@@ -2,7 +2,7 @@
 //! synthetic camera, MAVLink to the mock autopilot) run in real time at 30 Hz for N minutes;
 //! prints resident memory at start and end, frames dropped and capture → wire latency p50/p99
 //! per minute. Targets (10 min): RSS growth < 5 MB, drops < 1 %, p99 flat within 20 %, and no
-//! target older than two frame periods sent (SPEC §9). No paper equations.
+//! target older than two frame periods sent (docs/targets.md). No paper equations.
 
 use anyhow::Context;
 use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
@@ -113,7 +113,7 @@ impl SoakFigures {
         Some((lo / med - 1.0, hi / med - 1.0))
     }
 
-    /// Two frame periods: the oldest a target may be when sent (SPEC §9).
+    /// Two frame periods: the oldest a target may be when sent (docs/targets.md).
     pub fn max_age_allowed_s(&self) -> f64 {
         2.0 / self.rate_hz
     }
@@ -473,7 +473,7 @@ pub fn format_figures(f: &SoakFigures) -> String {
     let allowed = f.max_age_allowed_s();
     let _ = writeln!(
         o,
-        "oldest target sent: {:.1} ms (SPEC §9: ≤ 2 periods = {:.1} ms: {}); {} sent, {} refused as stale, {} suppressed",
+        "oldest target sent: {:.1} ms (docs/targets.md: ≤ 2 periods = {:.1} ms: {}); {} sent, {} refused as stale, {} suppressed",
         ms(f.max_sent_age_s),
         ms(allowed),
         verdict(f.max_sent_age_s <= allowed),

@@ -1,4 +1,4 @@
-//! `crhf bench throughput` (SPEC §9): the whole pipeline's frame rate — align ranges, detect,
+//! `crhf bench throughput` (docs/targets.md): the whole pipeline's frame rate — align ranges, detect,
 //! estimate, encode and send LANDING_TARGET over UDP, on the daemon's threads — beside the
 //! AprilTag detector's own rate on the same frames, in one run. Target: ratio ≥ 0.9.
 

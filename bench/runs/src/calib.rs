@@ -1,4 +1,4 @@
-//! calib.toml (SPEC §5): intrinsics, distortion, rig, per-sensor distance → pixel tables, the
+//! calib.toml (docs/run-directory.md): intrinsics, distortion, rig, per-sensor distance → pixel tables, the
 //! hyperbola fits and their residuals, and provenance. Read back into the estimator's `Calibration`.
 
 use crate::rundir::{

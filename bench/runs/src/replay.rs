@@ -142,7 +142,7 @@ pub fn replay_frames(
             let tx = tx.clone();
             let family = family.clone();
             scope.spawn(move || {
-                // The detector is created on the thread that uses it (SPEC §4).
+                // The detector is created on the thread that uses it (docs/architecture.md).
                 let mut det = match Detector::new(&family, &det_opts) {
                     Ok(d) => d,
                     Err(_) => return,

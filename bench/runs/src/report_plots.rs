@@ -1,4 +1,4 @@
-//! The figures of `crhf report` (SPEC §8): per-axis estimates vs truth, absolute errors vs time
+//! The figures of `crhf report` (README.md): per-axis estimates vs truth, absolute errors vs time
 //! and XY/XZ/YZ/3-D trajectories as PNG (plotters), plus a one-page `index.html`.
 //! Invalid rows are gaps; `plane_only` rows are drawn on z, roll and pitch only.
 

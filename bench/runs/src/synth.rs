@@ -1,5 +1,5 @@
 //! `crhf synth {camera-calibration|tof-calibration|flight} OUT`: synthetic run directories
-//! (SPEC §5) from the hw-mocks renderer and ToF simulation, with truth.csv.
+//! (docs/run-directory.md) from the hw-mocks renderer and ToF simulation, with truth.csv.
 
 use crate::rundir::{
     CameraSection, RangeRow, RigSection, RunDirWriter, RunKind, RunSection, RunToml, SensorSpec,

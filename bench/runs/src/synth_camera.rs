@@ -1,5 +1,5 @@
 //! Synthetic camera-calibration runs: chessboard views rendered through a known distorted camera.
-//! The input of Zhang calibration (paper §2.2); run.toml's [camera] holds the truth (SPEC §5).
+//! The input of Zhang calibration (paper §2.2); run.toml's [camera] holds the truth (docs/run-directory.md).
 //!
 //! Views are drawn from a seed: each aims the board centre at its own cell of a grid over the
 //! image (so corners and edges, where distortion is largest, are covered), at 0.9–2 m (up to 2.9 m towards the rim), tilted up
@@ -43,7 +43,7 @@ pub struct CameraSynthOptions {
 }
 
 impl CameraSynthOptions {
-    /// The default synthetic lens: the paper's camera (SPEC §6) with a typical wide-angle
+    /// The default synthetic lens: the paper's camera (docs/architecture.md) with a typical wide-angle
     /// distortion (−14 % radial at the image corners).
     pub fn default_camera() -> CameraModel {
         CameraModel {
@@ -259,7 +259,7 @@ pub fn chessboard_renderer(opts: &CameraSynthOptions) -> anyhow::Result<Renderer
     .context("renderer")
 }
 
-/// Write a camera-calibration run directory (SPEC §5) to `out`.
+/// Write a camera-calibration run directory (docs/run-directory.md) to `out`.
 ///
 /// run.toml: `[camera]` = the true camera, `[chessboard]` cols, rows, square_m, `[run] kind =
 /// "camera_calibration"`. truth.csv: the board → camera pose of every view showing a board.

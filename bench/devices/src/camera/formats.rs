@@ -1,5 +1,5 @@
 //! V4L2 buffer → [`Image`] conversions: GREY and YUYV copied row by row without the driver's row
-//! padding (YUYV stays Y'CbCr, SPEC §4), MJPG decoded when the `v4l2` feature brings a JPEG decoder.
+//! padding (YUYV stays Y'CbCr, docs/conventions.md), MJPG decoded when the `v4l2` feature brings a JPEG decoder.
 
 use crhf_estimator::image::{Image, PixelFormat};
 use serde::{Deserialize, Serialize};

@@ -1,5 +1,5 @@
 //! Motion profiles: TOML scripts of hold / ramp / sines / sea_state / csv segments, joined without jumps
-//! in pose or velocity, sampled as platform poses relative to home. No paper equations (SPEC §4).
+//! in pose or velocity, sampled as platform poses relative to home. No paper equations (docs/profiles.md).
 
 pub mod check;
 pub mod sea_state;

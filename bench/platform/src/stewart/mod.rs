@@ -1,5 +1,5 @@
 //! Stewart platform: geometry from config, inverse and forward kinematics, whole-pose safety checks.
-//! No paper equations (bench hardware): leg = |p + R·pᵢ − bᵢ|, FK by Newton from the last pose (SPEC §4).
+//! No paper equations (bench hardware): leg = |p + R·pᵢ − bᵢ|, FK by Newton from the last pose (docs/stewart-protocol.md).
 
 pub mod geometry;
 pub mod kinematics;

@@ -1,5 +1,5 @@
 //! Platform poses relative to the platform's home frame, with their rates.
-//! Angles are Euler roll/pitch/yaw with R = Rz(yaw)·Ry(pitch)·Rx(roll) (SPEC §3); no paper equations.
+//! Angles are Euler roll/pitch/yaw with R = Rz(yaw)·Ry(pitch)·Rx(roll) (docs/conventions.md); no paper equations.
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
