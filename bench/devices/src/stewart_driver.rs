@@ -391,7 +391,10 @@ impl StewartDriver {
             // goes out before that $STOP or not at all.
             let mut w = self.writer.lock().await;
             if matches!(cmd, HostCommand::Legs { .. }) {
-                if let Some(f) = lock(&self.shared).fault.clone() {
+                // Read the fault first: in an `if let` scrutinee the guard would live through the
+                // body (edition 2021), and the `pending` lock below would deadlock on it.
+                let fault = lock(&self.shared).fault.clone();
+                if let Some(f) = fault {
                     drop(w);
                     lock(&self.shared).pending.remove(&seq);
                     return Err(self.err(DeviceErrorKind::Fault, f.to_string()));
