@@ -198,13 +198,15 @@ pub fn load_png(path: &Path) -> Result<Image, RunDirError> {
         D::ImageRgb8(rgb) => Image::from_raw(w, h, PixelFormat::Rgb8, rgb.into_raw()),
         D::ImageLumaA8(_) => Image::from_raw(w, h, PixelFormat::Gray8, img.to_luma8().into_raw()),
         D::ImageRgba8(_) => Image::from_raw(w, h, PixelFormat::Rgb8, img.to_rgb8().into_raw()),
-        other => return Err(RunDirError::file(
-            path,
-            format!(
+        other => {
+            return Err(RunDirError::file(
+                path,
+                format!(
                 "unsupported pixel format {:?}: docs/run-directory.md frames are 8-bit RGB or gray",
                 other.color()
             ),
-        )),
+            ))
+        }
     };
     out.map_err(|e| RunDirError::file(path, e.to_string()))
 }

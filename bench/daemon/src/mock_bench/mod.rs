@@ -91,8 +91,6 @@ fn parse_at(s: &str) -> Result<(u8, f64), String> {
     Ok((sensor, t))
 }
 
-
-
 /// Four Benewake ToF mocks (mm output) on PTYs reading `world`, each with the real driver on the
 /// other end.
 /// With `links`, each sensor is opened at the stable path `links/tofN` (so it can be replugged).

@@ -3,9 +3,9 @@
 //! as the MAVLink crate decodes them).
 
 use crate::sim_world::SimWorld;
+use anyhow::Context;
 use crhf_bridge::dialect::{MavBool, MavMessage, LANDING_TARGET_DATA, TIMESYNC_DATA};
 use crhf_bridge::mavlink::MavlinkReader;
-use anyhow::Context;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
