@@ -8,7 +8,7 @@ use crhf_devices::camera::CameraFormat;
 use crhf_devices::{TofConfig, TofProtocol};
 use crhf_estimator::frame::EstimatorOptions;
 use crhf_platform::ErrorKind;
-use crhf_runs::rundir::{read_toml, RunDirError, TagSection};
+use crhf_runs::rundir::{parse_toml, read_text, RunDirError, TagSection};
 use crhf_runs::synth::SceneArgs;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -293,13 +293,12 @@ impl Default for StatusConfig {
 }
 
 /// Refuse a top-level key neither [`DAEMON_KEYS`] nor `foreign` names, with its line.
-fn check_top_level_keys(path: &Path, foreign: &[&str]) -> Result<(), RunDirError> {
-    let table: toml::Table = read_toml(path)?;
+fn check_top_level_keys(path: &Path, text: &str, foreign: &[&str]) -> Result<(), RunDirError> {
+    let table: toml::Table = parse_toml(path, text)?;
     for key in table.keys() {
         if DAEMON_KEYS.contains(&key.as_str()) || foreign.contains(&key.as_str()) {
             continue;
         }
-        let text = std::fs::read_to_string(path).unwrap_or_default();
         let line = text.lines().position(|l| {
             let l = l.trim_start().trim_start_matches('[').trim_start();
             l.strip_prefix(key.as_str())
@@ -376,11 +375,11 @@ impl DaemonConfig {
     /// As [`DaemonConfig::load`], accepting the top-level sections `foreign` that other tools
     /// own in the same bench.toml (they parse and check them themselves).
     pub fn load_beside(path: &Path, foreign: &[&str]) -> Result<Self, RunDirError> {
-        check_top_level_keys(path, foreign)?;
-        let mut c: DaemonConfig = read_toml(path).map_err(|mut e| {
+        let text = read_text(path)?;
+        check_top_level_keys(path, &text, foreign)?;
+        let mut c: DaemonConfig = parse_toml(path, &text).map_err(|mut e| {
             // A value serde refused (an address, protocol, unit, …): name its key too.
             if let (None, Some(line)) = (&e.field, e.line) {
-                let text = std::fs::read_to_string(path).unwrap_or_default();
                 e.field = key_at(&text, line);
             }
             e

@@ -126,21 +126,12 @@ impl TargetStream {
             .parse()
             .with_context(|| format!("--autopilot {profile:?}"))?;
         let clock: SharedClock = Arc::new(MonotonicClock::new());
-        Self::open(&address, profile, opts, clock)
+        Self::connect_with_clock(&address, profile, opts, clock)
     }
 
     /// Open `address` for `profile` (overrides `opts.profile`), stamping with `clock` (the
     /// daemon's run clock, a replay's replayed clock).
     pub fn connect_with_clock(
-        address: &Address,
-        profile: Profile,
-        opts: &MavlinkConfig,
-        clock: SharedClock,
-    ) -> anyhow::Result<Self> {
-        Self::open(address, profile, opts, clock)
-    }
-
-    fn open(
         address: &Address,
         profile: Profile,
         opts: &MavlinkConfig,

@@ -84,7 +84,8 @@ impl RunDirError {
     }
 }
 
-fn read_text(path: &Path) -> Result<String, RunDirError> {
+/// Read a text file; an error names the file.
+pub fn read_text(path: &Path) -> Result<String, RunDirError> {
     fs::read_to_string(path).map_err(|e| RunDirError::file(path, format!("cannot read: {e}")))
 }
 
@@ -172,8 +173,15 @@ impl RunDir {
 
 /// Read a TOML file into `T`, errors naming the file and line.
 pub fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunDirError> {
-    let text = read_text(path)?;
-    toml::from_str(&text).map_err(|e| {
+    parse_toml(path, &read_text(path)?)
+}
+
+/// Parse `text`, already read from `path`, into `T`; errors name the file and line.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    text: &str,
+) -> Result<T, RunDirError> {
+    toml::from_str(text).map_err(|e| {
         let line = e
             .span()
             .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
