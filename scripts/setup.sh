@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
-# Install what a fresh Debian machine with Rust lacks: libapriltag-dev, pkg-config (apt),
-# and the Python peers the tests use (pymavlink, SciPy, OpenCV headless). Idempotent.
+# Install what a fresh Debian machine with Rust lacks: libapriltag-dev, pkg-config, and
+# libclang-dev + linux-libc-dev (bindgen generates the V4L2 bindings of v4l2-sys-mit from
+# <linux/videodev2.h> through libclang at build time) (apt), and the Python peers the tests use
+# (pymavlink, SciPy, OpenCV headless). Idempotent.
 set -euo pipefail
 need_apt=()
 dpkg -s libapriltag-dev >/dev/null 2>&1 || need_apt+=(libapriltag-dev)
 command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+dpkg -s libclang-dev >/dev/null 2>&1 || need_apt+=(libclang-dev)
+[ -e /usr/include/linux/videodev2.h ] || need_apt+=(linux-libc-dev)
 if [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   echo "setup: apt-get install ${need_apt[*]}"

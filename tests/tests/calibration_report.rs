@@ -136,6 +136,7 @@ fn camera_calibration_report_draws_the_per_view_errors() {
         max_views: 40,
         timeout_s: 300.0,
         record: None,
+        camera: Default::default(),
         kalibr_camera: None,
         width: None,
         height: None,

@@ -30,6 +30,7 @@ fn args(live: &str, record: &Path, min_views: usize, timeout_s: f64) -> CameraCa
         max_views: 40,
         timeout_s,
         record: Some(record.to_path_buf()),
+        camera: Default::default(),
     }
 }
 

@@ -44,6 +44,9 @@ pub struct CameraCalibArgs {
     /// Live: run directory the captured views are recorded to (default camera-live-{time}).
     #[arg(long, requires = "live")]
     pub record: Option<PathBuf>,
+    /// Live V4L2: format, rate, bench.toml.
+    #[command(flatten)]
+    pub camera: crate::calibrate_camera_live::LiveCameraArgs,
     /// camera.toml to write (default RUN/camera.toml; with --import, camera.toml here).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -657,7 +660,7 @@ fn capture_live(a: &CameraCalibArgs, address: &str) -> anyhow::Result<(PathBuf, 
     let cap = rt.block_on(async {
         let clock: crhf_clock::SharedClock = std::sync::Arc::new(crhf_clock::MonotonicClock::new());
         let size = a.width.zip(a.height);
-        let (mut src, truth, wh) = live::open_camera(address, size, clock)?;
+        let (mut src, truth, wh) = live::open_camera(address, size, &a.camera, clock)?;
         eprintln!(
             "live capture from {address}: show the {cols}x{rows} board at every position, size and tilt; \
              still views that add coverage are captured"

@@ -448,11 +448,56 @@ impl FrameSource for MovingChessboard {
 /// A live camera: the source, the truth when simulated, the image size.
 pub type LiveCamera = (Box<dyn FrameSource>, Option<CameraModel>, (u32, u32));
 
-/// The camera at `address`: `sim:chessboard?…` (the mocks), or `v4l2:/dev/videoN` (feature
-/// `v4l2`) at `size` (YUYV, 30 Hz).
+/// How `--live` captures from a V4L2 camera: format, size and rate from the flags, else from
+/// `--config bench.toml`'s `[camera]`, else YUYV at 30 Hz (the size has no default).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct LiveCameraArgs {
+    /// Live V4L2: pixel format GREY, YUYV or MJPG (default: the config's, else YUYV).
+    #[arg(long, requires = "live")]
+    pub format: Option<crhf_devices::camera::CameraFormat>,
+    /// Live V4L2: frame rate (Hz) (default: the config's, else 30).
+    #[arg(long, requires = "live")]
+    pub rate_hz: Option<u32>,
+    /// Live V4L2: take format, size, rate, buffers and timestamp offset from this bench.toml's
+    /// `[camera]` (flags given win).
+    #[arg(long, requires = "live")]
+    pub config: Option<PathBuf>,
+}
+
+/// The V4L2 settings for `path`: flags first, then `camera` (a bench.toml's `[camera]`), then
+/// YUYV at 30 Hz; the size must come from one of them.
+pub fn v4l2_settings(
+    path: &str,
+    flags: &LiveCameraArgs,
+    size: Option<(u32, u32)>,
+    camera: Option<&crhf_daemon::config::CameraConfig>,
+) -> anyhow::Result<crhf_devices::camera::v4l2::V4l2Config> {
+    use crhf_devices::camera::{v4l2::V4l2Config, CameraFormat};
+    let (width, height) = size.or(camera.map(|c| (c.width, c.height))).context(
+        "a V4L2 camera needs --width and --height (or --config bench.toml with a [camera])",
+    )?;
+    let format = flags
+        .format
+        .or(camera.map(|c| c.format))
+        .unwrap_or(CameraFormat::Yuyv);
+    let rate = flags.rate_hz.or(camera.map(|c| c.rate_hz)).unwrap_or(30);
+    if rate == 0 {
+        anyhow::bail!("--rate-hz 0: must be positive");
+    }
+    let mut cfg = V4l2Config::new(path, format, width, height, rate);
+    if let Some(c) = camera {
+        cfg.buffers = c.buffers;
+        cfg.timestamp_offset_s = c.timestamp_offset_ms * 1e-3;
+    }
+    Ok(cfg)
+}
+
+/// The camera at `address`: `sim:chessboard?…` (the mocks), or `v4l2:/dev/videoN` at the
+/// format, size and rate [`v4l2_settings`] picks.
 pub fn open_camera(
     address: &str,
     size: Option<(u32, u32)>,
+    flags: &LiveCameraArgs,
     clock: SharedClock,
 ) -> anyhow::Result<LiveCamera> {
     let addr: Address = address.parse()?;
@@ -464,22 +509,25 @@ pub fn open_camera(
         }
         #[cfg(feature = "v4l2")]
         Address::V4l2 { path } => {
-            let (width, height) = size.context("a V4L2 camera needs --width and --height")?;
-            let src = crhf_devices::camera::v4l2::V4l2Source::open(
-                crhf_devices::camera::v4l2::V4l2Config {
-                    path: path.clone(),
-                    format: crhf_devices::camera::CameraFormat::Yuyv,
-                    width,
-                    height,
-                    rate_hz: 30,
-                    buffers: 4,
-                },
-                clock,
-            )?;
-            Ok((Box::new(src), None, (width, height)))
+            let camera = match &flags.config {
+                Some(p) => crate::load_bench_toml(p)?.0.camera,
+                None => None,
+            };
+            let cfg = v4l2_settings(path, flags, size, camera.as_ref())?;
+            let wh = (cfg.width, cfg.height);
+            eprintln!(
+                "{}: {}x{} {} at {} Hz",
+                cfg.name(),
+                cfg.width,
+                cfg.height,
+                cfg.format,
+                cfg.rate_hz
+            );
+            let src = crhf_devices::camera::v4l2::V4l2Source::open(cfg, clock)?;
+            Ok((Box::new(src), None, wh))
         }
         other => {
-            let _ = size;
+            let _ = (size, flags);
             anyhow::bail!(
                 "--live {other}: not a live camera (sim:chessboard, or v4l2:/dev/videoN in a build with the v4l2 feature)"
             )
@@ -552,6 +600,47 @@ pub fn default_run_dir() -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn live_v4l2_settings_come_from_flags_then_config_then_defaults() {
+        use crhf_devices::camera::CameraFormat;
+        let none = LiveCameraArgs::default();
+        let e = v4l2_settings("/dev/video0", &none, None, None).unwrap_err();
+        assert!(e.to_string().contains("--width and --height"), "{e}");
+        let c = v4l2_settings("/dev/video0", &none, Some((640, 480)), None).unwrap();
+        assert_eq!(
+            (c.format, c.width, c.height, c.rate_hz),
+            (CameraFormat::Yuyv, 640, 480, 30)
+        );
+        let cam: crhf_daemon::config::CameraConfig = toml_camera(
+            "address = \"v4l2:/dev/video2\"\nformat = \"GREY\"\nwidth = 1280\nheight = 800\nrate_hz = 60\nbuffers = 6\ntimestamp_offset_ms = 12.5\n",
+        );
+        let c = v4l2_settings("/dev/video2", &none, None, Some(&cam)).unwrap();
+        assert_eq!(
+            (c.format, c.width, c.height, c.rate_hz, c.buffers),
+            (CameraFormat::Grey, 1280, 800, 60, 6)
+        );
+        assert!((c.timestamp_offset_s - 0.0125).abs() < 1e-12);
+        let flags = LiveCameraArgs {
+            format: Some(CameraFormat::Mjpg),
+            rate_hz: Some(15),
+            config: None,
+        };
+        let c = v4l2_settings("/dev/video2", &flags, Some((320, 240)), Some(&cam)).unwrap();
+        assert_eq!(
+            (c.format, c.width, c.height, c.rate_hz),
+            (CameraFormat::Mjpg, 320, 240, 15)
+        );
+        let zero = LiveCameraArgs {
+            rate_hz: Some(0),
+            ..LiveCameraArgs::default()
+        };
+        assert!(v4l2_settings("/dev/video0", &zero, Some((8, 8)), None).is_err());
+    }
+
+    fn toml_camera(text: &str) -> crhf_daemon::config::CameraConfig {
+        crhf_runs::rundir::parse_toml(std::path::Path::new("bench.toml"), text).unwrap()
+    }
 
     fn grid(cols: usize, rows: usize, x0: f64, y0: f64, step: f64) -> Vec<Point2<f64>> {
         (0..rows)

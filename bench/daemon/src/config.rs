@@ -167,6 +167,10 @@ pub struct CameraConfig {
     /// mmap buffers (V4L2).
     #[serde(default = "default_buffers")]
     pub buffers: u32,
+    /// How long after the exposure's middle the camera's timestamp lies where the driver does
+    /// not say (ms, V4L2; docs/daemon.md "Camera timestamps").
+    #[serde(default)]
+    pub timestamp_offset_ms: f64,
     /// Replay at the recorded pace (replay: addresses).
     #[serde(default = "yes")]
     pub realtime: bool,

@@ -152,12 +152,11 @@ pub async fn open_camera(
         #[cfg(feature = "v4l2")]
         Address::V4l2 { path } => Ok(Box::new(crhf_devices::camera::v4l2::V4l2Source::open(
             crhf_devices::camera::v4l2::V4l2Config {
-                path,
-                format: c.format,
-                width: c.width,
-                height: c.height,
-                rate_hz: c.rate_hz,
                 buffers: c.buffers,
+                timestamp_offset_s: c.timestamp_offset_ms * 1e-3,
+                ..crhf_devices::camera::v4l2::V4l2Config::new(
+                    &path, c.format, c.width, c.height, c.rate_hz,
+                )
             },
             clock,
         )?)),

@@ -37,6 +37,14 @@ pub(super) fn spawn(
                 r = frames.next_frame() => match r {
                     Ok(f) => {
                         flat = report_flat(flat, &f, &stats, &clock);
+                        if errors_in_row > 0 {
+                            stats.health.push(
+                                &clock,
+                                "camera",
+                                HealthKind::Recovered,
+                                format!("frames again after {errors_in_row} camera error(s)"),
+                            );
+                        }
                         errors_in_row = 0;
                         stats.captured.fetch_add(1, Ordering::Relaxed);
                         latest.put((n, f));
@@ -50,6 +58,9 @@ pub(super) fn spawn(
                     Err(e) => {
                         stats.capture_errors.fetch_add(1, Ordering::Relaxed);
                         errors_in_row += 1;
+                        if errors_in_row == 1 {
+                            stats.health.push(&clock, "camera", error_health(e.kind()), e.to_string());
+                        }
                         if errors_in_row == 1 || errors_in_row.is_multiple_of(50) {
                             tracing::error!("camera: {e} ({errors_in_row} in a row); no valid output meanwhile");
                         }
@@ -60,6 +71,19 @@ pub(super) fn spawn(
         }
         latest.close();
     })
+}
+
+/// The health kind of a camera error: no frames at all (gone, stalled, refused) is lost; one bad
+/// buffer is degraded.
+fn error_health(kind: DeviceErrorKind) -> HealthKind {
+    match kind {
+        DeviceErrorKind::Disconnected
+        | DeviceErrorKind::Open
+        | DeviceErrorKind::Timeout
+        | DeviceErrorKind::Unsupported
+        | DeviceErrorKind::Config => HealthKind::Lost,
+        _ => HealthKind::Degraded,
+    }
 }
 
 /// A featureless frame (black, saturated, no image) after frames with content is a health event,
@@ -89,8 +113,9 @@ fn report_flat(
     now
 }
 
-/// Start the camera watch: a stalled or failing camera is a health event (frames simply stop
-/// coming); it also ticks the run-clock step guard. Runs until aborted.
+/// Start the camera watch: a camera whose frames simply stop coming is a health event (unless the
+/// source already reported an error for it, which the camera task turned into one); it also ticks
+/// the run-clock step guard. Runs until aborted.
 pub(super) fn spawn_watch(stats: Arc<Stats>, clock: SharedClock) -> JoinHandle<()> {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_millis(20));
@@ -98,6 +123,7 @@ pub(super) fn spawn_watch(stats: Arc<Stats>, clock: SharedClock) -> JoinHandle<(
         // The monotonic timer: a step of the run clock must not hide (or fake) a stall.
         let mono = Instant::now();
         let (mut last_n, mut last_t, mut stalled) = (0u64, 0.0, false);
+        let (mut errors_at_frame, mut told) = (0u64, false);
         loop {
             tick.tick().await;
             stats.clock_holding(clock.now_s());
@@ -105,24 +131,30 @@ pub(super) fn spawn_watch(stats: Arc<Stats>, clock: SharedClock) -> JoinHandle<(
                 stats.captured.load(Ordering::Relaxed),
                 mono.elapsed().as_secs_f64(),
             );
+            let errors = stats.capture_errors.load(Ordering::Relaxed);
             if n != last_n {
-                if stalled {
+                errors_at_frame = errors;
+                if stalled && told {
                     stats.health.push(
                         &clock,
                         "camera",
                         HealthKind::Recovered,
                         "frames again".into(),
                     );
-                    stalled = false;
                 }
+                stalled = false;
                 (last_n, last_t) = (n, now);
             } else if !stalled && n > 0 && now - last_t > CAMERA_STALL_S {
-                stats.health.push(
-                    &clock,
-                    "camera",
-                    HealthKind::Degraded,
-                    format!("no frame for {:.0} ms", CAMERA_STALL_S * 1e3),
-                );
+                // An error since the last frame was already a health event (the camera task's).
+                told = errors == errors_at_frame;
+                if told {
+                    stats.health.push(
+                        &clock,
+                        "camera",
+                        HealthKind::Degraded,
+                        format!("no frame for {:.0} ms", CAMERA_STALL_S * 1e3),
+                    );
+                }
                 stalled = true;
             }
         }

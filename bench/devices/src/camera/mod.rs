@@ -1,7 +1,10 @@
-//! Camera sources: V4L2 capture (feature `v4l2`) and the pixel-format conversions it needs,
-//! which are pure functions built and tested everywhere. No paper equations.
+//! Camera sources: V4L2 capture (feature `v4l2`, on by default) and what it decides without an
+//! ioctl — pixel-format conversions, the negotiation check, stall and backoff, capture time from
+//! the buffer's flags — as plain functions built and tested everywhere. No paper equations.
 
 pub mod formats;
+pub mod negotiate;
+pub mod timing;
 #[cfg(feature = "v4l2")]
 pub mod v4l2;
 
@@ -32,14 +35,13 @@ mod tests {
                 .unwrap();
             let size = std::env::var("CRHF_V4L2_SIZE").unwrap_or_else(|_| "640x480".into());
             let (w, h) = size.split_once('x').unwrap();
-            let cfg = super::v4l2::V4l2Config {
-                path: dev,
+            let cfg = super::v4l2::V4l2Config::new(
+                &dev,
                 format,
-                width: w.parse().unwrap(),
-                height: h.parse().unwrap(),
-                rate_hz: 30,
-                buffers: 4,
-            };
+                w.parse().unwrap(),
+                h.parse().unwrap(),
+                30,
+            );
             let rt = tokio::runtime::Runtime::new().unwrap();
             rt.block_on(async {
                 let clock = std::sync::Arc::new(MonotonicClock::new());
