@@ -40,13 +40,22 @@ enum Command {
     Validate(validate::ValidateArgs),
     /// Check a device on the bench.
     #[command(subcommand)]
-    Probe(probe::ProbeCmd),
+    Probe(ProbeCli),
     /// Motion profiles: dry-run against the workspace, plot.
     #[command(subcommand)]
     Profile(profile_cmd::ProfileCmd),
     /// Benchmarks of docs/targets.md.
     #[command(subcommand)]
     Bench(crhf_cli::benchmarks::BenchCmd),
+}
+
+/// `crhf probe`: the camera here, the ToF sensors and the controller in crhf-devices' probe.
+#[derive(Subcommand, Debug)]
+enum ProbeCli {
+    /// List a V4L2 camera's formats, sizes and rates; grab frames: fps, jitter, timestamp source.
+    Camera(crhf_devices::probe_camera::CameraArgs),
+    #[command(flatten)]
+    Device(probe::ProbeCmd),
 }
 
 #[derive(Subcommand, Debug)]
@@ -69,7 +78,8 @@ fn main() -> ExitCode {
         Command::Replay(a) => replay::run(a),
         Command::Report(a) => report::run(a),
         Command::Validate(a) => validate::run(a),
-        Command::Probe(c) => probe::run(c),
+        Command::Probe(ProbeCli::Camera(a)) => crhf_devices::probe_camera::run(a),
+        Command::Probe(ProbeCli::Device(c)) => probe::run(c),
         Command::Profile(c) => profile_cmd::run(c),
         Command::Bench(c) => crhf_cli::benchmarks::run(c),
     };

@@ -7,6 +7,8 @@ pub mod benewake;
 pub mod camera;
 pub mod fly;
 pub mod probe;
+#[cfg(feature = "v4l2")]
+pub mod probe_camera;
 pub mod sim;
 pub mod stewart_driver;
 pub mod stewart_proto;

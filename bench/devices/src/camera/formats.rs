@@ -27,6 +27,13 @@ impl CameraFormat {
             CameraFormat::Mjpg => *b"MJPG",
         }
     }
+
+    /// The format of a V4L2 FourCC, if it is one the bench converts.
+    pub fn from_fourcc(c: [u8; 4]) -> Option<Self> {
+        [CameraFormat::Grey, CameraFormat::Yuyv, CameraFormat::Mjpg]
+            .into_iter()
+            .find(|f| f.fourcc() == c)
+    }
 }
 
 impl fmt::Display for CameraFormat {
