@@ -7,6 +7,7 @@ pub mod gate;
 pub mod health;
 pub mod latest;
 pub mod mock_bench;
+pub mod notify;
 pub mod pipeline;
 pub mod recorder;
 pub mod replay_stream;
@@ -282,6 +283,7 @@ pub async fn run_config(
         &tag,
         format!("crhf run --config ({})", camera.address),
     );
+    let status = format!("crhf run: camera {}", camera.address);
     let _ = CameraSection::from_model(&calib.camera);
     let pcfg = PipelineConfig {
         clock,
@@ -300,6 +302,8 @@ pub async fn run_config(
         status_interval_s: cfg.status.interval_s,
         on_status: None,
     };
+    // Under systemd (Type=notify): READY=1 now, WATCHDOG=1 from the camera watch's health.
+    let _notify = notify::NotifySession::from_env(&status);
     pipeline::run(
         Devices {
             frames,

@@ -132,6 +132,18 @@ pub(super) fn spawn_watch(stats: Arc<Stats>, clock: SharedClock) -> JoinHandle<(
                 mono.elapsed().as_secs_f64(),
             );
             let errors = stats.capture_errors.load(Ordering::Relaxed);
+            // The watchdog's view (crate::notify): alive while frames come, or before the first
+            // one as long as the camera reports no error.
+            let live = crate::notify::daemon_liveness();
+            if n != last_n || (!stalled && (n > 0 || errors == 0)) {
+                live.beat();
+            } else {
+                live.stall(&if n == 0 {
+                    "camera: no frame yet, capture errors".to_string()
+                } else {
+                    format!("camera: no frame for over {:.0} ms", CAMERA_STALL_S * 1e3)
+                });
+            }
             if n != last_n {
                 errors_at_frame = errors;
                 if stalled && told {
