@@ -2,6 +2,7 @@
 //! ioctl — pixel-format conversions, the negotiation check, stall and backoff, capture time from
 //! the buffer's flags — as plain functions built and tested everywhere. No paper equations.
 
+pub mod capture_loop;
 pub mod formats;
 pub mod negotiate;
 pub mod timing;

@@ -2,11 +2,13 @@
 //! own over its `v4l::v4l2` ioctl wrappers (poll with a timeout, the buffer's flags and timestamp
 //! read as the driver set them, a stop that never panics). Capture runs on its own thread, which
 //! turns a stall into an error within three frame periods and reopens the device with backoff;
-//! the decisions (negotiation check, capture time, stall and backoff) are the plain functions of
-//! [`super::negotiate`] and [`super::timing`] (docs/daemon.md, "Camera"). No paper equations.
+//! the decisions (negotiation check, capture time, stall timeout and backoff, the reopen loop)
+//! are the plain functions of [`super::negotiate`], [`super::timing`] and [`super::capture_loop`]
+//! (docs/daemon.md, "V4L2 camera"). No paper equations.
 
+use super::capture_loop::{self, FrameStream, Step};
 use super::formats::{convert, CameraFormat, FormatError};
-use super::negotiate::{self, Backoff, Negotiated, Wanted};
+use super::negotiate::{self, Negotiated, Wanted};
 use super::timing::{self, BufferStamp, CaptureBasis, StampPolicy};
 use crate::{CapturedFrame, DeviceError, DeviceErrorKind, FrameSource};
 use crhf_clock::SharedClock;
@@ -467,165 +469,115 @@ fn monotonic_s() -> f64 {
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
-type FrameTx = mpsc::Sender<Result<CapturedFrame, DeviceError>>;
+/// An open V4L2 stream as the capture loop drives it: a stall of three frame periods, an I/O
+/// error or a buffer that no longer fits the negotiated format ends it (the loop reopens).
+struct V4l2Stream {
+    s: MmapStream,
+    name: String,
+    format: CameraFormat,
+    got: Negotiated,
+    rate: f64,
+    policy: StampPolicy,
+    clock: SharedClock,
+    first: bool,
+    told: Option<(BufferStamp, CaptureBasis)>,
+    corrupt: u64,
+}
 
-/// Stream `opened` until stop (`Ok`) or a failure: a stall of three frame periods, an I/O error,
-/// a buffer that no longer fits the negotiated format.
-fn stream(
-    opened: Opened,
-    cfg: &V4l2Config,
-    clock: &SharedClock,
-    tx: &FrameTx,
-    stop: &AtomicBool,
-    backoff: &mut Backoff,
-) -> Result<(), DeviceError> {
-    let name = cfg.name();
-    let Opened {
-        dev,
-        got,
-        exposure_s,
-    } = opened;
-    let rate = got.rate_hz().unwrap_or(cfg.rate_hz.max(1) as f64);
-    let policy = StampPolicy {
-        exposure_s,
-        offset_s: cfg.timestamp_offset_s,
-    };
-    let mut s = MmapStream::start(dev, &name, cfg.buffers)?;
-    tracing::info!(device = %name, "streaming: driver gave {got}; exposure {}",
-        exposure_s.map_or("auto (not reported)".to_string(), |e| format!("{:.2} ms", e * 1e3)));
-    let mut first = true;
-    let mut told: Option<(BufferStamp, CaptureBasis)> = None;
-    let mut corrupt = 0u64;
-    loop {
-        let timeout = negotiate::stall_timeout(rate, first);
-        let Some(d) = s.dequeue(timeout, stop)? else {
+impl V4l2Stream {
+    /// Start streaming `opened`.
+    fn start(opened: Opened, cfg: &V4l2Config, clock: SharedClock) -> Result<Self, DeviceError> {
+        let name = cfg.name();
+        let Opened {
+            dev,
+            got,
+            exposure_s,
+        } = opened;
+        let s = MmapStream::start(dev, &name, cfg.buffers)?;
+        tracing::info!(device = %name, "streaming: driver gave {got}; exposure {}",
+            exposure_s.map_or("auto (not reported)".to_string(), |e| format!("{:.2} ms", e * 1e3)));
+        Ok(V4l2Stream {
+            s,
+            name,
+            format: cfg.format,
+            rate: got.rate_hz().unwrap_or(cfg.rate_hz.max(1) as f64),
+            got,
+            policy: StampPolicy {
+                exposure_s,
+                offset_s: cfg.timestamp_offset_s,
+            },
+            clock,
+            first: true,
+            told: None,
+            corrupt: 0,
+        })
+    }
+}
+
+impl FrameStream for V4l2Stream {
+    fn step(&mut self, stop: &AtomicBool) -> Result<Step, DeviceError> {
+        let name = &self.name;
+        let timeout = negotiate::stall_timeout(self.rate, self.first);
+        let Some(d) = self.s.dequeue(timeout, stop)? else {
             if stop.load(Ordering::SeqCst) {
-                return Ok(());
+                return Ok(Step::Stopped);
             }
             return Err(DeviceError::new(
-                &name,
+                name,
                 DeviceErrorKind::Timeout,
                 format!(
-                    "no frame for {:.0} ms ({} frame periods at {rate:.1} Hz){}",
+                    "no frame for {:.0} ms ({} frame periods at {:.1} Hz){}",
                     timeout.as_secs_f64() * 1e3,
                     negotiate::STALL_PERIODS,
-                    if first { " after STREAMON" } else { "" }
+                    self.rate,
+                    if self.first { " after STREAMON" } else { "" }
                 ),
             ));
         };
-        let (mono_now, run_now) = (monotonic_s(), clock.now_s());
+        let (mono_now, run_now) = (monotonic_s(), self.clock.now_s());
         if d.flags & timing::FLAG_ERROR != 0 {
-            corrupt += 1;
-            if corrupt == 1 || corrupt.is_multiple_of(100) {
-                tracing::warn!(device = %name, "driver flagged buffer {} corrupt ({corrupt} so far): dropped", d.sequence);
-            }
-            s.queue(d.index)?;
-            continue;
+            self.corrupt += 1;
+            self.s.queue(d.index)?;
+            return Ok(Step::Bad(DeviceError::new(
+                name,
+                DeviceErrorKind::Protocol,
+                format!(
+                    "driver flagged buffer {} corrupt ({} so far): dropped",
+                    d.sequence, self.corrupt
+                ),
+            )));
         }
         let stamp = BufferStamp::from_flags(d.flags);
-        let (t_s, basis) = timing::capture_time(stamp, d.stamp_s, mono_now, run_now, policy);
-        if told != Some((stamp, basis)) {
+        let (t_s, basis) = timing::capture_time(stamp, d.stamp_s, mono_now, run_now, self.policy);
+        if self.told != Some((stamp, basis)) {
             tracing::info!(device = %name, "timestamps: {stamp}; capture time = {}", basis.name());
-            told = Some((stamp, basis));
+            self.told = Some((stamp, basis));
         }
+        let g = self.got;
         let image = convert(
-            cfg.format,
-            got.width,
-            got.height,
-            got.stride as usize,
-            s.data(&d),
+            self.format,
+            g.width,
+            g.height,
+            g.stride as usize,
+            self.s.data(&d),
         );
-        s.queue(d.index)?;
-        let image = match image {
-            Ok(i) => i,
+        self.s.queue(d.index)?;
+        match image {
+            Ok(image) => {
+                self.first = false;
+                Ok(Step::Frame(CapturedFrame { t_s, image }))
+            }
             // A raw buffer shorter than the format: the driver's format changed under us.
-            Err(e @ FormatError::Short { .. }) => {
-                return Err(DeviceError::new(
-                    &name,
-                    DeviceErrorKind::Protocol,
-                    format!("{e}: the format changed; renegotiating"),
-                ))
-            }
-            Err(e) => {
-                let _ = tx.blocking_send(Err(DeviceError::new(
-                    &name,
-                    DeviceErrorKind::Protocol,
-                    e.to_string(),
-                )));
-                continue;
-            }
-        };
-        first = false;
-        backoff.good_frame();
-        if tx.blocking_send(Ok(CapturedFrame { t_s, image })).is_err() {
-            return Ok(());
-        }
-    }
-}
-
-fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
-    p.downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| p.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "panic".into())
-}
-
-/// Sleep `d` unless `stop` is set first.
-fn sleep_unless(d: Duration, stop: &AtomicBool) {
-    let until = Instant::now() + d;
-    while !stop.load(Ordering::SeqCst) {
-        let left = until.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return;
-        }
-        std::thread::sleep(left.min(Duration::from_millis(20)));
-    }
-}
-
-/// The capture thread: stream, and on any failure (a panic included) report it, wait the backoff
-/// and reopen, until stopped or nobody receives.
-fn capture_thread(
-    first: Opened,
-    cfg: V4l2Config,
-    clock: SharedClock,
-    tx: FrameTx,
-    stop: Arc<AtomicBool>,
-) {
-    let name = cfg.name();
-    let mut backoff = Backoff::default();
-    let mut next = Some(first);
-    while !stop.load(Ordering::SeqCst) && !tx.is_closed() {
-        let opened = match next.take() {
-            Some(o) => Ok(o),
-            None => open_negotiated(&cfg),
-        };
-        let r = opened.and_then(|o| {
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                stream(o, &cfg, &clock, &tx, &stop, &mut backoff)
-            }))
-            .unwrap_or_else(|p| {
-                Err(DeviceError::new(
-                    &name,
-                    DeviceErrorKind::Io,
-                    format!("capture panicked: {}", panic_text(&*p)),
-                ))
-            })
-        });
-        match r {
-            Ok(()) => return,
-            Err(e) => {
-                if stop.load(Ordering::SeqCst) {
-                    return;
-                }
-                let wait = backoff.failed();
-                let detail = format!("{}; reopening in {:.1} s", e.detail(), wait.as_secs_f64());
-                let e = redetail(e, detail);
-                tracing::warn!("{e}");
-                if tx.blocking_send(Err(e)).is_err() {
-                    return;
-                }
-                sleep_unless(wait, &stop);
-            }
+            Err(e @ FormatError::Short { .. }) => Err(DeviceError::new(
+                name,
+                DeviceErrorKind::Protocol,
+                format!("{e}: the format changed; renegotiating"),
+            )),
+            Err(e) => Ok(Step::Bad(DeviceError::new(
+                name,
+                DeviceErrorKind::Protocol,
+                e.to_string(),
+            ))),
         }
     }
 }
@@ -649,9 +601,18 @@ impl V4l2Source {
         let (tx, rx) = mpsc::channel(2);
         let stop = Arc::new(AtomicBool::new(false));
         let s2 = stop.clone();
+        let name = device.clone();
         std::thread::Builder::new()
             .name("v4l2".into())
-            .spawn(move || capture_thread(first, cfg, clock, tx, s2))
+            .spawn(move || {
+                // The first stream starts here, on the thread, so its failure is reported too.
+                let mut first = Some(first);
+                let open = || match first.take() {
+                    Some(o) => V4l2Stream::start(o, &cfg, clock.clone()),
+                    None => V4l2Stream::start(open_negotiated(&cfg)?, &cfg, clock.clone()),
+                };
+                capture_loop::run(&name, None, open, &tx, &s2)
+            })
             .map_err(|e| DeviceError::new(&device, DeviceErrorKind::Open, e.to_string()))?;
         Ok(V4l2Source { device, rx, stop })
     }
