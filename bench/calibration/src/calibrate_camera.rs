@@ -23,7 +23,7 @@ pub struct CameraCalibArgs {
     #[arg(required_unless_present_any = ["import", "live"])]
     pub run: Option<PathBuf>,
     /// Capture live instead: `sim:chessboard?seed=1` (the mocks' moving board) or
-    /// `v4l2:/dev/video0` (with --width, --height); views are auto-captured by coverage.
+    /// `v4l2:/dev/video0` (with --width, --height, or --config); views are auto-captured by coverage.
     #[arg(long, conflicts_with_all = ["run", "import"])]
     pub live: Option<String>,
     /// Live: the board's inner corners, COLSxROWS.

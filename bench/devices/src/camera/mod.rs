@@ -14,17 +14,17 @@ pub use formats::{convert, CameraFormat, FormatError};
 #[cfg(test)]
 mod tests {
     /// A real camera: `CRHF_V4L2_DEVICE=/dev/video0 [CRHF_V4L2_FORMAT=YUYV CRHF_V4L2_SIZE=640x480]
-    /// cargo test -p crhf-devices --features v4l2 -- --ignored real_v4l2`. Ignored (reported as
-    /// such, never as passed) everywhere else; run without a device or the feature it fails.
+    /// cargo test -p crhf-devices -- --ignored real_v4l2`. Ignored (reported as such, never as
+    /// passed) everywhere else; run without a device (or with the v4l2 feature off) it fails.
     #[test]
-    #[ignore = "needs a V4L2 camera: CRHF_V4L2_DEVICE=/dev/videoN, --features v4l2, -- --ignored"]
+    #[ignore = "needs a V4L2 camera: CRHF_V4L2_DEVICE=/dev/videoN cargo test -p crhf-devices -- --ignored"]
     fn real_v4l2_device_streams_with_increasing_capture_times() {
         let Ok(dev) = std::env::var("CRHF_V4L2_DEVICE") else {
             panic!("SKIPPED is not a pass: set CRHF_V4L2_DEVICE=/dev/videoN to run this test");
         };
         #[cfg(not(feature = "v4l2"))]
         {
-            panic!("{dev}: this build has no V4L2 (cargo test -p crhf-devices --features v4l2)");
+            panic!("{dev}: this build has no V4L2 (the v4l2 feature is off)");
         }
         #[cfg(feature = "v4l2")]
         {
