@@ -370,11 +370,11 @@ impl MmapStream {
                 return Ok(None);
             }
             let slice = left.min(Duration::from_millis(50)).as_millis().max(1) as i32;
-            let ready = self
-                .dev
-                .handle()
-                .poll(libc::POLLIN, slice)
-                .map_err(|e| DeviceError::from_io(&self.name, &e))?;
+            let ready = match self.dev.handle().poll(libc::POLLIN, slice) {
+                Ok(n) => n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(DeviceError::from_io(&self.name, &e)),
+            };
             if ready == 0 {
                 continue;
             }
@@ -385,7 +385,11 @@ impl MmapStream {
                 &mut b as *mut _ as *mut _,
             ) {
                 Ok(()) => {}
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => continue,
+                // Readable but no buffer (POLLERR while not streaming): do not spin.
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                    std::thread::sleep(Duration::from_millis(2));
+                    continue;
+                }
                 Err(e) => {
                     let kind = match e.raw_os_error() {
                         Some(libc::ENODEV) | Some(libc::EIO) | Some(libc::EPIPE) => {
