@@ -78,3 +78,25 @@ fn run_with_a_missing_v4l2_camera_exits_69_naming_it() {
     assert!(err.contains("v4l2:/dev/crhf-test-no-camera"), "{err}");
     assert!(!err.contains("without V4L2"), "{err}");
 }
+
+#[test]
+fn a_bad_timestamp_offset_is_bad_input_naming_the_field() {
+    let d = tempfile::tempdir().unwrap();
+    for v in ["nan", "inf", "5000.0"] {
+        std::fs::write(
+            d.path().join("bench.toml"),
+            format!(
+                "calib = \"calib.toml\"\n[camera]\naddress = \"v4l2:/dev/crhf-test-no-camera\"\n\
+                 width = 512\nheight = 512\ntimestamp_offset_ms = {v}\n\
+                 [mavlink]\naddress = \"udpout:127.0.0.1:9\"\n"
+            ),
+        )
+        .unwrap();
+        let (code, _, err) = crhf(d.path(), &["run", "--config", "bench.toml"]);
+        assert_eq!(code, 65, "{v}: {err}");
+        assert!(
+            err.contains("bench.toml") && err.contains("camera.timestamp_offset_ms"),
+            "{v}: {err}"
+        );
+    }
+}

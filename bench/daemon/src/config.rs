@@ -466,6 +466,16 @@ impl DaemonConfig {
         if camera.rate_hz == 0 {
             return Err(bad(file, "camera.rate_hz", "must be positive"));
         }
+        if !(camera.timestamp_offset_ms.is_finite() && camera.timestamp_offset_ms.abs() <= 1000.0) {
+            return Err(bad(
+                file,
+                "camera.timestamp_offset_ms",
+                format!(
+                    "{}: must be finite and within ±1000 ms",
+                    camera.timestamp_offset_ms
+                ),
+            ));
+        }
         if self.tof.len() > 4 {
             return Err(bad(
                 file,
