@@ -6,6 +6,7 @@ use crate::core::{BridgeCore, BridgeStats, Outgoing, Suppressed};
 use crate::link::{self, Link, LinkError};
 use crate::profile::TargetEstimate;
 use crate::signing::Signer;
+use crate::tlog::TlogWriter;
 use crhf_clock::SharedClock;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -49,6 +50,7 @@ pub enum SubmitOutcome {
 struct Shared {
     core: Mutex<BridgeCore>,
     link: Box<dyn Link>,
+    tlog: Option<TlogWriter>,
     clock: SharedClock,
     stop: AtomicBool,
     send_errors: Mutex<(u64, f64)>,
@@ -62,7 +64,11 @@ impl Shared {
     fn write(&self, out: &[Outgoing]) -> usize {
         let mut bytes = 0;
         for o in out {
-            match self.link.send(o) {
+            let sent = match &self.tlog {
+                Some(t) => self.link.send_seen(o, &mut |b| t.record(b)),
+                None => self.link.send(o),
+            };
+            match sent {
                 Ok(n) => bytes += n,
                 Err(e) => {
                     let now = self.clock.now_s();
@@ -109,6 +115,17 @@ impl Bridge {
         cfg: BridgeConfig,
         clock: SharedClock,
     ) -> Result<Self, BridgeError> {
+        Self::start_logged(link, cfg, clock, None)
+    }
+
+    /// Start serving an already-open link, every frame sent and received written to `tlog`
+    /// (docs/mavlink.md, "Telemetry log").
+    pub fn start_logged(
+        link: Box<dyn Link>,
+        cfg: BridgeConfig,
+        clock: SharedClock,
+        tlog: Option<TlogWriter>,
+    ) -> Result<Self, BridgeError> {
         let core = BridgeCore::new(cfg)?;
         if core.config().signing_key_file.is_some() && !link.signing() {
             return Err(BridgeError::UnsignedLink(link.describe()));
@@ -133,6 +150,7 @@ impl Bridge {
         let shared = Arc::new(Shared {
             core: Mutex::new(core),
             link,
+            tlog,
             clock,
             stop: AtomicBool::new(false),
             send_errors: Mutex::new((0, f64::NEG_INFINITY)),
@@ -187,6 +205,11 @@ impl Bridge {
         s
     }
 
+    /// Frames written to the telemetry log so far (0 without one).
+    pub fn tlog_frames(&self) -> u64 {
+        self.shared.tlog.as_ref().map_or(0, TlogWriter::frames)
+    }
+
     /// Send errors so far (the link failing, not suppressed estimates).
     pub fn send_errors(&self) -> u64 {
         self.shared
@@ -223,10 +246,13 @@ fn service(s: &Shared) {
             let due = core.poll(s.clock.now_s());
             s.write(&due);
         }
-        match s.link.recv(SERVICE_TICK) {
-            Ok(Some((h, m))) => {
+        match s.link.recv_frame(SERVICE_TICK) {
+            Ok(Some(f)) => {
+                if let Some(t) = &s.tlog {
+                    t.record(&f.raw);
+                }
                 let mut core = s.core();
-                let replies = core.handle_message(&h, &m, s.clock.now_s());
+                let replies = core.handle_message(&f.header, &f.message, s.clock.now_s());
                 s.write(&replies);
             }
             Ok(None) => {}
@@ -258,13 +284,24 @@ mod tests {
     }
 
     impl Link for Arc<MemLink> {
-        fn send(&self, out: &Outgoing) -> Result<usize, LinkError> {
+        fn send_seen(
+            &self,
+            out: &Outgoing,
+            _seen: &mut dyn FnMut(&[u8]),
+        ) -> Result<usize, LinkError> {
             self.sent.lock().unwrap().push(out.clone());
             Ok(1)
         }
-        fn recv(&self, timeout: Duration) -> Result<Option<(MavHeader, MavMessage)>, LinkError> {
-            if let Some(m) = self.inbox.lock().unwrap().pop_front() {
-                return Ok(Some(m));
+        fn send_raw(&self, _frame: &[u8]) -> Result<usize, LinkError> {
+            Ok(0)
+        }
+        fn recv_frame(&self, timeout: Duration) -> Result<Option<crate::link::Frame>, LinkError> {
+            if let Some((header, message)) = self.inbox.lock().unwrap().pop_front() {
+                return Ok(Some(crate::link::Frame {
+                    header,
+                    message,
+                    raw: Vec::new(),
+                }));
             }
             std::thread::sleep(timeout.min(Duration::from_millis(2)));
             Ok(None)

@@ -26,6 +26,16 @@ fn kind_of(cause: &(dyn std::error::Error + 'static)) -> Option<ErrorKind> {
                 .downcast_ref::<crhf_bridge::address::AddressError>()
                 .map(|_| ErrorKind::BadInput)
         })
+        .or_else(|| {
+            // A MAVLink link that cannot open: an unresolvable host or a missing serial port is
+            // a device unavailable (69); an address that is not MAVLink is bad input.
+            cause
+                .downcast_ref::<crhf_bridge::link::LinkError>()
+                .map(|e| match e.is_unavailable() {
+                    true => ErrorKind::Unavailable,
+                    false => ErrorKind::BadInput,
+                })
+        })
 }
 
 /// Map an error chain to a process exit code: the first cause whose kind is not

@@ -30,7 +30,7 @@
 
 use anyhow::Context;
 use crhf_bridge::address::Address;
-use crhf_bridge::link::{Link, SerialLink, UdpLink};
+use crhf_bridge::link::Link;
 use crhf_bridge::runner::SubmitOutcome;
 use crhf_bridge::{Bridge, BridgeStats, Degradation, Profile, Signer, TargetEstimate};
 use crhf_clock::{MonotonicClock, SharedClock};
@@ -115,7 +115,7 @@ impl fmt::Display for StreamStats {
 }
 
 impl TargetStream {
-    /// Open `address` (`udpout:`, `udpin:`, `serial:`) for autopilot `profile`
+    /// Open `address` (UDP, TCP or serial, docs/mavlink.md "Transports") for autopilot `profile`
     /// (`ardupilot`, `px4`, `px4-vte`; overrides `opts.profile`), clock starting now: the
     /// convenience for strings from a command line, each named in its error.
     pub fn connect(address: &str, profile: &str, opts: &MavlinkConfig) -> anyhow::Result<Self> {
@@ -138,17 +138,43 @@ impl TargetStream {
         clock: SharedClock,
     ) -> anyhow::Result<Self> {
         let cfg = MavlinkConfig {
-            profile,
-            address: Some(address.to_string()),
+            links: Vec::new(),
             ..opts.clone()
         };
-        let started =
-            open_link(address, &cfg).and_then(|link| Ok(Bridge::start(link, cfg, clock)?));
-        let bridge =
-            started.with_context(|| format!("starting the MAVLink bridge on {address}"))?;
+        Self::connect_links(std::slice::from_ref(address), profile, &cfg, clock, None)
+    }
+
+    /// Open every address in `addresses` at once (routed between as mavlink-router does,
+    /// docs/mavlink.md "Several links") for `profile`, stamping with `clock`; with `tlog`, every
+    /// frame sent and received is written there (docs/mavlink.md, "Telemetry log").
+    pub fn connect_links(
+        addresses: &[Address],
+        profile: Profile,
+        opts: &MavlinkConfig,
+        clock: SharedClock,
+        tlog: Option<&std::path::Path>,
+    ) -> anyhow::Result<Self> {
+        let names: Vec<String> = addresses.iter().map(Address::to_string).collect();
+        let joined = names.join(" + ");
+        let cfg = MavlinkConfig {
+            profile,
+            address: names.first().cloned(),
+            links: names.iter().skip(1).cloned().collect(),
+            ..opts.clone()
+        };
+        let writer = match tlog {
+            Some(p) => Some(
+                crhf_bridge::tlog::TlogWriter::create(p)
+                    .with_context(|| format!("creating the MAVLink tlog {}", p.display()))?,
+            ),
+            None => None,
+        };
+        let started = open_link(addresses, &cfg)
+            .and_then(|link| Ok(Bridge::start_logged(link, cfg, clock, writer)?));
+        let bridge = started.with_context(|| format!("starting the MAVLink bridge on {joined}"))?;
         Ok(TargetStream {
             bridge,
-            address: address.to_string(),
+            address: joined,
             tag_size_m: None,
         })
     }
@@ -204,19 +230,17 @@ impl TargetStream {
     }
 }
 
-/// The link `address` names, signed when `[mavlink] signing_key_file` is set (docs/security.md).
-fn open_link(address: &Address, cfg: &MavlinkConfig) -> anyhow::Result<Box<dyn Link>> {
+/// The links `addresses` name (routed between when several), signed when `[mavlink]
+/// signing_key_file` is set (docs/security.md).
+fn open_link(addresses: &[Address], cfg: &MavlinkConfig) -> anyhow::Result<Box<dyn Link>> {
     let signer = match &cfg.signing_key_file {
         Some(path) => Some(Signer::from_key_file(path, cfg.signing_link_id)?),
         None => None,
     };
-    Ok(match address {
-        Address::UdpOut { .. } | Address::UdpIn { .. } => {
-            Box::new(UdpLink::open(address)?.with_signer(signer))
-        }
-        Address::Serial { .. } => Box::new(SerialLink::open(address)?.with_signer(signer)),
-        other => anyhow::bail!("{other}: not a MAVLink address (udpout:, udpin: or serial:)"),
-    })
+    if let Some(a) = addresses.iter().find(|a| !a.is_mavlink()) {
+        anyhow::bail!("{a}: not a MAVLink address (udpout:, udpin:, tcp:, tcpin:, serial:, …)");
+    }
+    Ok(crhf_bridge::router::open_links(addresses, signer)?)
 }
 
 #[cfg(test)]
