@@ -149,6 +149,9 @@ pub struct BridgeConfig {
     /// Where the autopilot is (`udpout:HOST:PORT`, `udpin:HOST:PORT`, `serial:DEV:BAUD`).
     /// Used by callers that take the address from config; a command-line address wins.
     pub address: Option<String>,
+    /// More links at once (any address form, docs/mavlink.md "Transports"), besides `address`:
+    /// messages are routed between all of them as mavlink-router does ("Several links").
+    pub links: Vec<String>,
     /// Output profile.
     pub profile: Profile,
     /// Our MAVLink system id; unset: the autopilot's, learned from its HEARTBEAT (1 until then).
@@ -212,6 +215,7 @@ impl Default for BridgeConfig {
     fn default() -> Self {
         BridgeConfig {
             address: None,
+            links: Vec::new(),
             profile: Profile::Ardupilot,
             sysid: None,
             compid: 191,
@@ -255,6 +259,16 @@ pub enum ConfigError {
         /// What would be valid.
         why: &'static str,
     },
+    /// A link address that does not parse or cannot carry MAVLink.
+    #[error("[mavlink] {field} {value:?}: {why}")]
+    BadLink {
+        /// `address` or `links[i]`.
+        field: String,
+        /// The address as given.
+        value: String,
+        /// Why it is refused.
+        why: String,
+    },
 }
 
 fn check(
@@ -275,8 +289,41 @@ fn check(
 }
 
 impl BridgeConfig {
+    /// Every link to open: `address` (if set) then `links`, each parsed, none twice; empty when
+    /// neither is set.
+    pub fn link_addresses(&self) -> Result<Vec<crate::address::Address>, ConfigError> {
+        let given = self
+            .address
+            .iter()
+            .map(|a| ("address".to_string(), a))
+            .chain(
+                self.links
+                    .iter()
+                    .enumerate()
+                    .map(|(i, a)| (format!("links[{i}]"), a)),
+            );
+        let mut out: Vec<crate::address::Address> = Vec::new();
+        for (field, text) in given {
+            let bad = |why: String| ConfigError::BadLink {
+                field: field.clone(),
+                value: text.clone(),
+                why,
+            };
+            let a: crate::address::Address = text.parse().map_err(|e| bad(format!("{e}")))?;
+            if !a.is_mavlink() {
+                return Err(bad("not a UDP, TCP or serial address".into()));
+            }
+            if out.contains(&a) {
+                return Err(bad("given twice (each link once)".into()));
+            }
+            out.push(a);
+        }
+        Ok(out)
+    }
+
     /// Check every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.link_addresses()?;
         let pos = |v: f64| v.is_finite() && v > 0.0;
         let nonneg = |v: f64| v.is_finite() && v >= 0.0;
         check(self.compid != 0, "compid", self.compid, "must be 1..=255")?;
@@ -473,6 +520,50 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("pitch"), "{e}");
+    }
+
+    #[test]
+    fn links_are_listed_besides_the_address_and_each_checked() {
+        let d: Daemon = toml::from_str(
+            "[mavlink]\naddress = \"serial:/dev/ttyACM0:57600\"\nlinks = [\"udp://@:14550\", \"tcpin:5760\"]\n",
+        )
+        .unwrap();
+        let a = d.mavlink.link_addresses().unwrap();
+        let s: Vec<String> = a.iter().map(|a| a.to_string()).collect();
+        assert_eq!(
+            s,
+            [
+                "serial:/dev/ttyACM0:57600",
+                "udpin:0.0.0.0:14550",
+                "tcpin:0.0.0.0:5760"
+            ]
+        );
+        let only_links = BridgeConfig {
+            links: vec!["udpout:127.0.0.1:14550".into()],
+            ..Default::default()
+        };
+        assert_eq!(only_links.link_addresses().unwrap().len(), 1);
+        for (links, phrase) in [
+            (
+                vec!["udp://@:14550", "udpin:0.0.0.0:14550"],
+                "links[1] \"udpin:0.0.0.0:14550\": given twice",
+            ),
+            (
+                vec!["/dev/ttyUSB0"],
+                "did you mean `serial:/dev/ttyUSB0:57600`?",
+            ),
+            (
+                vec!["v4l2:/dev/video0"],
+                "links[0] \"v4l2:/dev/video0\": not a UDP, TCP or serial",
+            ),
+        ] {
+            let c = BridgeConfig {
+                links: links.into_iter().map(String::from).collect(),
+                ..Default::default()
+            };
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(phrase), "{e}");
+        }
     }
 
     #[test]

@@ -6,9 +6,11 @@ pub mod core;
 pub mod frames;
 pub mod link;
 pub mod profile;
+pub mod router;
 pub mod runner;
 pub mod signing;
 pub mod timesync;
+pub mod tlog;
 pub mod vehicle;
 
 pub use crate::config::{BridgeConfig, Degradation, MountConfig, Profile};

@@ -497,15 +497,17 @@ impl DaemonConfig {
     /// Checks of the sections every bench has (real or `[sim]`): MAVLink, status, duration, estimator.
     fn validate_outputs(&self, file: &Path) -> Result<(), RunDirError> {
         if let Some(m) = &self.mavlink {
-            let a = m.address.as_deref().ok_or_else(|| {
-                bad(
-                    file,
-                    "mavlink.address",
-                    "missing (udpout:HOST:PORT, udpin:…, serial:…)",
-                )
-            })?;
-            a.parse::<Address>()
-                .map_err(|e| bad(file, "mavlink.address", e.to_string()))?;
+            if m.links.is_empty() {
+                let a = m.address.as_deref().ok_or_else(|| {
+                    bad(
+                        file,
+                        "mavlink.address",
+                        "missing (udpout:HOST:PORT, udpin:…, tcp:…, serial:…; or mavlink.links)",
+                    )
+                })?;
+                a.parse::<Address>()
+                    .map_err(|e| bad(file, "mavlink.address", e.to_string()))?;
+            }
             m.validate()
                 .map_err(|e| bad(file, "mavlink", e.to_string()))?;
         }

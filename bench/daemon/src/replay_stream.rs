@@ -230,7 +230,29 @@ pub fn replay_and_stream(
     } else {
         ReplayClock::stepped(first_t_s)
     });
-    let mut stream = TargetStream::connect_with_clock(&address, profile, &cfg, clock.clone())?;
+    // Every frame sent and received, beside the poses (docs/mavlink.md, "Telemetry log"); in the
+    // run directory itself under its own name, so a live recording's mavlink.tlog is kept.
+    let out_dir = out
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let same_dir = match (out_dir.canonicalize(), run_path.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    let tlog = out_dir.join(if same_dir {
+        "mavlink-replay.tlog"
+    } else {
+        "mavlink.tlog"
+    });
+    let mut stream = TargetStream::connect_links(
+        std::slice::from_ref(&address),
+        profile,
+        &cfg,
+        clock.clone(),
+        Some(&tlog),
+    )?;
+    tracing::info!(file = %tlog.display(), "MAVLink traffic logged");
     stream.set_tag_size(Some(s.tag.size_m));
     let mut w = PosesWriter::create(out, true)?;
     let summary = replay_frames(&run, s, threads, |f, e| {

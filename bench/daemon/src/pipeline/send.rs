@@ -10,8 +10,6 @@ use super::{record, PipelineConfig, RecordTx};
 use crate::gate::{GateConfig, Refusal, TargetGate};
 use crate::health::{HealthKind, HealthLog, LinkWatch};
 use crate::target_stream::TargetStream;
-use anyhow::Context;
-use crhf_bridge::address::Address;
 use crhf_bridge::runner::SubmitOutcome;
 use crhf_bridge::{Degradation, Suppressed};
 use crhf_clock::SharedClock;
@@ -25,19 +23,22 @@ pub(super) struct Output {
     gate: TargetGate,
 }
 
-/// Open the `[mavlink]` output, if configured: its address parsed once, here, where the config
-/// string arrives (a bad address fails the run before any device starts).
+/// Open the `[mavlink]` output, if configured: its address and links parsed once, here, where the
+/// config strings arrive (a bad address fails the run before any device starts); a recorded run
+/// gets RUN/mavlink.tlog.
 pub(super) fn connect(cfg: &PipelineConfig) -> anyhow::Result<Option<Output>> {
     let Some(m) = &cfg.mavlink else {
         return Ok(None);
     };
-    let address: Address = m
-        .address
-        .as_deref()
-        .context("[mavlink] address is not set")?
-        .parse()
-        .context("[mavlink] address")?;
-    let mut stream = TargetStream::connect_with_clock(&address, m.profile, m, cfg.clock.clone())?;
+    let addresses = m.link_addresses()?;
+    anyhow::ensure!(
+        !addresses.is_empty(),
+        "[mavlink] address (or links) is not set"
+    );
+    // A recorded run keeps every frame sent and received (docs/mavlink.md, "Telemetry log").
+    let tlog = cfg.record.as_ref().map(|(dir, _)| dir.join("mavlink.tlog"));
+    let mut stream =
+        TargetStream::connect_links(&addresses, m.profile, m, cfg.clock.clone(), tlog.as_deref())?;
     stream.set_tag_size(Some(cfg.tag.size_m));
     Ok(Some(Output {
         stream,
