@@ -11,6 +11,7 @@ use crhf_bridge::{Bridge, BridgeConfig, TargetEstimate};
 use crhf_clock::MonotonicClock;
 use crhf_tests::{crhf_bin, json_number, peer_script, python_ready, PythonPeer};
 use nalgebra::Isometry3;
+use std::collections::BTreeSet;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -219,5 +220,100 @@ fn unreachable_links_exit_69_and_a_bare_device_path_exits_65_with_a_suggestion()
     assert!(
         err.contains("did you mean `serial:/dev/ttyUSB0:57600`?"),
         "{err}"
+    );
+}
+
+/// Count of the peer's JSON lines for message `msg` from `src` ("[255, 190]").
+fn lines_of(peer: &PythonPeer, msg: &str, src: &str) -> Vec<String> {
+    peer.seen
+        .iter()
+        .filter(|l| {
+            l.starts_with(&format!("{{\"msg\": \"{msg}\""))
+                && l.contains(&format!("\"src\": {src}"))
+        })
+        .cloned()
+        .collect()
+}
+
+#[test]
+fn a_gcs_shares_the_autopilot_link_through_crhf() {
+    need_pymavlink("a_gcs_shares_the_autopilot_link_through_crhf");
+    use crhf_daemon::target_stream::{MavlinkConfig, TargetStream};
+    // The autopilot as SITL serves it (TCP), the GCS as MAVProxy/QGC would send to us (UDP).
+    let ap_port = free_port();
+    let gcs_port = free_port();
+    let mut ap = spawn_peer(&format!("tcpin:127.0.0.1:{ap_port}"), "autopilot", 6.0);
+    ap.port();
+    let addresses: Vec<crhf_bridge::address::Address> = [
+        format!("tcp:127.0.0.1:{ap_port}"),
+        format!("udp://@:{gcs_port}"),
+    ]
+    .iter()
+    .map(|a| a.parse().unwrap())
+    .collect();
+    let clock = Arc::new(MonotonicClock::new());
+    let mut stream = TargetStream::connect_links(
+        &addresses,
+        crhf_bridge::Profile::Ardupilot,
+        &MavlinkConfig::default(),
+        clock,
+        None,
+    )
+    .unwrap();
+    let mut gcs = spawn_peer(&format!("udpout:127.0.0.1:{gcs_port}"), "gcs", 4.0);
+    let deadline = Instant::now() + Duration::from_secs(40);
+    while ap.child().try_wait().unwrap().is_none() || gcs.child().try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "peers did not finish");
+        std::thread::sleep(Duration::from_millis(50));
+        let now = stream.now_s();
+        stream.send(
+            now,
+            &Isometry3::translation(0.0, 0.0, Z_M),
+            true,
+            Some(Z_M),
+            now,
+        );
+        ap.drain();
+        gcs.drain();
+    }
+    let (ap_sum, gcs_sum) = (summary(&mut ap), summary(&mut gcs));
+    println!("{}", stream.stats());
+    // The GCS sees the autopilot's HEARTBEAT through crhf, never its own frames, nothing twice,
+    // and none of our LANDING_TARGETs (they go to the autopilot's link).
+    let gcs_n = |k: &str| json_number(&gcs_sum, k).unwrap_or(0.0);
+    assert!(gcs_n("1/1") >= 5.0, "{gcs_sum}");
+    assert_eq!(gcs_n("duplicates"), 0.0, "{gcs_sum}");
+    assert_eq!(gcs_n("LANDING_TARGET"), 0.0, "{gcs_sum}");
+    assert!(
+        gcs.seen.iter().all(|l| !l.contains("\"ECHO\"")),
+        "echo at the GCS"
+    );
+    let commands = gcs_n("commands_sent");
+    assert!(commands >= 5.0, "{gcs_sum}");
+    // Every COMMAND_LONG the GCS sent reached the autopilot, once, as addressed.
+    let got = lines_of(&ap, "COMMAND_LONG", "[255, 190]");
+    let params: BTreeSet<u64> = got
+        .iter()
+        .map(|l| json_number(l, "param1").unwrap() as u64)
+        .collect();
+    assert_eq!(params.len(), got.len(), "a command arrived twice: {got:?}");
+    assert_eq!(
+        params,
+        (1..=commands as u64)
+            .map(|k| 1000 + k)
+            .collect::<BTreeSet<_>>(),
+        "{ap_sum}"
+    );
+    assert!(got.iter().all(|l| l.contains("\"target\": [1, 1]")));
+    // The autopilot hears the GCS's heartbeat, gets our targets and heartbeats, no echo, no
+    // duplicates.
+    let ap_n = |k: &str| json_number(&ap_sum, k).unwrap_or(0.0);
+    assert!(ap_n("255/190") >= 5.0, "{ap_sum}");
+    assert!(ap_n("1/191") >= 2.0, "{ap_sum}");
+    assert!(ap_n("LANDING_TARGET") >= 20.0, "{ap_sum}");
+    assert_eq!(ap_n("duplicates"), 0.0, "{ap_sum}");
+    assert!(
+        ap.seen.iter().all(|l| !l.contains("\"ECHO\"")),
+        "echo at the autopilot"
     );
 }

@@ -1,0 +1,142 @@
+//! The MAVLink telemetry log, read back by pymavlink (tests/peers/tlog_reader.py opens it with
+//! `mavutil.mavlink_connection(PATH)`, as MAVExplorer does): `crhf replay --mavlink` to a
+//! pymavlink autopilot (tests/peers/landing_listener.py) writes mavlink.tlog beside its poses,
+//! holding every LANDING_TARGET the autopilot received (same capture stamps, same count as the
+//! stream's own counter) and the autopilot's HEARTBEATs, with monotone record stamps inside the
+//! wall-clock span of the replay (docs/mavlink.md, "Telemetry log").
+
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_daemon::replay_stream::{replay_and_stream, StreamArgs};
+use crhf_hw_mocks::world::RisingCamera;
+use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
+use crhf_tests::{json_number, peer_script, python, python_ready};
+use std::collections::BTreeSet;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+fn wall_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+}
+
+#[test]
+fn replay_writes_a_tlog_that_pymavlink_reads_back() {
+    let name = "replay_writes_a_tlog_that_pymavlink_reads_back";
+    // A test that cannot run fails: it is never counted as passed.
+    assert!(
+        python_ready(name, "pymavlink"),
+        "{name} did not run: pymavlink is missing"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let cal = dir.path().join("cal");
+    tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default()).unwrap();
+    let calib = cal.join("calib.toml");
+    calibrate(&TofCalibArgs::for_run(&cal))
+        .unwrap()
+        .save(&calib)
+        .unwrap();
+    let run = dir.path().join("flight");
+    flight(
+        &run,
+        &SceneArgs::default(),
+        Box::new(dynamic_deck(1.2, 1.0)),
+        2.0,
+        "tlog test".into(),
+    )
+    .unwrap();
+    let out = dir.path().join("replayed");
+    std::fs::create_dir_all(&out).unwrap();
+
+    let mut peer = Command::new(python())
+        .arg(peer_script("landing_listener.py"))
+        .args(["--idle", "1.5", "--timeout", "90"])
+        .env("MAVLINK20", "1")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(peer.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    let port: u16 = first
+        .strip_prefix("PORT ")
+        .expect(&first)
+        .trim()
+        .parse()
+        .unwrap();
+    let args = StreamArgs {
+        mavlink: Some(format!("udpout:127.0.0.1:{port}")),
+        autopilot: Some("ardupilot".into()),
+        realtime: false,
+        fly: "daemon".into(),
+        mavlink_config: None,
+    };
+    let t_start = wall_s();
+    let (_, stats) =
+        replay_and_stream(&run, Some(&calib), None, &out.join("poses.csv"), 2, &args).unwrap();
+    let t_end = wall_s();
+    println!("{stats}");
+    let received: BTreeSet<u64> = lines
+        .map_while(Result::ok)
+        .filter_map(|l| json_number(&l, "time_usec").map(|t| t as u64))
+        .collect();
+    assert!(peer.wait().unwrap().success());
+    let sent = stats.stream.bridge.sent;
+    assert!(sent >= 10, "{stats}");
+    assert_eq!(
+        received.len() as u64,
+        sent,
+        "the peer got what the stream sent"
+    );
+
+    let tlog = out.join("mavlink.tlog");
+    let o = Command::new(python())
+        .arg(peer_script("tlog_reader.py"))
+        .arg(&tlog)
+        .env("MAVLINK20", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let summary = text
+        .lines()
+        .find_map(|l| l.strip_prefix("SUMMARY "))
+        .expect("SUMMARY");
+    println!("tlog: {summary}");
+    assert!(summary.contains("\"monotone\": true"), "{summary}");
+    assert_eq!(json_number(summary, "bad_data"), Some(0.0), "{summary}");
+    let (t0, t1) = (
+        json_number(summary, "t_first").unwrap(),
+        json_number(summary, "t_last").unwrap(),
+    );
+    assert!(
+        t0 >= t_start - 1.0 && t1 <= t_end + 1.0 && t0 <= t1,
+        "record stamps {t0}..{t1} outside the replay's {t_start}..{t_end}"
+    );
+    let mut logged_targets = BTreeSet::new();
+    let mut autopilot_heartbeats = 0;
+    let mut our_heartbeats = 0;
+    for l in text.lines().filter(|l| l.starts_with('{')) {
+        let is = |t: &str| l.contains(&format!("\"type\": \"{t}\""));
+        if is("LANDING_TARGET") {
+            assert!(l.contains("\"src\": [1, 191]"), "{l}");
+            assert!(
+                logged_targets.insert(json_number(l, "time_usec").unwrap() as u64),
+                "twice: {l}"
+            );
+        } else if is("HEARTBEAT") && l.contains("\"src\": [1, 1]") {
+            autopilot_heartbeats += 1;
+        } else if is("HEARTBEAT") && l.contains("\"src\": [1, 191]") {
+            our_heartbeats += 1;
+        }
+    }
+    assert_eq!(
+        logged_targets, received,
+        "every target sent is in the tlog, once"
+    );
+    assert!(autopilot_heartbeats >= 1, "received HEARTBEATs are logged");
+    assert!(our_heartbeats >= 1, "our HEARTBEATs are logged");
+    // The recording's own directory keeps a live run's tlog: replaying in place writes beside it.
+    assert!(!run.join("mavlink.tlog").exists());
+}
