@@ -140,3 +140,68 @@ fn replay_writes_a_tlog_that_pymavlink_reads_back() {
     // The recording's own directory keeps a live run's tlog: replaying in place writes beside it.
     assert!(!run.join("mavlink.tlog").exists());
 }
+
+#[test]
+fn the_daemon_records_its_mavlink_traffic_as_a_tlog() {
+    let name = "the_daemon_records_its_mavlink_traffic_as_a_tlog";
+    assert!(
+        python_ready(name, "pymavlink"),
+        "{name} did not run: pymavlink is missing"
+    );
+    // `crhf sim` runs the live daemon on the mocked bench and records the flight.
+    let dir = tempfile::tempdir().unwrap();
+    let t_start = wall_s();
+    let o = Command::new(crhf_tests::crhf_bin())
+        .args(["sim", "--duration", "2", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let t_end = wall_s();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let run = dir.path().join("flight");
+    let o = Command::new(python())
+        .arg(peer_script("tlog_reader.py"))
+        .arg(run.join("mavlink.tlog"))
+        .env("MAVLINK20", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let summary = text
+        .lines()
+        .find_map(|l| l.strip_prefix("SUMMARY "))
+        .expect("SUMMARY");
+    assert!(summary.contains("\"monotone\": true"), "{summary}");
+    let (t0, t1) = (
+        json_number(summary, "t_first").unwrap(),
+        json_number(summary, "t_last").unwrap(),
+    );
+    assert!(
+        t0 >= t_start - 1.0 && t1 <= t_end + 1.0,
+        "{t0}..{t1} vs {t_start}..{t_end}"
+    );
+    // The targets in the tlog are the ones the daemon recorded as sent (mavlink.csv), by
+    // capture time (µs), each once.
+    let logged: Vec<u64> = text
+        .lines()
+        .filter(|l| l.contains("\"type\": \"LANDING_TARGET\""))
+        .map(|l| json_number(l, "time_usec").unwrap() as u64)
+        .collect();
+    let csv = std::fs::read_to_string(run.join("mavlink.csv")).unwrap();
+    let recorded: BTreeSet<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let t: f64 = l.split(',').next().unwrap().parse().unwrap();
+            (t * 1e6).round() as u64
+        })
+        .collect();
+    assert!(recorded.len() >= 10, "{csv}");
+    let logged_set: BTreeSet<u64> = logged.iter().copied().collect();
+    assert_eq!(logged_set.len(), logged.len(), "a target logged twice");
+    assert_eq!(logged_set, recorded);
+    assert!(
+        text.contains("\"type\": \"HEARTBEAT\", \"src\": [1, 191]"),
+        "{summary}"
+    );
+}
