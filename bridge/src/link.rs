@@ -638,7 +638,7 @@ impl TcpClientLink {
         if Instant::now() < b.next_at {
             return false;
         }
-        let connected = TcpStream::connect_timeout(&self.peer, Duration::from_millis(500))
+        let connected = TcpStream::connect_timeout(&self.peer, Duration::from_millis(250))
             .and_then(|s| {
                 s.set_nodelay(true)?;
                 s.set_write_timeout(Some(TCP_WRITE_TIMEOUT))?;

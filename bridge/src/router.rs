@@ -6,7 +6,8 @@
 //! untouched) to the other links: a frame without a target (`target_system` 0 or no such field)
 //! to every other link; a targeted one to the link where that system/component was last seen
 //! (where the system was seen, when the component has not spoken yet; every other link when
-//! the system is unknown). Never back to the link it came from, at most once per link. Our own
+//! the system is unknown). Never back to the link it came from, at most once per link, and a frame
+//! whose bytes already arrived within [`DEDUP_WINDOW`] (a loop between links) is dropped. Our own
 //! messages go to the links where an autopilot's HEARTBEAT was seen (all links until one is),
 //! targeted ones (a TIMESYNC answer) by the table like any other.
 
@@ -107,6 +108,42 @@ pub struct RouterCounters {
     pub forwarded: u64,
     /// Forwarding writes that failed.
     pub forward_errors: u64,
+    /// Frames dropped as the same bytes already received within [`DEDUP_WINDOW`] (a loop
+    /// between links, or the same vehicle heard twice).
+    pub duplicates: u64,
+}
+
+/// The same frame bytes arriving again within this long is a duplicate (sequence numbers make
+/// every genuine frame of a sender differ from its previous 255).
+pub const DEDUP_WINDOW: std::time::Duration = std::time::Duration::from_millis(250);
+
+/// Frames seen recently, by a hash of their bytes.
+#[derive(Default)]
+struct Recent {
+    seen: HashMap<u64, std::time::Instant>,
+    last_prune: Option<std::time::Instant>,
+}
+
+impl Recent {
+    /// True the first time `raw` is seen within the window.
+    fn fresh(&mut self, raw: &[u8]) -> bool {
+        use std::hash::{Hash, Hasher};
+        let now = std::time::Instant::now();
+        if self
+            .last_prune
+            .is_none_or(|t| now.duration_since(t) > DEDUP_WINDOW)
+        {
+            self.seen
+                .retain(|_, t| now.duration_since(*t) <= DEDUP_WINDOW);
+            self.last_prune = Some(now);
+        }
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        raw.hash(&mut h);
+        match self.seen.insert(h.finish(), now) {
+            Some(t) => now.duration_since(t) > DEDUP_WINDOW,
+            None => true,
+        }
+    }
 }
 
 struct Shared {
@@ -117,11 +154,23 @@ struct Shared {
     received: AtomicU64,
     forwarded: AtomicU64,
     forward_errors: AtomicU64,
+    duplicates: AtomicU64,
+    recent: Mutex<Recent>,
 }
 
 impl Shared {
-    /// Learn from a frame that arrived on `from` and forward it.
-    fn arrived(&self, from: usize, f: &Frame) {
+    /// Learn from a frame that arrived on `from` and forward it; false (nothing done) when the
+    /// frame is a duplicate of one already received.
+    fn arrived(&self, from: usize, f: &Frame) -> bool {
+        if !self
+            .recent
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .fresh(&f.raw)
+        {
+            self.duplicates.fetch_add(1, Ordering::Relaxed);
+            return false;
+        }
         self.received.fetch_add(1, Ordering::Relaxed);
         self.table.lock().unwrap_or_else(|e| e.into_inner()).learn(
             from,
@@ -155,6 +204,7 @@ impl Shared {
                 }
             }
         }
+        true
     }
 }
 
@@ -197,6 +247,8 @@ impl RouterLink {
             received: AtomicU64::new(0),
             forwarded: AtomicU64::new(0),
             forward_errors: AtomicU64::new(0),
+            duplicates: AtomicU64::new(0),
+            recent: Mutex::new(Recent::default()),
         });
         let (tx, rx) = mpsc::channel();
         let mut readers = Vec::new();
@@ -224,6 +276,7 @@ impl RouterLink {
             received: self.shared.received.load(Ordering::Relaxed),
             forwarded: self.shared.forwarded.load(Ordering::Relaxed),
             forward_errors: self.shared.forward_errors.load(Ordering::Relaxed),
+            duplicates: self.shared.duplicates.load(Ordering::Relaxed),
         }
     }
 
@@ -257,8 +310,7 @@ fn read_link(s: &Shared, i: usize, tx: &mpsc::Sender<Frame>) {
     while !s.stop.load(Ordering::SeqCst) {
         match s.links[i].recv_frame(READ_TICK) {
             Ok(Some(f)) => {
-                s.arrived(i, &f);
-                if tx.send(f).is_err() {
+                if s.arrived(i, &f) && tx.send(f).is_err() {
                     return;
                 }
             }
@@ -540,5 +592,28 @@ mod tests {
         assert!(drain(&ap, 50).is_empty());
         let c = router.counters();
         assert_eq!((c.received, c.forwarded, c.forward_errors), (3, 2, 0));
+        // The same frame heard on both links (a loop, or the vehicle on two radios) is taken once:
+        // not forwarded again, not handed to the bridge twice.
+        let hb2 = frame(1, 1, 8, MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()));
+        ap.send_to(&hb2, ("127.0.0.1", ports[0])).unwrap();
+        gcs.send_to(&hb2, ("127.0.0.1", ports[1])).unwrap();
+        let mut got = Vec::new();
+        while let Some(f) = router.recv_frame(Duration::from_millis(100)).unwrap() {
+            got.push(f.header.sequence);
+        }
+        assert_eq!(got, [8]);
+        assert_eq!(router.counters().duplicates, 1);
+        // One copy forwarded, to the link it did not come from first.
+        assert_eq!(drain(&ap, 100).len() + drain(&gcs, 100).len(), 1);
+    }
+
+    #[test]
+    fn the_same_bytes_are_a_duplicate_only_within_the_window() {
+        let mut r = Recent::default();
+        assert!(r.fresh(b"abc"));
+        assert!(!r.fresh(b"abc"));
+        assert!(r.fresh(b"abd"));
+        std::thread::sleep(DEDUP_WINDOW + Duration::from_millis(20));
+        assert!(r.fresh(b"abc"));
     }
 }

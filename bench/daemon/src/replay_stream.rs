@@ -55,7 +55,8 @@ pub struct ReplayArgs {
 /// MAVLink streaming options of `crhf replay`.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct StreamArgs {
-    /// Stream estimates to an autopilot: `udpout:HOST:PORT`, `udpin:HOST:PORT`, `serial:DEV:BAUD`.
+    /// Stream estimates to an autopilot: `udpout:HOST:PORT`, `udpin:HOST:PORT`, `tcp:HOST:PORT`
+    /// (SITL: 5760), `tcpin:PORT`, `udp://@:PORT`, `serial:DEV:BAUD` … (docs/mavlink.md, "Transports").
     #[arg(long, requires = "autopilot")]
     pub mavlink: Option<String>,
     /// Autopilot profile: `ardupilot`, `px4` or `px4-vte` (see docs/mavlink.md).
