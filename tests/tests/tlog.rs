@@ -205,3 +205,143 @@ fn the_daemon_records_its_mavlink_traffic_as_a_tlog() {
         "{summary}"
     );
 }
+
+/// `crhf run --config bench.toml` with `[mavlink] links`: a pymavlink autopilot served over TCP
+/// (as SITL) and a pymavlink GCS over UDP, routed through the daemon; the run's tlog holds what
+/// was sent (mavlink.csv) and what both peers said.
+#[test]
+fn crhf_run_routes_its_configured_links_and_logs_them() {
+    let name = "crhf_run_routes_its_configured_links_and_logs_them";
+    assert!(
+        python_ready(name, "pymavlink"),
+        "{name} did not run: pymavlink is missing"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let cal = dir.path().join("cal");
+    tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default()).unwrap();
+    let calib = cal.join("calib.toml");
+    calibrate(&TofCalibArgs::for_run(&cal))
+        .unwrap()
+        .save(&calib)
+        .unwrap();
+    let flight_dir = dir.path().join("flight");
+    flight(
+        &flight_dir,
+        &SceneArgs::default(),
+        Box::new(dynamic_deck(1.2, 1.0)),
+        6.0,
+        "links test".into(),
+    )
+    .unwrap();
+    let free = || {
+        std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port()
+    };
+    let (ap_port, gcs_port) = (free(), free());
+    let peer = |url: String, role: &str, secs: &str| {
+        crhf_tests::PythonPeer::spawn(
+            &peer_script("mavlink_peer.py"),
+            &[
+                "--url".into(),
+                url,
+                "--role".into(),
+                role.into(),
+                "--duration".into(),
+                secs.into(),
+            ],
+        )
+    };
+    let mut ap = peer(format!("tcpin:127.0.0.1:{ap_port}"), "autopilot", "11");
+    ap.port();
+    let run_dir = dir.path().join("run");
+    let mut toml = format!(
+        "calib = {calib:?}\nduration_s = 6.0\n[camera]\naddress = \"replay:{}\"\nwidth = 512\nheight = 512\n",
+        flight_dir.display()
+    );
+    for _ in 0..4 {
+        toml.push_str("[[tof]]\naddress = \"sim:benewake?d_m=1.2&unit=mm\"\nunit = \"mm\"\n");
+    }
+    toml.push_str(&format!(
+        "[stewart]\naddress = \"sim:stewart\"\ncamera_height_m = 1.2\n[mavlink]\n\
+         links = [\"tcp:127.0.0.1:{ap_port}\", \"udp://@:{gcs_port}\"]\nprofile = \"ardupilot\"\n\
+         [record]\ndir = {run_dir:?}\n"
+    ));
+    let cfg = dir.path().join("bench.toml");
+    std::fs::write(&cfg, toml).unwrap();
+    let daemon = std::thread::spawn(move || {
+        crhf_daemon::run(
+            crhf_daemon::RunArgs {
+                config: cfg,
+                duration: None,
+            },
+            crhf_calibration::SECTIONS,
+        )
+        .map_err(|e| format!("{e:#}"))
+    });
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    // The GCS is done well before the run (6 s of recording) ends, so every command it sent had a
+    // daemon to cross.
+    let mut gcs = peer(format!("udpout:127.0.0.1:{gcs_port}"), "gcs", "2");
+    daemon.join().unwrap().expect("crhf run");
+    for p in [&mut ap, &mut gcs] {
+        assert!(p.child().wait().unwrap().success());
+        p.drain();
+    }
+    let ap_sum = ap.line("SUMMARY ").expect("autopilot SUMMARY").to_string();
+    let gcs_sum = gcs.line("SUMMARY ").expect("GCS SUMMARY").to_string();
+    println!("autopilot {ap_sum}\ngcs {gcs_sum}");
+    let csv = std::fs::read_to_string(run_dir.join("mavlink.csv")).unwrap();
+    let recorded = csv.lines().skip(1).count() as f64;
+    assert!(recorded >= 20.0, "{csv}");
+    // Our targets reach the autopilot's link, not the GCS's; the GCS hears the autopilot; the
+    // GCS's commands reach the autopilot; nothing duplicated or echoed.
+    assert_eq!(
+        json_number(&ap_sum, "LANDING_TARGET"),
+        Some(recorded),
+        "{ap_sum}"
+    );
+    assert_eq!(
+        json_number(&gcs_sum, "LANDING_TARGET"),
+        Some(0.0),
+        "{gcs_sum}"
+    );
+    assert!(
+        json_number(&gcs_sum, "1/1").unwrap_or(0.0) >= 3.0,
+        "{gcs_sum}"
+    );
+    let commands = json_number(&gcs_sum, "commands_sent").unwrap();
+    let delivered = ap
+        .seen
+        .iter()
+        .filter(|l| l.starts_with("{\"msg\": \"COMMAND_LONG\""))
+        .count() as f64;
+    assert!(
+        commands >= 3.0 && delivered == commands,
+        "{commands} sent, {delivered} delivered"
+    );
+    for (p, s) in [(&ap, &ap_sum), (&gcs, &gcs_sum)] {
+        assert_eq!(json_number(s, "duplicates"), Some(0.0), "{s}");
+        assert!(p.seen.iter().all(|l| !l.contains("\"ECHO\"")));
+    }
+    // The tlog: what was sent, and what both peers said, each once.
+    let o = Command::new(python())
+        .arg(peer_script("tlog_reader.py"))
+        .arg(run_dir.join("mavlink.tlog"))
+        .env("MAVLINK20", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8(o.stdout).unwrap();
+    let count = |t: &str, src: &str| {
+        text.lines()
+            .filter(|l| l.contains(&format!("\"type\": \"{t}\", \"src\": {src}")))
+            .count() as f64
+    };
+    assert_eq!(count("LANDING_TARGET", "[1, 191]"), recorded);
+    assert!(count("HEARTBEAT", "[1, 1]") >= 3.0);
+    assert!(count("HEARTBEAT", "[255, 190]") >= 3.0);
+    assert_eq!(count("COMMAND_LONG", "[255, 190]"), commands);
+}
