@@ -55,7 +55,8 @@ pub struct ReplayArgs {
 /// MAVLink streaming options of `crhf replay`.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct StreamArgs {
-    /// Stream estimates to an autopilot: `udpout:HOST:PORT`, `udpin:HOST:PORT`, `serial:DEV:BAUD`.
+    /// Stream estimates to an autopilot: `udpout:HOST:PORT`, `udpin:HOST:PORT`, `tcp:HOST:PORT`
+    /// (SITL: 5760), `tcpin:PORT`, `udp://@:PORT`, `serial:DEV:BAUD` … (docs/mavlink.md, "Transports").
     #[arg(long, requires = "autopilot")]
     pub mavlink: Option<String>,
     /// Autopilot profile: `ardupilot`, `px4` or `px4-vte` (see docs/mavlink.md).
@@ -230,7 +231,29 @@ pub fn replay_and_stream(
     } else {
         ReplayClock::stepped(first_t_s)
     });
-    let mut stream = TargetStream::connect_with_clock(&address, profile, &cfg, clock.clone())?;
+    // Every frame sent and received, beside the poses (docs/mavlink.md, "Telemetry log"); in the
+    // run directory itself under its own name, so a live recording's mavlink.tlog is kept.
+    let out_dir = out
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let same_dir = match (out_dir.canonicalize(), run_path.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    let tlog = out_dir.join(if same_dir {
+        "mavlink-replay.tlog"
+    } else {
+        "mavlink.tlog"
+    });
+    let mut stream = TargetStream::connect_links(
+        std::slice::from_ref(&address),
+        profile,
+        &cfg,
+        clock.clone(),
+        Some(&tlog),
+    )?;
+    tracing::info!(file = %tlog.display(), "MAVLink traffic logged");
     stream.set_tag_size(Some(s.tag.size_m));
     let mut w = PosesWriter::create(out, true)?;
     let summary = replay_frames(&run, s, threads, |f, e| {
