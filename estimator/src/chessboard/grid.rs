@@ -357,3 +357,69 @@ pub(super) fn fill_holes_by_refinement(g: &Gray, raw: &Gray, grid: &mut Grid, ha
         }
     }
 }
+
+/// Drop boundary lines of the grid that are not board: a line (row or column at the edge of the
+/// grid's bounds) is kept only while at least half of its slots hold a corner whose four squares
+/// alternate with the board's own parity. Growth can step one line past the board where the
+/// outer squares meet the white margin (an L-junction row along the edge) or onto background
+/// texture next to it (a striped shirt, a keyboard), which made a 9×6 board a "9×7 grid" on real
+/// photographs; such a line has at most a few weak, wrongly signed corners.
+pub(super) fn trim_weak_lines(g: &Gray, grid: &mut Grid) {
+    loop {
+        if grid.pts.len() < 9 {
+            return;
+        }
+        // Checker score with the board's parity taken out: one sign over the whole board. On
+        // real photographs the board's own edge lines score 0.25–0.7 of the median (one-sided
+        // steps, vignetting) and lines past it 0 (their squares do not alternate): 0.12 between.
+        let mut scored: Vec<((i32, i32), f32)> = Vec::with_capacity(grid.pts.len());
+        for &(i, j) in grid.pts.keys() {
+            let (Some((d1, d2)), Some(p)) = (grid.steps(i, j), grid.get(i, j)) else {
+                scored.push(((i, j), 0.0));
+                continue;
+            };
+            let parity = if (i + j).rem_euclid(2) == 0 { 1.0 } else { -1.0 };
+            scored.push(((i, j), parity * checker_signed(g, p, d1, d2)));
+        }
+        let sum: f32 = scored.iter().map(|s| s.1).sum();
+        let sign = if sum >= 0.0 { 1.0 } else { -1.0 };
+        let mut mags: Vec<f32> = scored.iter().map(|s| s.1.abs()).collect();
+        mags.sort_by(|a, b| a.total_cmp(b));
+        let typical = mags[mags.len() / 2];
+        let good: std::collections::HashSet<(i32, i32)> = scored
+            .iter()
+            .filter(|s| sign * s.1 > 0.12 * typical)
+            .map(|s| s.0)
+            .collect();
+        let (i0, i1, j0, j1) = grid.bounds();
+        let (ni, nj) = (i1 - i0 + 1, j1 - j0 + 1);
+        // (strength, is an i-line, its index); lines along an axis only while 3 remain.
+        let mut weakest: Option<(f64, bool, i32)> = None;
+        let mut consider = |along_i: bool, at: i32| {
+            let (len, count) = if along_i {
+                (nj, (j0..=j1).filter(|&j| good.contains(&(at, j))).count())
+            } else {
+                (ni, (i0..=i1).filter(|&i| good.contains(&(i, at))).count())
+            };
+            let strength = count as f64 / len as f64;
+            if weakest.is_none_or(|w| strength < w.0) {
+                weakest = Some((strength, along_i, at));
+            }
+        };
+        if ni > 3 {
+            consider(true, i0);
+            consider(true, i1);
+        }
+        if nj > 3 {
+            consider(false, j0);
+            consider(false, j1);
+        }
+        match weakest {
+            Some((strength, along_i, at)) if strength < 0.5 => {
+                grid.pts
+                    .retain(|&(i, j), _| if along_i { i != at } else { j != at });
+            }
+            _ => return,
+        }
+    }
+}

@@ -29,7 +29,7 @@ mod refine;
 use crate::image::Image;
 use candidates::{candidates, chess_response};
 use gray::Gray;
-use grid::{fill_holes_by_refinement, grow_best, Grid};
+use grid::{fill_holes_by_refinement, grow_best, trim_weak_lines, Grid};
 use nalgebra::Point2;
 use order::{checker_parity, orient, DenseGrid};
 use refine::{corner_subpix, saddle_refine};
@@ -218,9 +218,13 @@ pub fn detect_chessboard(
             largest: grid.pts.len(),
         });
     }
+    // Lines grown past the board (its white margin, background texture) go before the holes
+    // are filled, so no corner is invented along them, and again after.
+    trim_weak_lines(&smooth, &mut grid);
     let spacing0 = grid.local_spacing(0, 0, 100).unwrap_or(10.0);
     let hw_fill = ((0.4 * spacing0).round() as usize).clamp(2, 10);
     fill_holes_by_refinement(&smooth, &raw, &mut grid, hw_fill);
+    trim_weak_lines(&smooth, &mut grid);
     let (i0, i1, j0, j1) = grid.bounds();
     let (ni, nj) = ((i1 - i0 + 1) as usize, (j1 - j0 + 1) as usize);
     let found = grid.pts.len();
