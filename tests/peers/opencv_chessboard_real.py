@@ -1,0 +1,96 @@
+#!/usr/bin/env python3
+"""OpenCV on a camera-calibration run directory of real photographs (tests/fixtures/chessboard-real/).
+
+Usage: opencv_chessboard_real.py RUN                 corners of every frame OpenCV finds
+       opencv_chessboard_real.py RUN --calibrate F,… calibrateCamera on those frames' SB corners
+
+Corners: one line per frame and finder, "classic FRAME x0 y0 x1 y1 …" for findChessboardCorners
+(adaptive threshold, normalised image) + cornerSubPix (5x5), and "sb FRAME x0 y0 …" for
+findChessboardCornersSB with CALIB_CB_ACCURACY | CALIB_CB_EXHAUSTIVE | CALIB_CB_NORMALIZE_IMAGE,
+OpenCV's most accurate corners. Calibration: one line "calib VIEWS RMS FX FY CX CY" from the SB
+corners of the frames named, and "calib_classic …" likewise from the classic corners; default
+5-coefficient model (k1 k2 p1 p2 k3, skew 0).
+OpenCV's pixel convention (top-left pixel centre at (0, 0)) is ours (docs/conventions.md).
+"""
+import csv
+import os
+import sys
+
+try:
+    import tomllib
+except ImportError:  # Python < 3.11
+    import tomli as tomllib
+
+import cv2
+import numpy as np
+
+SB_FLAGS = cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE
+
+
+def load(run):
+    with open(os.path.join(run, "run.toml"), "rb") as f:
+        meta = tomllib.load(f)
+    board = meta["chessboard"]
+    frames = []
+    with open(os.path.join(run, "frames.csv")) as f:
+        for row in csv.DictReader(f):
+            frames.append((int(row["frame"]), os.path.join(run, row["file"])))
+    return int(board["cols"]), int(board["rows"]), float(board["square_m"]), frames
+
+
+def classic_corners(img, cols, rows):
+    """findChessboardCorners + cornerSubPix (11x11 window), the tutorial's classic finder."""
+    ok, corners = cv2.findChessboardCorners(
+        img, (cols, rows), cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    )
+    if not ok:
+        return False, None
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+    return True, cv2.cornerSubPix(img, corners, (5, 5), (-1, -1), crit)
+
+
+def fmt(kind, frame, corners):
+    return kind + " " + str(frame) + " " + " ".join("%.4f %.4f" % (x, y) for x, y in corners.reshape(-1, 2))
+
+
+def main():
+    run = sys.argv[1]
+    cols, rows, s, frames = load(run)
+    if len(sys.argv) > 3 and sys.argv[2] == "--calibrate":
+        want = {int(v) for v in sys.argv[3].split(",") if v}
+        obj = np.zeros((cols * rows, 3), np.float32)
+        obj[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * s
+        objs, sb, classic, size = [], [], [], None
+        for frame, path in frames:
+            if frame not in want:
+                continue
+            img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+            size = img.shape[::-1]
+            ok, corners = cv2.findChessboardCornersSB(img, (cols, rows), SB_FLAGS)
+            ok2, corners2 = classic_corners(img, cols, rows)
+            if not (ok and ok2):
+                print("error: OpenCV finds no board in frame %d" % frame)
+                return 1
+            objs.append(obj)
+            sb.append(corners.astype(np.float32))
+            classic.append(corners2)
+        if len(objs) < 3:
+            print("error: %d views" % len(objs))
+            return 1
+        for kind, imgs in (("calib", sb), ("calib_classic", classic)):
+            rms, k, _, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None)
+            print("%s %d %.6f %.6f %.6f %.6f %.6f" % (kind, len(objs), rms, k[0, 0], k[1, 1], k[0, 2], k[1, 2]))
+        return 0
+    for frame, path in frames:
+        img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+        ok, corners = classic_corners(img, cols, rows)
+        if ok:
+            print(fmt("classic", frame, corners))
+        ok, corners = cv2.findChessboardCornersSB(img, (cols, rows), SB_FLAGS)
+        if ok:
+            print(fmt("sb", frame, corners))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
