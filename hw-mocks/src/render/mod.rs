@@ -7,19 +7,21 @@
 //! pixel, see `sampling::sample_offset`), so edges at any angle are area-averaged without the
 //! lattice bias of a fixed grid. Pixels whose footprint the texture reports uniform skip sampling
 //! (same value, ~10× faster; see [`crate::scene::PlanarTexture::coverage`]). Each sample's ray is
-//! the camera's undistortion of that point, so a point `p` of the plane lands exactly where
-//! `CameraModel::project(p)` says. Rays are computed once per camera and cached (exact affine rays
+//! the undistortion of that point by the renderer's own lens ([`lens::Lens`], not the
+//! estimator's `CameraModel`), so a point `p` of the plane lands exactly where
+//! `Lens::project(p)` (and OpenCV's `projectPoints`) says. Rays are computed once per camera and cached (exact affine rays
 //! when there is no distortion). The simulated sensor is linear: samples are averaged in output
 //! units, then (in this order) scaled by gain × vignetting × gradient plus offset, blurred
 //! (Gaussian, σ px), given additive Gaussian noise (σ grey levels, seeded) and rounded to 8 bits
 //! (`sensor`: the illumination map and the blur).
 
+pub mod lens;
 mod sampling;
 mod sensor;
 
 use crate::scene::{Colour, Coverage, PlanarTexture};
 use crhf_estimator::{CameraModel, Image, PixelFormat, Pose};
-use nalgebra::Point2;
+use lens::Lens;
 use rand::{rngs::StdRng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use sampling::sample_offset;
@@ -217,19 +219,19 @@ impl Renderer {
         opts.validate()?;
         let n = opts.supersampling as usize;
         let (w, h) = (camera.width as usize, camera.height as usize);
-        let rays = if camera.is_undistorted() {
+        let lens = Lens::of(&camera);
+        let rays = if lens.is_pinhole() {
             let _ = (w, h);
             Rays::Affine
         } else {
             let corners = (0..(w + 1) * (h + 1))
                 .map(|k| {
                     let (u, v) = ((k % (w + 1)) as f64 - 0.5, (k / (w + 1)) as f64 - 0.5);
-                    let q = camera.undistort_to_normalized(Point2::new(u, v));
-                    [q.x, q.y]
+                    lens.ray(u, v)
                 })
                 .collect();
             Rays::Cached {
-                samples: Arc::new(distorted_rays(&camera, n, opts.threads)),
+                samples: Arc::new(distorted_rays(&camera, &lens, n, opts.threads)),
                 corners: Arc::new(corners),
             }
         };
@@ -531,7 +533,7 @@ impl Renderer {
 const BLOCK: usize = 8;
 
 /// Undistorted normalised rays of every sample (pixel-major, n² samples per pixel).
-fn distorted_rays(c: &CameraModel, n: usize, threads: usize) -> Vec<[f32; 2]> {
+fn distorted_rays(c: &CameraModel, lens: &Lens, n: usize, threads: usize) -> Vec<[f32; 2]> {
     let (w, h, nn) = (c.width as usize, c.height as usize, n * n);
     let mut rays = vec![[0f32; 2]; w * h * nn];
     let fill = |v0: usize, chunk: &mut [[f32; 2]]| {
@@ -539,9 +541,8 @@ fn distorted_rays(c: &CameraModel, n: usize, threads: usize) -> Vec<[f32; 2]> {
             let (pix, s) = (k / nn, k % nn);
             let (u, v) = (pix % w, v0 + pix / w);
             let (du, dv) = sample_offset(u, v, s, n);
-            let px = Point2::new(u as f64 + du, v as f64 + dv);
-            let q = c.undistort_to_normalized(px);
-            *r = [q.x as f32, q.y as f32];
+            let [x, y] = lens.ray(u as f64 + du, v as f64 + dv);
+            *r = [x as f32, y as f32];
         }
     };
     let threads = threads.clamp(1, h);
