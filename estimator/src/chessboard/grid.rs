@@ -378,7 +378,11 @@ pub(super) fn trim_weak_lines(g: &Gray, grid: &mut Grid) {
                 scored.push(((i, j), 0.0));
                 continue;
             };
-            let parity = if (i + j).rem_euclid(2) == 0 { 1.0 } else { -1.0 };
+            let parity = if (i + j).rem_euclid(2) == 0 {
+                1.0
+            } else {
+                -1.0
+            };
             scored.push(((i, j), parity * checker_signed(g, p, d1, d2)));
         }
         let sum: f32 = scored.iter().map(|s| s.1).sum();
