@@ -118,7 +118,9 @@ pub fn fit_intrinsics(obs: &[TouchObservation]) -> Option<TofIntrinsics> {
 }
 
 /// Intrinsics of one frame from its ranges and the sensors' tables (eq. 40–45). Table pixels are
-/// undistorted with `cam`'s distortion when given, so the result is a pinhole estimate.
+/// undistorted with `cam`'s distortion when given, so the result is a pinhole estimate. A range
+/// outside its table's calibrated range is not used (the tables are never extrapolated), so past
+/// the tables the frame has no ToF intrinsics at all.
 pub fn tof_intrinsics(
     rig: &[RigSensor],
     ranges: &[Option<f64>],
@@ -130,7 +132,9 @@ pub fn tof_intrinsics(
         let (Some(Some(d)), Some(Some(t))) = (ranges.get(i), tables.get(i)) else {
             continue;
         };
-        let (u, v) = t.pixel_at(*d);
+        let Some((u, v)) = t.pixel_within(*d) else {
+            continue;
+        };
         let mut pixel = Point2::new(u, v);
         if let Some(c) = cam.filter(|c| !c.is_undistorted()) {
             pixel = c.undistort_pixel(pixel);
@@ -416,5 +420,19 @@ mod tests {
         assert!(
             (s.pose.unwrap().translation.vector - truth_pose().translation.vector).norm() < 1e-3
         );
+
+        // Tables cover 0.3–2.25 m. One sensor past them: the other three still give the camera.
+        let mut one_out = ranges.clone();
+        one_out[2] = Some(2.6);
+        let k3 = tof_intrinsics(&rig, &one_out, &tables, None).unwrap();
+        assert!((k3.fx - cam.fx).abs() < 0.05 && (k3.cy - cam.cy).abs() < 0.05);
+        // The whole deck past the tables: no extrapolated intrinsics, and no ToF-intrinsics pose.
+        let far = vec![Some(2.6); 4];
+        assert_eq!(tof_intrinsics(&rig, &far, &tables, None), None);
+        let s = solve_frame(&cam, &rig, &tables, &far, Some(&corners), 0.2, &opts);
+        assert!(s.tof_intrinsics.is_none() && s.pose.is_none(), "{s:?}");
+        // Just inside the ends is still used.
+        let near_end = vec![Some(2.25), Some(2.2), Some(2.24), Some(2.25)];
+        assert!(tof_intrinsics(&rig, &near_end, &tables, None).is_some());
     }
 }

@@ -206,6 +206,14 @@ impl TofTable {
         (self.u.eval(d), self.v.eval(d))
     }
 
+    /// Pixel of the touch point at distance `d`, only within the table's measured range: `None`
+    /// past either end, where the PCHIP would extrapolate its end cubic (a table calibrated over
+    /// 0.3–2 m says nothing reliable about 3 m).
+    pub fn pixel_within(&self, d: f64) -> Option<(f64, f64)> {
+        let (lo, hi) = self.domain();
+        (d.is_finite() && d >= lo && d <= hi).then(|| self.pixel_at(d))
+    }
+
     /// Distance range covered by the table.
     pub fn domain(&self) -> (f64, f64) {
         self.u.domain()
