@@ -456,6 +456,15 @@ pub fn homography_from_corners(corners: &[Point2<f64>; 4]) -> Option<Matrix3<f64
 /// With lens distortion the corners are undistorted first and the homography refit,
 /// so the library sees an ideal pinhole view. Returns `None` if the library fails.
 pub fn atda_pose(det: &TagDetection, cam: &CameraModel, tag_size_m: f64) -> Option<AtdaPose> {
+    // The library asserts (aborts the process) on NaN, zero or infinite numbers: none reach it.
+    let finite = det
+        .corners
+        .iter()
+        .all(|p| p.x.is_finite() && p.y.is_finite())
+        && det.homography.iter().all(|v| v.is_finite());
+    if cam.validate().is_err() || !(tag_size_m > 0.0 && tag_size_m.is_finite()) || !finite {
+        return None;
+    }
     let o = LIBRARY_PIXEL_OFFSET;
     let (corners, h_spec) = if cam.is_undistorted() {
         (det.corners, det.homography)
@@ -566,6 +575,45 @@ mod tests {
             let q = h * Vector3::new(x, y, 1.0);
             assert!((q.x / q.z - p.x).abs() < 1e-9 && (q.y / q.z - p.y).abs() < 1e-9);
         }
+    }
+
+    #[test]
+    fn atda_refuses_numbers_that_would_abort_the_library() {
+        let cam = CameraModel::paper_default();
+        // A 0.2 m tag 1 m straight below the camera, projected by the pinhole model.
+        let corners = CORNER_TAG_UNITS
+            .map(|[x, y]| cam.project(&Vector3::new(0.1 * x, -0.1 * y, 1.0)).unwrap());
+        let det = TagDetection {
+            id: 0,
+            hamming: 0,
+            decision_margin: 50.0,
+            corners,
+            center: cam.project(&Vector3::new(0.0, 0.0, 1.0)).unwrap(),
+            homography: homography_from_corners(&corners).unwrap(),
+        };
+        let good = atda_pose(&det, &cam, 0.2).expect("a clean view has a pose");
+        assert!((good.pose.translation.vector.z - 1.0).abs() < 1e-3);
+        // Each of these made `matd_svd_tall` assert (exit 134) before the guard.
+        let bad = |f: fn(&mut CameraModel)| {
+            let mut c = cam;
+            f(&mut c);
+            c
+        };
+        for c in [
+            bad(|c| c.fx = 0.0),
+            bad(|c| c.fx = f64::NAN),
+            bad(|c| c.cx = f64::NAN),
+            bad(|c| c.dist[0] = f64::NAN),
+            bad(|c| c.fx = -458.5),
+            bad(|c| c.fy = f64::INFINITY),
+        ] {
+            assert!(atda_pose(&det, &c, 0.2).is_none(), "{c:?}");
+        }
+        assert!(atda_pose(&det, &cam, f64::NAN).is_none());
+        assert!(atda_pose(&det, &cam, 0.0).is_none());
+        let mut nan_corner = det.clone();
+        nan_corner.corners[2].x = f64::NAN;
+        assert!(atda_pose(&nan_corner, &cam, 0.2).is_none());
     }
 
     #[test]

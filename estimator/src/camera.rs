@@ -7,6 +7,30 @@ use serde::{Deserialize, Serialize};
 /// Distortion coefficients in OpenCV's order `[k1, k2, p1, p2, k3]`.
 pub type Distortion = [f64; 5];
 
+/// Why a camera's numbers cannot be used: the field at fault and what is wrong with it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("field `{field}`: {msg}")]
+pub struct CameraError {
+    /// The field at fault (`fx`, `cx`, `distortion[0]`, `width` …).
+    pub field: String,
+    /// What is wrong.
+    pub msg: String,
+}
+
+fn cam_err(field: impl Into<String>, msg: impl Into<String>) -> CameraError {
+    CameraError {
+        field: field.into(),
+        msg: msg.into(),
+    }
+}
+
+/// Largest |k1|, |k2|, |k3| accepted: far beyond any lens the pinhole + Brown model fits
+/// (fisheye lenses need another model), small enough that the polynomial stays meaningful.
+pub const MAX_RADIAL_COEFF: f64 = 1e3;
+
+/// Largest |p1|, |p2| accepted: real lenses are at 1e-3; 0.1 is already a tilted sensor.
+pub const MAX_TANGENTIAL_COEFF: f64 = 0.1;
+
 /// A calibrated camera: image size, intrinsics and lens distortion.
 ///
 /// Pixel origin: the centre of the top-left pixel is (0, 0), u right, v down (docs/conventions.md).
@@ -41,6 +65,96 @@ impl CameraModel {
             cy: 252.308,
             dist: [0.0; 5],
         }
+    }
+
+    /// Check every number before anything uses it (the C AprilTag library aborts on NaN, zero
+    /// or non-finite intrinsics): size > 0; fx, fy finite and > 0; the principal point finite and
+    /// inside the image; distortion finite, within [`MAX_RADIAL_COEFF`] /
+    /// [`MAX_TANGENTIAL_COEFF`], and its radial map (eq. 3) increasing out to the image's
+    /// corners, so that every pixel has one undistorted ray.
+    pub fn validate(&self) -> Result<(), CameraError> {
+        if self.width == 0 || self.height == 0 {
+            return Err(cam_err(
+                if self.width == 0 { "width" } else { "height" },
+                format!("image size {}x{} is empty", self.width, self.height),
+            ));
+        }
+        for (f, v) in [("fx", self.fx), ("fy", self.fy)] {
+            if !v.is_finite() {
+                return Err(cam_err(f, format!("{v} is not a finite focal length (px)")));
+            }
+            if v <= 0.0 {
+                return Err(cam_err(
+                    f,
+                    format!("{v} must be positive (a focal length in pixels)"),
+                ));
+            }
+        }
+        for (f, v, n) in [("cx", self.cx, self.width), ("cy", self.cy, self.height)] {
+            if !v.is_finite() {
+                return Err(cam_err(f, format!("{v} is not finite")));
+            }
+            // Pixel centres run from 0 to n − 1; the image's edges are half a pixel beyond.
+            if !(-0.5..=n as f64 - 0.5).contains(&v) {
+                return Err(cam_err(
+                    f,
+                    format!(
+                        "principal point {v} px is outside the image (0..{} px)",
+                        n as f64 - 1.0
+                    ),
+                ));
+            }
+        }
+        const NAMES: [&str; 5] = ["k1", "k2", "p1", "p2", "k3"];
+        for (i, &v) in self.dist.iter().enumerate() {
+            let field = format!("distortion[{i}] ({})", NAMES[i]);
+            if !v.is_finite() {
+                return Err(cam_err(field, format!("{v} is not finite")));
+            }
+            let max = if i == 2 || i == 3 {
+                MAX_TANGENTIAL_COEFF
+            } else {
+                MAX_RADIAL_COEFF
+            };
+            if v.abs() > max {
+                return Err(cam_err(field, format!("|{v}| is beyond {max}")));
+            }
+        }
+        // The radial map r_d = r (1 + k1 r² + k2 r⁴ + k3 r⁶) must rise until it reaches the
+        // distorted radius of the farthest image corner; where it turns back first, pixels
+        // beyond have no ray (or two) and undistortion is meaningless.
+        let [k1, k2, _, _, k3] = self.dist;
+        let corner = [(0.0, 0.0), (self.width as f64, 0.0)]
+            .into_iter()
+            .chain([
+                (0.0, self.height as f64),
+                (self.width as f64, self.height as f64),
+            ])
+            .map(|(u, v)| {
+                let (x, y) = ((u - 0.5 - self.cx) / self.fx, (v - 0.5 - self.cy) / self.fy);
+                (x * x + y * y).sqrt()
+            })
+            .fold(0.0, f64::max);
+        let mut r: f64 = 0.0;
+        let step = (corner / 2000.0).max(1e-6);
+        while r * (1.0 + r * r * (k1 + r * r * (k2 + r * r * k3))) < corner {
+            let r2 = r * r;
+            let slope = 1.0 + r2 * (3.0 * k1 + r2 * (5.0 * k2 + 7.0 * k3 * r2));
+            if slope <= 0.0 {
+                return Err(cam_err(
+                    "distortion",
+                    format!(
+                        "[k1, k2, k3] = [{k1}, {k2}, {k3}] fold the image over at r = {r:.3} \
+                         (normalised) before its corners (r_d = {corner:.3}): not a lens this model fits"
+                    ),
+                ));
+            }
+            r += step;
+            if r > 100.0 * corner.max(1.0) {
+                break;
+            }
+        }
+        Ok(())
     }
 
     /// The 3×3 intrinsic matrix K.
@@ -161,6 +275,38 @@ mod tests {
             dist: [-0.28, 0.09, 0.0012, -0.0007, -0.012],
             ..CameraModel::paper_default()
         }
+    }
+
+    #[test]
+    fn validate_accepts_real_cameras_and_names_the_bad_field() {
+        CameraModel::paper_default().validate().unwrap();
+        distorted().validate().unwrap();
+        let bad = |f: fn(&mut CameraModel)| {
+            let mut c = distorted();
+            f(&mut c);
+            c.validate().unwrap_err()
+        };
+        assert_eq!(bad(|c| c.fx = -458.5).field, "fx");
+        assert_eq!(bad(|c| c.fx = f64::INFINITY).field, "fx");
+        assert_eq!(bad(|c| c.fx = 0.0).field, "fx");
+        assert_eq!(bad(|c| c.fy = f64::NAN).field, "fy");
+        assert_eq!(bad(|c| c.cx = f64::NAN).field, "cx");
+        assert_eq!(bad(|c| c.cy = 600.0).field, "cy");
+        assert_eq!(bad(|c| c.cx = -3.0).field, "cx");
+        assert_eq!(bad(|c| c.width = 0).field, "width");
+        assert_eq!(bad(|c| c.dist[1] = f64::NAN).field, "distortion[1] (k2)");
+        assert_eq!(bad(|c| c.dist[3] = 0.5).field, "distortion[3] (p2)");
+        assert_eq!(bad(|c| c.dist[0] = 1e9).field, "distortion[0] (k1)");
+        // k1 = −2 turns the radial map back at r ≈ 0.41, inside this image (corner r ≈ 0.79).
+        let e = bad(|c| c.dist = [-2.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(e.field, "distortion", "{e}");
+        assert!(e.msg.contains("fold"), "{e}");
+        // The same k1 on a narrow view (long focal length) never reaches the fold: accepted.
+        let mut tele = distorted();
+        tele.dist = [-2.0, 0.0, 0.0, 0.0, 0.0];
+        tele.fx = 4000.0;
+        tele.fy = 4000.0;
+        tele.validate().unwrap();
     }
 
     #[test]

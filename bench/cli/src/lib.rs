@@ -95,13 +95,13 @@ mod tests {
 
     #[test]
     fn kind_other_exits_1_and_causes_are_looked_through() {
-        // A camera file error is of kind Other (exit 1, as it always was) ...
+        // A camera file error is bad input (exit 65, README's table) ...
         let d = tempfile::tempdir().unwrap();
         let yaml = d.path().join("x.yaml");
         std::fs::write(&yaml, "foo: 1\n").unwrap();
         let cam = crhf_runs::camera_file::import_camera(&yaml, &Default::default()).unwrap_err();
-        assert_eq!(code(cam), FAILURE);
-        // ... and so is forward kinematics failing.
+        assert_eq!(code(cam), DATA_ERR);
+        // ... forward kinematics failing is of kind Other (exit 1).
         let fk =
             crhf_platform::Error::from(crhf_platform::stewart::FkError::Singular { iterations: 1 });
         assert_eq!(code(fk), FAILURE);

@@ -2,7 +2,8 @@
 //! hyperbola fits and their residuals, and provenance. Read back into the estimator's `Calibration`.
 
 use crate::rundir::{
-    read_toml, CameraSection, RigSection, RunDirError, RunToml, SensorSpec, TagSection,
+    read_toml, validate_tag, CameraSection, RigSection, RunDirError, RunToml, SensorSpec,
+    TagSection,
 };
 use crhf_estimator::crhf::{RigSensor, TofIntrinsics};
 use crhf_estimator::frame::{Calibration, TagSpec};
@@ -10,6 +11,10 @@ use crhf_estimator::tof::{HyperbolaFit, TofTable};
 use crhf_estimator::CameraModel;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// Largest step (px) a table's u or v may take against its trend ([`TofTable::reversal_px`]):
+/// pad centroids are measured to a fraction of a pixel, so more is a pad mistaken, not noise.
+pub const MAX_TABLE_REVERSAL_PX: f64 = 2.0;
 
 /// One sensor's table as stored.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -102,43 +107,104 @@ pub fn rig_sensors(rig: &RigSection) -> Vec<RigSensor> {
 }
 
 impl CalibFile {
-    /// Read and validate.
+    /// Read and validate every value ([`CalibFile::validate`]); errors name the file and field.
     pub fn load(path: &Path) -> Result<Self, RunDirError> {
         let c: CalibFile = read_toml(path)?;
-        if c.camera.nominal().is_none() {
-            return Err(RunDirError {
-                kind: crhf_platform::ErrorKind::BadInput,
-                file: path.to_path_buf(),
-                line: None,
-                field: Some("camera".into()),
-                msg: "needs fx, fy, cx, cy".into(),
-            });
+        c.validate(path)?;
+        Ok(c)
+    }
+
+    /// Check every value a pose depends on, naming `path` and the field at fault: the camera
+    /// (complete, and [`CameraModel::validate`]), the tag, the rig, and each table: a sensor of
+    /// the rig, once; distances finite, positive and strictly increasing; pixels finite and each
+    /// of u, v monotone in distance within [`MAX_TABLE_REVERSAL_PX`] (a fixed beam's touch
+    /// point moves one way as the floor recedes); touch-point intrinsics finite.
+    pub fn validate(&self, path: &Path) -> Result<(), RunDirError> {
+        let err = |field: String, msg: String| RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
+            file: path.to_path_buf(),
+            line: None,
+            field: Some(field),
+            msg,
+        };
+        if self.camera.nominal().is_none() {
+            return Err(err("camera".into(), "needs fx, fy, cx, cy".into()));
         }
-        for (i, t) in c.tof.iter().enumerate() {
+        self.camera.validate(path, "camera")?;
+        if let Some(t) = &self.tag {
+            validate_tag(path, "tag", t)?;
+        }
+        self.rig.validate(path, "rig")?;
+        let mut seen = Vec::new();
+        for (i, t) in self.tof.iter().enumerate() {
             let field = format!("tof[{i}]");
-            if t.sensor == 0 || t.sensor as usize > c.rig.sensors.len() {
-                return Err(RunDirError {
-                    kind: crhf_platform::ErrorKind::BadInput,
-                    file: path.to_path_buf(),
-                    line: None,
-                    field: Some(format!("{field}.sensor")),
-                    msg: format!(
+            if t.sensor == 0 || t.sensor as usize > self.rig.sensors.len() {
+                return Err(err(
+                    format!("{field}.sensor"),
+                    format!(
                         "sensor {} not in [rig] ({} sensors)",
                         t.sensor,
-                        c.rig.sensors.len()
+                        self.rig.sensors.len()
                     ),
-                });
+                ));
             }
-            TofTable::from_columns(t.sensor, t.d_m.clone(), t.u_px.clone(), t.v_px.clone())
-                .map_err(|e| RunDirError {
-                    kind: crhf_platform::ErrorKind::BadInput,
-                    file: path.to_path_buf(),
-                    line: None,
-                    field: Some(field),
-                    msg: e.to_string(),
-                })?;
+            if seen.contains(&t.sensor) {
+                return Err(err(
+                    format!("{field}.sensor"),
+                    format!("sensor {} has a second table", t.sensor),
+                ));
+            }
+            seen.push(t.sensor);
+            for (k, col) in [("d_m", &t.d_m), ("u_px", &t.u_px), ("v_px", &t.v_px)] {
+                if let Some(j) = col.iter().position(|v| !v.is_finite()) {
+                    return Err(err(
+                        format!("{field}.{k}[{j}]"),
+                        format!("{} is not finite", col[j]),
+                    ));
+                }
+            }
+            if let Some(j) = t.d_m.iter().position(|&d| d <= 0.0) {
+                return Err(err(
+                    format!("{field}.d_m[{j}]"),
+                    format!("{} m: distances must be positive", t.d_m[j]),
+                ));
+            }
+            if let Some(j) = t.d_m.windows(2).position(|w| w[1] <= w[0]) {
+                return Err(err(
+                    format!("{field}.d_m[{}]", j + 1),
+                    format!(
+                        "{} after {}: distances must be strictly increasing",
+                        t.d_m[j + 1],
+                        t.d_m[j]
+                    ),
+                ));
+            }
+            let tab =
+                TofTable::from_columns(t.sensor, t.d_m.clone(), t.u_px.clone(), t.v_px.clone())
+                    .map_err(|e| err(field.clone(), e.to_string()))?;
+            let rev = tab.reversal_px();
+            if rev > MAX_TABLE_REVERSAL_PX {
+                return Err(err(
+                    field,
+                    format!(
+                        "u or v turns back by {rev:.2} px as the distance grows (more than \
+                         {MAX_TABLE_REVERSAL_PX} px): a fixed beam's pixel is monotone in distance \
+                         (a pad mistaken, or the sensor moved)"
+                    ),
+                ));
+            }
         }
-        Ok(c)
+        if let Some(k) = &self.tof_intrinsics {
+            for (f, v) in [("fx", k.fx), ("fy", k.fy), ("cx", k.cx), ("cy", k.cy)] {
+                if !v.is_finite() {
+                    return Err(err(
+                        format!("tof_intrinsics.{f}"),
+                        format!("{v} is not finite"),
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Write as TOML.
@@ -204,6 +270,7 @@ pub fn load_camera_toml(path: &Path) -> Result<CameraModel, RunDirError> {
         camera: CameraSection,
     }
     let c: CameraOnly = read_toml(path)?;
+    c.camera.validate(path, "camera")?;
     c.camera.nominal().ok_or_else(|| RunDirError {
         kind: crhf_platform::ErrorKind::BadInput,
         file: path.to_path_buf(),

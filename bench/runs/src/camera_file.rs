@@ -26,9 +26,8 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// Errors here are [`RunDirError`]s naming the file and field at fault, of kind
-/// [`ErrorKind::Other`]: a bad camera file has always exited 1, not 65 like other bad input
-/// (README's table), and this keeps it so.
-const KIND: ErrorKind = ErrorKind::Other;
+/// [`ErrorKind::BadInput`]: a bad camera file exits 65 like other bad input (README's table).
+const KIND: ErrorKind = ErrorKind::BadInput;
 
 /// Metadata of a calibration, `[calibration]` of camera.toml (every field optional).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -153,29 +152,9 @@ fn unknown_format(path: &Path) -> RunDirError {
     }
 }
 
-/// Check a camera's numbers, naming the field at fault.
+/// Check a camera's numbers ([`CameraModel::validate`]), naming the file and field at fault.
 fn validate(path: &Path, c: &CameraModel) -> Result<(), RunDirError> {
-    if c.width == 0 || c.height == 0 {
-        return Err(field_err(
-            path,
-            "width/height",
-            format!("image size {}x{} is empty", c.width, c.height),
-        ));
-    }
-    for (f, v) in [("fx", c.fx), ("fy", c.fy)] {
-        if !(v > 0.0 && v.is_finite()) {
-            return Err(field_err(path, f, format!("{v} must be positive")));
-        }
-    }
-    for (f, v) in [("cx", c.cx), ("cy", c.cy)] {
-        if !v.is_finite() {
-            return Err(field_err(path, f, format!("{v} is not finite")));
-        }
-    }
-    if let Some(v) = c.dist.iter().find(|v| !v.is_finite()) {
-        return Err(field_err(path, "distortion", format!("{v} is not finite")));
-    }
-    Ok(())
+    c.validate().map_err(|e| field_err(path, &e.field, e.msg))
 }
 
 /// Which format a camera file was in.
@@ -280,7 +259,7 @@ mod tests {
         let p = d.path().join("x.yaml");
         std::fs::write(&p, "foo: 1\nbar: [1, 2\n").unwrap();
         let e = import_camera(&p, &ImportOptions::default()).unwrap_err();
-        assert_eq!((e.line, e.kind), (Some(2), ErrorKind::Other), "{e}");
+        assert_eq!((e.line, e.kind), (Some(2), ErrorKind::BadInput), "{e}");
         std::fs::write(&p, "foo: 1\n").unwrap();
         let e = import_camera(&p, &ImportOptions::default()).unwrap_err();
         assert!(e.msg.starts_with("not a camera file"), "{e}");

@@ -14,8 +14,8 @@ pub use rows::{
     FRAMES_HEADER, POSES_HEADER, RANGES_HEADER, TRUTH_HEADER,
 };
 pub use schema::{
-    read_run_toml, CameraSection, ChessboardSection, DirSpec, RigSection, RunKind, RunSection,
-    RunToml, SensorSpec, TagSection,
+    read_run_toml, validate_tag, CameraSection, ChessboardSection, DirSpec, RigSection, RunKind,
+    RunSection, RunToml, SensorSpec, TagSection, MAX_RIG_OFFSET_M,
 };
 pub use writers::{pose_fields, CsvAppender, PosesWriter, RunDirWriter};
 

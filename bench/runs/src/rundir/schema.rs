@@ -34,12 +34,7 @@ pub struct CameraSection {
 impl CameraSection {
     /// The nominal camera model, when fx fy cx cy are all known.
     pub fn nominal(&self) -> Option<CameraModel> {
-        let mut dist = [0.0; 5];
-        if let Some(d) = &self.distortion {
-            for (i, v) in d.iter().take(5).enumerate() {
-                dist[i] = *v;
-            }
-        }
+        let dist = self.nominal_distortion();
         Some(CameraModel {
             width: self.width,
             height: self.height,
@@ -49,6 +44,54 @@ impl CameraSection {
             cy: self.cy?,
             dist,
         })
+    }
+
+    /// Check the section's numbers (`prefix` names the table in messages, e.g. `camera`): the
+    /// distortion has 5 coefficients (or none), and with fx fy cx cy known the camera passes
+    /// [`CameraModel::validate`]; any of them given alone is still finite and fx, fy > 0.
+    pub fn validate(&self, file: &Path, prefix: &str) -> Result<(), RunDirError> {
+        let err = |field: &str, msg: String| RunDirError {
+            kind: ErrorKind::BadInput,
+            file: file.to_path_buf(),
+            line: None,
+            field: Some(format!("{prefix}.{field}")),
+            msg,
+        };
+        if let Some(d) = &self.distortion {
+            if d.len() != 5 && !d.is_empty() {
+                return Err(err(
+                    "distortion",
+                    format!("{} coefficients, expected 5 [k1, k2, p1, p2, k3]", d.len()),
+                ));
+            }
+        }
+        // Fill the unknown ones with harmless values so every given one is checked.
+        let cam = CameraModel {
+            width: self.width,
+            height: self.height,
+            fx: self.fx.unwrap_or(1.0),
+            fy: self.fy.unwrap_or(1.0),
+            cx: self.cx.unwrap_or(self.width as f64 / 2.0),
+            cy: self.cy.unwrap_or(self.height as f64 / 2.0),
+            dist: self.nominal_distortion(),
+        };
+        let partial = self.nominal().is_none();
+        match cam.validate() {
+            Ok(()) => Ok(()),
+            // A fold of the distortion is only judged against real intrinsics.
+            Err(e) if partial && e.field == "distortion" => Ok(()),
+            Err(e) => Err(err(&e.field, e.msg)),
+        }
+    }
+
+    fn nominal_distortion(&self) -> [f64; 5] {
+        let mut dist = [0.0; 5];
+        if let Some(d) = &self.distortion {
+            for (i, v) in d.iter().take(5).enumerate() {
+                dist[i] = *v;
+            }
+        }
+        dist
     }
 
     /// The section describing a known camera.
@@ -134,6 +177,107 @@ pub struct RigSection {
     pub sensors: Vec<SensorSpec>,
 }
 
+/// Farthest a ToF sensor may sit from the camera centre (m): the rig is a hand's breadth, and
+/// a sensor metres away is a unit slip (mm written as m).
+pub const MAX_RIG_OFFSET_M: f64 = 2.0;
+
+impl RigSection {
+    /// Check the rig (`prefix` names it in messages, e.g. `rig`): one to four sensors, each
+    /// position finite and within [`MAX_RIG_OFFSET_M`], each beam direction finite, non-zero
+    /// and pointing down the camera's +z (at the floor the camera looks at).
+    pub fn validate(&self, file: &Path, prefix: &str) -> Result<(), RunDirError> {
+        let err = |field: String, msg: String| RunDirError {
+            kind: ErrorKind::BadInput,
+            file: file.to_path_buf(),
+            line: None,
+            field: Some(field),
+            msg,
+        };
+        if self.sensors.is_empty() {
+            return Err(err(format!("{prefix}.sensors"), "no sensors".into()));
+        }
+        if self.sensors.len() > 4 {
+            return Err(err(
+                format!("{prefix}.sensors"),
+                format!("{} sensors, at most 4", self.sensors.len()),
+            ));
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            let f = |k: &str| format!("{prefix}.sensors[{i}].{k}");
+            for (k, v) in [("x", s.x), ("y", s.y), ("z", s.z.unwrap_or(0.0))] {
+                if !v.is_finite() {
+                    return Err(err(f(k), format!("{v} is not finite")));
+                }
+                if v.abs() > MAX_RIG_OFFSET_M {
+                    return Err(err(
+                        f(k),
+                        format!(
+                            "{v} m from the camera: beyond {MAX_RIG_OFFSET_M} m (mm written as m?)"
+                        ),
+                    ));
+                }
+            }
+            if let Some(d) = s.dir {
+                let v = d.vector();
+                if v.iter().any(|c| !c.is_finite()) {
+                    return Err(err(f("dir"), "not finite".into()));
+                }
+                if v.norm() < 1e-9 {
+                    return Err(err(f("dir"), "zero direction".into()));
+                }
+                if v.z / v.norm() < 0.5 {
+                    return Err(err(
+                        f("dir"),
+                        format!(
+                            "[{}, {}, {}] is more than 60° off the camera's +z axis: a beam must look where the camera does",
+                            v.x, v.y, v.z
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Check a `[tag]` table (`prefix` names it, e.g. `tag`): a family the AprilTag library has,
+/// an id inside that family and a finite, positive size of at most 10 m.
+pub fn validate_tag(file: &Path, prefix: &str, t: &TagSection) -> Result<(), RunDirError> {
+    use crhf_estimator::apriltag::TagFamily;
+    let err = |field: &str, msg: String| RunDirError {
+        kind: ErrorKind::BadInput,
+        file: file.to_path_buf(),
+        line: None,
+        field: Some(format!("{prefix}.{field}")),
+        msg,
+    };
+    let family = TagFamily::new(&t.family).map_err(|e| err("family", e.to_string()))?;
+    if t.id >= family.ncodes() {
+        return Err(err(
+            "id",
+            format!(
+                "{} is outside {} (ids 0..={})",
+                t.id,
+                t.family,
+                family.ncodes().saturating_sub(1)
+            ),
+        ));
+    }
+    if !(t.size_m > 0.0 && t.size_m.is_finite()) {
+        return Err(err(
+            "size_m",
+            format!("{} must be a positive, finite edge length (m)", t.size_m),
+        ));
+    }
+    if t.size_m > 10.0 {
+        return Err(err(
+            "size_m",
+            format!("{} m is not a tag edge (mm written as m?)", t.size_m),
+        ));
+    }
+    Ok(())
+}
+
 /// Kind of run.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -205,54 +349,30 @@ pub fn read_run_toml(path: &Path) -> Result<RunToml, RunDirError> {
         field: Some(field.to_string()),
         msg,
     };
-    if meta.camera.width == 0 || meta.camera.height == 0 {
-        return Err(field_err(
-            "camera.width",
-            "image size must be non-zero".into(),
-        ));
-    }
-    if let Some(d) = &meta.camera.distortion {
-        if d.len() != 5 && !d.is_empty() {
-            return Err(field_err(
-                "camera.distortion",
-                format!("{} coefficients, expected 5 [k1, k2, p1, p2, k3]", d.len()),
-            ));
-        }
-    }
-    for (k, v) in [("camera.fx", meta.camera.fx), ("camera.fy", meta.camera.fy)] {
-        if let Some(v) = v {
-            if !(v > 0.0 && v.is_finite()) {
-                return Err(field_err(k, format!("{v} must be positive")));
-            }
-        }
-    }
+    meta.camera.validate(path, "camera")?;
     if let Some(t) = &meta.tag {
-        if !(t.size_m > 0.0 && t.size_m.is_finite()) {
-            return Err(field_err(
-                "tag.size_m",
-                format!("{} must be positive", t.size_m),
-            ));
-        }
+        validate_tag(path, "tag", t)?;
     }
     if let Some(r) = &meta.rig {
-        if r.sensors.is_empty() {
-            return Err(field_err("rig.sensors", "no sensors".into()));
+        r.validate(path, "rig")?;
+    }
+    if let Some(b) = meta.chessboard() {
+        let key = if meta.chessboard.is_some() {
+            "chessboard"
+        } else {
+            "run.chessboard"
+        };
+        if b.cols < 2 || b.rows < 2 {
+            return Err(field_err(
+                &format!("{key}.cols"),
+                format!("{}x{} inner corners: at least 2x2", b.cols, b.rows),
+            ));
         }
-        for (i, s) in r.sensors.iter().enumerate() {
-            if !(s.x.is_finite() && s.y.is_finite()) {
-                return Err(field_err(
-                    &format!("rig.sensors[{i}]"),
-                    "position not finite".into(),
-                ));
-            }
-            if let Some(d) = s.dir {
-                if d.vector().norm() < 1e-9 {
-                    return Err(field_err(
-                        &format!("rig.sensors[{i}].dir"),
-                        "zero direction".into(),
-                    ));
-                }
-            }
+        if !(b.square_m > 0.0 && b.square_m.is_finite()) {
+            return Err(field_err(
+                &format!("{key}.square_m"),
+                format!("{} must be positive", b.square_m),
+            ));
         }
     }
     if meta.run.kind == RunKind::CameraCalibration && meta.chessboard().is_none() {
