@@ -8,7 +8,7 @@ use crhf_devices::camera::CameraFormat;
 use crhf_devices::{TofConfig, TofProtocol};
 use crhf_estimator::frame::EstimatorOptions;
 use crhf_platform::ErrorKind;
-use crhf_runs::rundir::{parse_toml, read_text, RunDirError, TagSection};
+use crhf_runs::rundir::{parse_toml, read_text, validate_tag, RunDirError, TagSection};
 use crhf_runs::synth::SceneArgs;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -48,6 +48,9 @@ pub struct DaemonConfig {
     /// The mocked bench instead of `[camera]`, `[[tof]]` and `[stewart]` (docs/bench-sim.toml).
     #[serde(default)]
     pub sim: Option<SimBenchConfig>,
+    /// The target gate's residual limits (`crate::gate::ResidualLimits`).
+    #[serde(default)]
+    pub gate: crate::gate::ResidualLimits,
 }
 
 /// The top-level keys [`DaemonConfig`] owns; every other top-level key must be one a caller
@@ -64,6 +67,7 @@ pub const DAEMON_KEYS: &[&str] = &[
     "status",
     "duration_s",
     "sim",
+    "gate",
 ];
 
 /// `[sim]`: the mocked bench of `crhf sim` (renderer camera, PTY ToF ×4, PTY Stewart controller).
@@ -496,6 +500,12 @@ impl DaemonConfig {
 
     /// Checks of the sections every bench has (real or `[sim]`): MAVLink, status, duration, estimator.
     fn validate_outputs(&self, file: &Path) -> Result<(), RunDirError> {
+        if let Some(t) = &self.tag {
+            validate_tag(file, "tag", t)?;
+        }
+        self.gate
+            .check()
+            .map_err(|(k, m)| bad(file, &format!("gate.{k}"), m))?;
         if let Some(m) = &self.mavlink {
             let a = m.address.as_deref().ok_or_else(|| {
                 bad(

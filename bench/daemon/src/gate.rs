@@ -15,11 +15,19 @@
 //! 4. **Degradation**: nothing worse than `max_degradation` (`[mavlink]`).
 //! 5. **Finiteness**: a non-finite pose or capture time is never sent (a non-finite range is
 //!    dropped, the pose still goes).
+//! 6. **Residuals** ([`ResidualLimits`], `[gate]` of bench.toml): a pose whose own evidence
+//!    contradicts it is never sent, whatever the calibration files said — the tag must face the
+//!    camera (a tag is only seen from its front: a mirrored camera, `fx < 0`, gives a pose seen
+//!    from behind), the pose's corners reprojected must land on the frame's detected corners,
+//!    and its plane must cross the optical axis where the ToF plane does.
 
 use crate::target_stream::MavlinkConfig;
 use crhf_bridge::{Degradation, TargetEstimate};
+use crhf_estimator::apriltag::CORNER_TAG_UNITS;
 use crhf_estimator::frame::{EstimateMode, EstimatorOptions, FrameEstimate};
-use crhf_estimator::Pose;
+use crhf_estimator::{CameraModel, Pose};
+use nalgebra::Vector3;
+use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
@@ -158,6 +166,141 @@ pub fn target_with_std(e: &FrameEstimate) -> Option<(Pose, Degradation, TargetSt
     candidate(e, Fly::Daemon).map(|t| (t.pose, t.degradation, t.std))
 }
 
+/// How far a pose's own residuals may be off before it is refused: `[gate]` of bench.toml.
+/// Each limit is the larger of an absolute and a relative bound, so neither a distant small tag
+/// (pixel noise) nor a close large one (tiny relative errors, many pixels) is refused for noise.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ResidualLimits {
+    /// RMS distance (px) of the pose's reprojected corners from the detected ones …
+    pub max_reprojection_px: f64,
+    /// … or this fraction of the tag's mean edge in the image, whichever is larger.
+    pub max_reprojection_rel: f64,
+    /// Where the pose's tag plane crosses the optical axis vs where the ToF plane does (m) …
+    pub max_plane_m: f64,
+    /// … or this fraction of the ToF range, whichever is larger.
+    pub max_plane_rel: f64,
+    /// Largest angle (deg) between the line of sight and the tag's normal: beyond it the tag
+    /// is seen edge-on or from behind, which no detection can be.
+    pub max_view_angle_deg: f64,
+}
+
+impl Default for ResidualLimits {
+    fn default() -> Self {
+        ResidualLimits {
+            max_reprojection_px: 4.0,
+            max_reprojection_rel: 0.08,
+            max_plane_m: 0.08,
+            max_plane_rel: 0.08,
+            max_view_angle_deg: 80.0,
+        }
+    }
+}
+
+impl ResidualLimits {
+    /// Values serde cannot check: `Err((key, why))`.
+    pub fn check(&self) -> Result<(), (String, String)> {
+        for (k, v) in [
+            ("max_reprojection_px", self.max_reprojection_px),
+            ("max_reprojection_rel", self.max_reprojection_rel),
+            ("max_plane_m", self.max_plane_m),
+            ("max_plane_rel", self.max_plane_rel),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err((k.into(), format!("{v} must be positive")));
+            }
+        }
+        if !(self.max_view_angle_deg > 0.0 && self.max_view_angle_deg < 90.0) {
+            return Err((
+                "max_view_angle_deg".into(),
+                format!("{} must be within 0..90", self.max_view_angle_deg),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the residual rule checks a pose against: the camera and tag the estimate was made with
+/// and the limits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ResidualCheck {
+    /// The camera the estimator used.
+    pub camera: CameraModel,
+    /// The tag's edge (m).
+    pub tag_size_m: f64,
+    /// The limits.
+    pub limits: ResidualLimits,
+}
+
+/// A pose's residuals against its own frame's evidence.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Residuals {
+    /// Angle (deg) between the line of sight to the tag and the tag's normal (into the tag).
+    pub view_angle_deg: f64,
+    /// RMS corner reprojection error (px) and the tag's mean edge (px); `None` without a
+    /// detection on the frame (a prediction) or when a corner projects behind the camera.
+    pub reprojection_px: Option<(f64, f64)>,
+    /// The pose's plane minus the ToF plane along the optical axis (m), and the ToF range;
+    /// `None` without a ToF plane.
+    pub plane_m: Option<(f64, f64)>,
+}
+
+impl ResidualCheck {
+    /// The residuals of `pose` against frame `e`.
+    pub fn residuals(&self, e: &FrameEstimate, pose: &Pose) -> Residuals {
+        let t = pose.translation.vector;
+        // docs/conventions.md: the tag's z points into the platform, away from the camera.
+        let n = pose.rotation * Vector3::z();
+        let cos = n.dot(&t) / t.norm().max(1e-12);
+        let view_angle_deg = cos.clamp(-1.0, 1.0).acos().to_degrees();
+        let reprojection_px = e.detection.as_ref().and_then(|d| {
+            let h = self.tag_size_m / 2.0;
+            let mut sq = 0.0;
+            for (k, [x, y]) in CORNER_TAG_UNITS.iter().enumerate() {
+                let p = pose * nalgebra::Point3::new(x * h, y * h, 0.0);
+                let px = self.camera.project(&p.coords)?;
+                sq += (px - d.corners[k]).norm_squared();
+            }
+            let edge = (0..4)
+                .map(|k| (d.corners[(k + 1) % 4] - d.corners[k]).norm())
+                .sum::<f64>()
+                / 4.0;
+            Some(((sq / 4.0).sqrt(), edge))
+        });
+        let plane_m = e.range_m.filter(|r| r.is_finite()).and_then(|r| {
+            // The tag plane n·(p − t) = 0 meets the optical axis p = (0, 0, s) at s = n·t / n_z.
+            (n.z.abs() > 1e-6).then(|| (n.dot(&t) / n.z - r, r))
+        });
+        Residuals {
+            view_angle_deg,
+            reprojection_px,
+            plane_m,
+        }
+    }
+
+    /// The refusal `pose` earns on frame `e`, if any.
+    pub fn judge(&self, e: &FrameEstimate, pose: &Pose) -> Option<Refusal> {
+        let l = &self.limits;
+        let r = self.residuals(e, pose);
+        if !(r.view_angle_deg <= l.max_view_angle_deg) {
+            return Some(Refusal::FacingAway {
+                view_angle_deg: r.view_angle_deg,
+            });
+        }
+        if let Some((px, edge)) = r.reprojection_px {
+            if !(px <= l.max_reprojection_px.max(l.max_reprojection_rel * edge)) {
+                return Some(Refusal::Reprojection { rms_px: px });
+            }
+        }
+        if let Some((dz, range)) = r.plane_m {
+            if !(dz.abs() <= l.max_plane_m.max(l.max_plane_rel * range)) {
+                return Some(Refusal::PlaneResidual { off_m: dz });
+            }
+        }
+        None
+    }
+}
+
 /// What the gate is set to.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GateConfig {
@@ -170,16 +313,37 @@ pub struct GateConfig {
     /// A prediction is sent only this long after the tag was last seen (s): the tracker's
     /// `max_occlusion_s`.
     pub coast_limit_s: f64,
+    /// The residual rule (6); `None` skips it (a gate that knows no camera).
+    pub residuals: Option<ResidualCheck>,
 }
 
 impl GateConfig {
-    /// The daemon's gate for a `[mavlink]` table and the estimator's options.
+    /// The daemon's gate for a `[mavlink]` table and the estimator's options (no residual rule
+    /// until [`GateConfig::with_residuals`]).
     pub fn new(mavlink: &MavlinkConfig, opts: &EstimatorOptions) -> Self {
         GateConfig {
             fly: Fly::Daemon,
             max_age_s: mavlink.max_age_s,
             max_degradation: mavlink.max_degradation,
             coast_limit_s: opts.tracker.max_occlusion_s,
+            residuals: None,
+        }
+    }
+
+    /// The same gate checking each pose's residuals against the camera and tag it was made with.
+    pub fn with_residuals(
+        self,
+        camera: CameraModel,
+        tag_size_m: f64,
+        limits: ResidualLimits,
+    ) -> Self {
+        GateConfig {
+            residuals: Some(ResidualCheck {
+                camera,
+                tag_size_m,
+                limits,
+            }),
+            ..self
         }
     }
 
@@ -209,6 +373,21 @@ pub enum Refusal {
     Degraded(Degradation),
     /// Non-finite pose or capture time.
     NonFinite,
+    /// The tag would be seen edge-on or from behind (rule 6).
+    FacingAway {
+        /// Angle between the line of sight and the tag's normal (deg).
+        view_angle_deg: f64,
+    },
+    /// The pose's corners reprojected miss the detected ones (rule 6).
+    Reprojection {
+        /// RMS corner error (px).
+        rms_px: f64,
+    },
+    /// The pose's plane is not where the ToF sensors measure it (rule 6).
+    PlaneResidual {
+        /// Pose plane − ToF plane along the optical axis (m).
+        off_m: f64,
+    },
 }
 
 impl Refusal {
@@ -220,6 +399,9 @@ impl Refusal {
             Refusal::CoastedTooLong { .. } => "coasted_too_long",
             Refusal::Degraded(_) => "degraded",
             Refusal::NonFinite => "non_finite",
+            Refusal::FacingAway { .. } => "facing_away",
+            Refusal::Reprojection { .. } => "reprojection",
+            Refusal::PlaneResidual { .. } => "plane_residual",
         }
     }
 }
@@ -237,6 +419,18 @@ impl fmt::Display for Refusal {
             }
             Refusal::Degraded(d) => write!(f, "degraded to {d}, beyond max_degradation"),
             Refusal::NonFinite => write!(f, "non-finite pose or capture time"),
+            Refusal::FacingAway { view_angle_deg } => write!(
+                f,
+                "the tag would face away from the camera ({view_angle_deg:.0}° off the line of sight): check fx, fy"
+            ),
+            Refusal::Reprojection { rms_px } => write!(
+                f,
+                "its corners reprojected miss the detection by {rms_px:.1} px RMS: check the camera and [tag] size_m"
+            ),
+            Refusal::PlaneResidual { off_m } => write!(
+                f,
+                "its plane is {off_m:+.3} m from the ToF plane on the optical axis: check the camera and [tag] size_m"
+            ),
         }
     }
 }
@@ -337,6 +531,9 @@ impl TargetGate {
         if !finite {
             return Err(Refusal::NonFinite);
         }
+        if let Some(r) = self.cfg.residuals.and_then(|c| c.judge(e, &t.pose)) {
+            return Err(r);
+        }
         Ok(TargetEstimate {
             valid: true,
             range_m: e.range_m.filter(|r| r.is_finite()),
@@ -414,6 +611,7 @@ mod tests {
             max_age_s: 0.1,
             max_degradation: Degradation::Coasting,
             coast_limit_s: 0.25,
+            residuals: None,
         }
     }
 
@@ -597,5 +795,261 @@ mod tests {
             .parse::<Fly>()
             .unwrap_err()
             .contains("daemon, fused"));
+    }
+
+    /// A tilted deck 1.2 m below the camera and what each part of the bench sees of it: the
+    /// detection (the true camera's projection of the tag's corners) and the four ToF ranges
+    /// (ray–plane intersections along the paper's rig beams).
+    struct Scene {
+        truth: Pose,
+        camera: CameraModel,
+        size_m: f64,
+        rig: Vec<crhf_estimator::crhf::RigSensor>,
+    }
+
+    impl Scene {
+        fn new() -> Self {
+            let truth = Pose::from_parts(
+                Translation3::new(0.05, -0.03, 1.2),
+                crhf_estimator::pose::from_euler_rpy(0.08, -0.05, 0.3),
+            );
+            let rig = [(1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0)]
+                .map(|(x, y)| crhf_estimator::crhf::RigSensor {
+                    position: Vector3::new(0.097 * x, 0.097 * y, 0.0),
+                    direction: Vector3::z(),
+                })
+                .to_vec();
+            Scene {
+                truth,
+                camera: CameraModel::paper_default(),
+                size_m: 0.2,
+                rig,
+            }
+        }
+
+        fn detection(&self) -> TagDetection {
+            let h = self.size_m / 2.0;
+            let corners = CORNER_TAG_UNITS.map(|[x, y]| {
+                let p = self.truth * nalgebra::Point3::new(x * h, y * h, 0.0);
+                self.camera.project(&p.coords).unwrap()
+            });
+            let c = self.camera.project(&self.truth.translation.vector).unwrap();
+            TagDetection {
+                id: 0,
+                hamming: 0,
+                decision_margin: 80.0,
+                corners,
+                center: c,
+                homography: crhf_estimator::apriltag::homography_from_corners(&corners).unwrap(),
+            }
+        }
+
+        /// Distance along each beam to the deck plane.
+        fn ranges(&self) -> Vec<Option<f64>> {
+            let n = self.truth.rotation * Vector3::z();
+            let p0 = self.truth.translation.vector;
+            self.rig
+                .iter()
+                .map(|s| Some(n.dot(&(p0 - s.position)) / n.dot(&s.direction)))
+                .collect()
+        }
+
+        /// The ToF plane's range on the optical axis.
+        fn axis_range(&self) -> f64 {
+            let n = self.truth.rotation * Vector3::z();
+            n.dot(&self.truth.translation.vector) / n.z
+        }
+
+        /// Each sensor's distance → pixel table, through the true camera.
+        fn tables(&self) -> Vec<Option<crhf_estimator::tof::TofTable>> {
+            self.rig
+                .iter()
+                .enumerate()
+                .map(|(i, s)| {
+                    let d: Vec<f64> = (0..30).map(|k| 0.3 + 0.1 * k as f64).collect();
+                    let px: Vec<_> = d
+                        .iter()
+                        .map(|&d| {
+                            self.camera
+                                .project(&(s.position + d * s.direction))
+                                .unwrap()
+                        })
+                        .collect();
+                    crhf_estimator::tof::TofTable::from_columns(
+                        i as u8 + 1,
+                        d.clone(),
+                        px.iter().map(|p| p.x).collect(),
+                        px.iter().map(|p| p.y).collect(),
+                    )
+                    .ok()
+                })
+                .collect()
+        }
+
+        fn check(&self, camera: CameraModel, size_m: f64) -> ResidualCheck {
+            ResidualCheck {
+                camera,
+                tag_size_m: size_m,
+                limits: ResidualLimits::default(),
+            }
+        }
+
+        /// A frame estimate offering `pose` (every method) on the seen tag.
+        fn offering(&self, pose: Pose) -> FrameEstimate {
+            let m = MethodEstimate {
+                pose: Some(pose),
+                mode: EstimateMode::Full,
+            };
+            FrameEstimate {
+                t_s: 1.0,
+                detection: Some(self.detection()),
+                crhf: m.clone(),
+                atda: m.clone(),
+                fused: m,
+                fused_covariance: None,
+                tof_intrinsics: None,
+                range_m: Some(self.axis_range()),
+                sensors_used: 4,
+            }
+        }
+    }
+
+    #[test]
+    fn the_true_pose_passes_the_residual_rule_and_a_mirrored_one_does_not() {
+        let s = Scene::new();
+        let check = s.check(s.camera, s.size_m);
+        let e = s.offering(s.truth);
+        let r = check.residuals(&e, &s.truth);
+        assert!(r.reprojection_px.unwrap().0 < 1e-9, "{r:?}");
+        assert!(r.plane_m.unwrap().0.abs() < 1e-9, "{r:?}");
+        assert!(r.view_angle_deg < 10.0, "{r:?}");
+        assert_eq!(check.judge(&e, &s.truth), None);
+        // Turned over (seen from behind): what a mirrored camera (fx < 0) makes of the tag.
+        let flipped = s.truth * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        assert!(matches!(
+            check.judge(&s.offering(flipped), &flipped),
+            Some(Refusal::FacingAway { view_angle_deg }) if view_angle_deg > 170.0
+        ));
+    }
+
+    #[test]
+    fn a_pose_of_the_wrong_size_or_depth_is_refused_and_never_reaches_the_bridge() {
+        let s = Scene::new();
+        let e = s.offering(s.truth);
+        // The tag is 0.2 m; a gate told 0.16 m reprojects corners 20 % short of the detection.
+        let small = s.check(s.camera, 0.16);
+        assert!(matches!(
+            small.judge(&e, &s.truth),
+            Some(Refusal::Reprojection { rms_px }) if rms_px > 5.0
+        ));
+        // A pose 25 % too far whose tag is 25 % too big reprojects exactly (what ATDA makes of
+        // a wrong size_m) — but its plane is 0.3 m behind the ToF plane.
+        let mut far = s.truth;
+        far.translation.vector *= 1.25;
+        let big = s.check(s.camera, 0.25);
+        let r = big.residuals(&e, &far);
+        assert!(r.reprojection_px.unwrap().0 < 1e-6, "{r:?}");
+        assert!(matches!(
+            big.judge(&e, &far),
+            Some(Refusal::PlaneResidual { off_m }) if (off_m - 0.25 * s.axis_range()).abs() < 1e-6
+        ));
+        // Within the limits: 2 cm of depth error is noise, not a refusal.
+        let mut near = s.truth;
+        near.translation.vector *= 1.0 + 0.02 / 1.2;
+        assert_eq!(s.check(s.camera, s.size_m).judge(&e, &near), None);
+        // Through the gate: refused with its key, and the bridge gets an invalid estimate.
+        let mut g = TargetGate::new(GateConfig {
+            residuals: Some(big),
+            ..cfg()
+        });
+        let far_frame = s.offering(far);
+        let j = g.judge(&far_frame, 1.0);
+        assert!(matches!(j.verdict, Err(Refusal::PlaneResidual { .. })));
+        assert!(!j.for_bridge(&far_frame).valid);
+        assert_eq!(g.refused()["plane_residual"], 1);
+        assert!(j.verdict.unwrap_err().to_string().contains("size_m"));
+    }
+
+    #[test]
+    fn residual_limits_are_checked_and_read_from_toml() {
+        assert_eq!(ResidualLimits::default().check(), Ok(()));
+        let l: ResidualLimits = toml::from_str("max_reprojection_px = 2.5").unwrap();
+        assert_eq!(l.max_reprojection_px, 2.5);
+        assert_eq!(l.max_plane_m, ResidualLimits::default().max_plane_m);
+        let bad = ResidualLimits {
+            max_plane_m: f64::NAN,
+            ..Default::default()
+        };
+        assert_eq!(bad.check().unwrap_err().0, "max_plane_m");
+        let bad = ResidualLimits {
+            max_view_angle_deg: 90.0,
+            ..Default::default()
+        };
+        assert_eq!(bad.check().unwrap_err().0, "max_view_angle_deg");
+        assert!(toml::from_str::<ResidualLimits>("max_reproj = 1.0").is_err());
+    }
+
+    /// Issue 14's measurement: `fx = -458.5` in calib.toml flew 100 % "valid" poses with x of
+    /// the wrong sign and 172° of roll. Load-time validation now refuses the file; here it is
+    /// bypassed, the estimator given the mirrored camera directly, and every method's pose of a
+    /// real view must still be refused by the gate — while the true camera's poses all pass.
+    #[test]
+    fn a_mirrored_camera_bypassing_validation_never_yields_a_sent_target() {
+        use crhf_estimator::frame::{Calibration, FrameEstimator, TagSpec};
+        let s = Scene::new();
+        let tag = TagSpec {
+            family: "tag36h11".into(),
+            id: 0,
+            size_m: s.size_m,
+        };
+        let run = |camera: CameraModel| {
+            let calib = Calibration {
+                camera,
+                rig: s.rig.clone(),
+                tables: s.tables(),
+            };
+            let mut out = Vec::new();
+            for fly in [Fly::Daemon, Fly::Fused, Fly::Crhf, Fly::Atda] {
+                let mut est =
+                    FrameEstimator::new(calib.clone(), tag.clone(), EstimatorOptions::default())
+                        .unwrap();
+                let mut g = TargetGate::new(
+                    GateConfig {
+                        fly,
+                        max_degradation: Degradation::CameraOnly,
+                        ..cfg()
+                    }
+                    .with_residuals(
+                        camera,
+                        s.size_m,
+                        ResidualLimits::default(),
+                    ),
+                );
+                let mut sent = 0;
+                for k in 0..10 {
+                    let t = 1.0 + 0.05 * k as f64;
+                    let e = est.process_detection(t, Some(s.detection()), &s.ranges());
+                    if let Ok(te) = g.judge(&e, t).verdict {
+                        sent += 1;
+                        assert!(te.valid);
+                    }
+                }
+                out.push((fly, sent, g.refused().clone()));
+            }
+            out
+        };
+        for (fly, sent, refused) in run(s.camera) {
+            assert_eq!(sent, 10, "true camera, {fly}: {refused:?}");
+        }
+        let mirrored = CameraModel {
+            fx: -458.5,
+            ..s.camera
+        };
+        for (fly, sent, refused) in run(mirrored) {
+            assert_eq!(
+                sent, 0,
+                "fx = -458.5, {fly}: sent {sent}, refused {refused:?}"
+            );
+        }
     }
 }

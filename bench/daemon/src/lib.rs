@@ -300,6 +300,7 @@ pub async fn run_config(
         end_with_profile,
         status_interval_s: cfg.status.interval_s,
         on_status: None,
+        gate: cfg.gate,
     };
     pipeline::run(
         Devices {

@@ -220,10 +220,13 @@ pub fn replay_and_stream(
         None => MavlinkConfig::default(),
     };
     let s = setup(&run, calib, options)?;
-    let mut gate = TargetGate::new(GateConfig {
-        fly,
-        ..GateConfig::new(&cfg, &s.opts)
-    });
+    let mut gate = TargetGate::new(
+        GateConfig {
+            fly,
+            ..GateConfig::new(&cfg, &s.opts)
+        }
+        .with_residuals(s.calib.camera, s.tag.size_m, Default::default()),
+    );
     let first_t_s = run.frames.first().map_or(0.0, |f| f.t_s);
     let clock = Arc::new(if args.realtime {
         ReplayClock::paced(first_t_s)

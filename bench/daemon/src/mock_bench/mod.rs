@@ -217,6 +217,7 @@ pub async fn record_tof_calibration_live(
         end_with_profile: false,
         status_interval_s: 0.0,
         on_status: None,
+        gate: Default::default(),
     };
     pipeline::run(
         Devices {
@@ -361,6 +362,7 @@ pub async fn live_bench(
         end_with_profile: args.duration.is_none(),
         status_interval_s: args.status_every,
         on_status: None,
+        gate: Default::default(),
     };
     Ok(LiveBench {
         devices: Devices {

@@ -100,6 +100,8 @@ pub struct PipelineConfig {
     pub status_interval_s: f64,
     /// Called with each status line (default: the log).
     pub on_status: Option<StatusSink>,
+    /// The target gate's residual limits (`[gate]` of bench.toml).
+    pub gate: crate::gate::ResidualLimits,
 }
 
 /// What a run did.

@@ -41,7 +41,11 @@ pub(super) fn connect(cfg: &PipelineConfig) -> anyhow::Result<Option<Output>> {
     stream.set_tag_size(Some(cfg.tag.size_m));
     Ok(Some(Output {
         stream,
-        gate: TargetGate::new(GateConfig::new(m, &cfg.opts)),
+        gate: TargetGate::new(GateConfig::new(m, &cfg.opts).with_residuals(
+            cfg.calib.camera,
+            cfg.tag.size_m,
+            cfg.gate,
+        )),
     }))
 }
 
