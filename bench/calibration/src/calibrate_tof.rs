@@ -259,11 +259,17 @@ pub fn fit_tables(
 pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
     let run = RunDir::open(&args.run)?;
     if run.meta.run.kind != RunKind::TofCalibration {
-        tracing::warn!(
-            "{}: run kind is {:?}, not tof_calibration; calibrating anyway",
-            run.path.display(),
-            run.meta.run.kind
-        );
+        return Err(RunDirError {
+            kind: crhf_platform::ErrorKind::BadInput,
+            file: run.path.join("run.toml"),
+            line: None,
+            field: Some("run.kind".into()),
+            msg: format!(
+                "is {:?}; ToF calibration needs kind = \"tof_calibration\"",
+                run.meta.run.kind
+            ),
+        }
+        .into());
     }
     let (cam, intrinsics_from) = camera_for_run(&run, args.camera.as_deref())?;
     let rig_sec = run.meta.rig.clone().context("run has no [rig]")?;

@@ -26,6 +26,15 @@ fn kind_of(cause: &(dyn std::error::Error + 'static)) -> Option<ErrorKind> {
                 .downcast_ref::<crhf_bridge::address::AddressError>()
                 .map(|_| ErrorKind::BadInput)
         })
+        .or_else(|| {
+            // A MAVLink link: a bad address is bad input; a port or host that cannot be
+            // opened or resolved is a device unavailable.
+            use crhf_bridge::link::LinkError;
+            cause.downcast_ref::<LinkError>().map(|e| match e {
+                LinkError::Address(_) | LinkError::NotMavlink(_) => ErrorKind::BadInput,
+                _ => ErrorKind::Unavailable,
+            })
+        })
 }
 
 /// Map an error chain to a process exit code: the first cause whose kind is not

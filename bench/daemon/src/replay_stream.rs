@@ -59,7 +59,7 @@ pub struct StreamArgs {
     #[arg(long, requires = "autopilot")]
     pub mavlink: Option<String>,
     /// Autopilot profile: `ardupilot`, `px4` or `px4-vte` (see docs/mavlink.md).
-    #[arg(long, requires = "mavlink")]
+    #[arg(long, requires = "mavlink", value_parser = ["ardupilot", "px4", "px4-vte"])]
     pub autopilot: Option<String>,
     /// Keep the recording's pace instead of sending as fast as frames are estimated (needed for
     /// `px4` and `px4-vte`, which pair each target with live vehicle state).
@@ -67,7 +67,7 @@ pub struct StreamArgs {
     pub realtime: bool,
     /// The estimate flown on: `daemon` (fused, else CRHF, else ATDA, as the live daemon), or one
     /// poses.csv method alone: `fused`, `crhf`, `atda`.
-    #[arg(long, default_value = "daemon", requires = "mavlink")]
+    #[arg(long, default_value = "daemon", requires = "mavlink", value_parser = ["daemon", "fused", "crhf", "atda"])]
     pub fly: String,
     /// `[mavlink]` options (TOML: sysid, compid, mount, rate cap, max age …); default: built-in.
     #[arg(long, requires = "mavlink")]
@@ -210,10 +210,14 @@ pub fn replay_and_stream(
     }
     let run = RunDir::open(run_path)?;
     if run.meta.run.kind == RunKind::CameraCalibration {
-        anyhow::bail!(
-            "{}: a camera_calibration run has no poses to stream",
-            run_path.display()
-        );
+        return Err(crhf_runs::rundir::RunDirError {
+            field: Some("run.kind".into()),
+            ..crhf_runs::rundir::RunDirError::file(
+                &run_path.join("run.toml"),
+                "is camera_calibration: such a run has no poses to stream",
+            )
+        }
+        .into());
     }
     let cfg = match &args.mavlink_config {
         Some(p) => load_mavlink_config(p)?,

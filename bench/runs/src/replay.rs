@@ -236,10 +236,14 @@ pub fn replay_to_file(
 ) -> anyhow::Result<ReplaySummary> {
     let run = RunDir::open(run_path)?;
     if run.meta.run.kind == RunKind::CameraCalibration {
-        anyhow::bail!(
-            "{}: a camera_calibration run has no poses to estimate",
-            run_path.display()
-        );
+        return Err(crate::rundir::RunDirError {
+            field: Some("run.kind".into()),
+            ..crate::rundir::RunDirError::file(
+                &run_path.join("run.toml"),
+                "is camera_calibration: such a run has no poses to estimate",
+            )
+        }
+        .into());
     }
     let s = setup(&run, calib, options)?;
     let mut w = PosesWriter::create(out, true)?;

@@ -208,9 +208,8 @@ pub fn report(run: &Path, poses: Option<&Path>) -> anyhow::Result<Vec<MethodAccu
 pub fn load(run: &Path, poses: Option<&Path>) -> anyhow::Result<(Vec<PoseRow>, Vec<TruthRow>)> {
     let tp = run.join("truth.csv");
     if !tp.exists() {
-        anyhow::bail!(
-            "{}: no truth.csv, so accuracy cannot be scored",
-            run.display()
+        return Err(
+            crate::rundir::RunDirError::file(&tp, "missing, so accuracy cannot be scored").into(),
         );
     }
     let truth = read_truth(&tp)?;
@@ -218,11 +217,14 @@ pub fn load(run: &Path, poses: Option<&Path>) -> anyhow::Result<(Vec<PoseRow>, V
         .map(Path::to_path_buf)
         .unwrap_or_else(|| run.join("poses.csv"));
     if !pp.exists() {
-        anyhow::bail!(
-            "{}: no poses (run `crhf replay {}` first)",
-            pp.display(),
-            run.display()
-        );
+        return Err(crate::rundir::RunDirError::file(
+            &pp,
+            format!(
+                "missing: no poses (run `crhf replay {}` first)",
+                run.display()
+            ),
+        )
+        .into());
     }
     let poses = read_poses(&pp)?;
     Ok((poses, truth))
