@@ -12,6 +12,7 @@ pub mod recorder;
 pub mod replay_stream;
 pub mod sim_world;
 pub mod sources;
+pub mod tag_check;
 pub mod target_stream;
 
 use anyhow::Context;

@@ -37,9 +37,14 @@ pub(super) fn run_detector(
     out: mpsc::SyncSender<Detected>,
 ) -> anyhow::Result<()> {
     let mut det = Detector::new(family, opts)?;
+    let mut wrong_tag = crate::tag_check::WrongTag::new(family, tag_id);
     while let Some((n, f)) = latest.take() {
         let t0 = Instant::now();
-        let d = detect_tag(&mut det, &f.image, tag_id);
+        let all = det.detect(&f.image);
+        if let Some(w) = wrong_tag.observe(f.t_s, &all) {
+            tracing::warn!("{w}");
+        }
+        let d = crate::tag_check::tracked(all, tag_id);
         if out.send((n, f, d, t0.elapsed())).is_err() {
             break;
         }

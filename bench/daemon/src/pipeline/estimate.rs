@@ -62,6 +62,7 @@ fn estimator_thread(
     let (family, det_opts, tag_id) = (tag.family.clone(), opts.detector, tag.id);
     let tag_size_m = tag.size_m;
     let mut est = FrameEstimator::new(calib, tag, opts)?;
+    let mut size_check = crate::tag_check::TagSize::new(est.calib.camera, tag_size_m);
     // Detection runs on its own thread, overlapping the wait for a frame's ranges and the
     // previous frame's solve; the estimator stays strictly in frame order.
     let (dtx, drx) = mpsc::sync_channel::<Detected>(1);
@@ -85,6 +86,9 @@ fn estimator_thread(
                 .checked_sub(det_time)
                 .unwrap_or_else(Instant::now);
             let e = est.process_detection(t, det, &ranges);
+            if let Some(w) = size_check.observe(&e) {
+                tracing::warn!("{w}");
+            }
             stats
                 .est_ns
                 .fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
