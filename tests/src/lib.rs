@@ -20,30 +20,28 @@ pub fn peer_script(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// True when python can import `modules` (comma-separated, e.g. `"pymavlink, numpy"`); otherwise
-/// the test fails with the install command, unless CRHF_SKIP_PY=1 asks for an explicit skip
-/// (printed, never counted as a pass).
-pub fn python_ready(test: &str, modules: &str) -> bool {
+/// Fail the calling test unless python can import `modules` (comma-separated, e.g.
+/// `"pymavlink, numpy"`): a Python-peer test that did not run must never count as passed.
+/// To leave these tests out, build with `CRHF_SKIP_PY=1` (tests/build.rs sets `cfg(crhf_skip_py)`):
+/// each is then marked ignored with its reason (`#[cfg_attr(crhf_skip_py, ignore = "…")]`), and
+/// cargo reports it as ignored, not passed.
+pub fn require_python(test: &str, modules: &str) {
     let probe = Command::new(python())
         .args(["-c", &format!("import {modules}")])
         .env("MAVLINK20", "1")
         .output();
     let why = match probe {
-        Ok(o) if o.status.success() => return true,
+        Ok(o) if o.status.success() => return,
         Ok(o) => format!(
             "python3 lacks {modules}: {}",
             String::from_utf8_lossy(&o.stderr).trim()
         ),
         Err(e) => format!("cannot run {}: {e}", python()),
     };
-    if std::env::var("CRHF_SKIP_PY").as_deref() == Ok("1") {
-        println!("SKIPPED {test}: {why} (CRHF_SKIP_PY=1)");
-        false
-    } else {
-        panic!(
-            "{why}. Install with `bash scripts/setup.sh --python`, or set CRHF_SKIP_PY=1 to skip"
-        );
-    }
+    panic!(
+        "{test}: {why}. Install with `bash scripts/setup.sh --python`, or build the tests with \
+         CRHF_SKIP_PY=1 to mark the Python-peer tests ignored"
+    );
 }
 
 /// A running Python peer: its stdout lines arrive on a channel; killed on drop.
@@ -143,9 +141,14 @@ pub fn peer_tag_in_camera(t: f64) -> Isometry3<f64> {
 }
 
 /// The `crhf` binary of this workspace: `$CRHF_BIN`, else the one beside this test's `deps/`
-/// directory, built there first if missing (same profile and target directory as the test, so
-/// after `cargo test --workspace` there is nothing to do).
+/// directory, brought up to date there first by `cargo build -p crhf-cli --bin crhf` (once per
+/// test process; a no-op when current), so no test judges a binary older than the sources.
 pub fn crhf_bin() -> PathBuf {
+    static BIN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BIN.get_or_init(build_crhf_bin).clone()
+}
+
+fn build_crhf_bin() -> PathBuf {
     if let Some(p) = std::env::var_os("CRHF_BIN") {
         return PathBuf::from(p);
     }
@@ -157,12 +160,10 @@ pub fn crhf_bin() -> PathBuf {
         .expect("tests run from target/<profile>/deps")
         .to_path_buf();
     let bin = dir.join(format!("crhf{}", std::env::consts::EXE_SUFFIX));
-    if bin.is_file() {
-        return bin;
-    }
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
-    cmd.args(["build", "-p", "crhf-bench", "--bin", "crhf"]);
+    cmd.args(["build", "--quiet", "-p", "crhf-cli", "--bin", "crhf"]);
+    cmd.current_dir(env!("CARGO_MANIFEST_DIR"));
     if dir.file_name().is_some_and(|n| n == "release") {
         cmd.arg("--release");
     }

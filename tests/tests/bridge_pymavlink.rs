@@ -11,7 +11,7 @@ use crhf_bridge::{
 use crhf_clock::MonotonicClock;
 use crhf_daemon::target_stream::TargetStream;
 use crhf_tests::{
-    json_number, peer_script, peer_tag_in_camera as tag_in_camera, python_ready, PythonPeer,
+    json_number, peer_script, peer_tag_in_camera as tag_in_camera, require_python, PythonPeer,
 };
 use nalgebra::Isometry3;
 use std::sync::Arc;
@@ -250,13 +250,15 @@ fn common_checks(o: &Outcome) {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink, numpy, scipy"
+)]
 fn ardupilot_profile_over_udpout_with_a_pitched_offset_camera() {
-    if !python_ready(
+    require_python(
         "ardupilot_profile_over_udpout_with_a_pitched_offset_camera",
         "pymavlink, numpy, scipy",
-    ) {
-        return;
-    }
+    );
     let o = run(Scenario {
         profile: Profile::Ardupilot,
         mount: MountConfig {
@@ -271,13 +273,15 @@ fn ardupilot_profile_over_udpout_with_a_pitched_offset_camera() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink, numpy, scipy"
+)]
 fn px4_profile_over_udpin_waits_for_vehicle_state() {
-    if !python_ready(
+    require_python(
         "px4_profile_over_udpin_waits_for_vehicle_state",
         "pymavlink, numpy, scipy",
-    ) {
-        return;
-    }
+    );
     let o = run(Scenario {
         profile: Profile::Px4,
         mount: MountConfig {
@@ -304,13 +308,15 @@ fn px4_profile_over_udpin_waits_for_vehicle_state() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink, numpy, scipy"
+)]
 fn px4_vte_profile_sends_target_relative_with_attitude_and_std() {
-    if !python_ready(
+    require_python(
         "px4_vte_profile_sends_target_relative_with_attitude_and_std",
         "pymavlink, numpy, scipy",
-    ) {
-        return;
-    }
+    );
     let o = run(Scenario {
         profile: Profile::Px4Vte,
         mount: MountConfig {
@@ -325,13 +331,15 @@ fn px4_vte_profile_sends_target_relative_with_attitude_and_std() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink, numpy, scipy"
+)]
 fn target_stream_replay_path_feeds_ardupilot_over_udpin() {
-    if !python_ready(
+    require_python(
         "target_stream_replay_path_feeds_ardupilot_over_udpin",
         "pymavlink, numpy, scipy",
-    ) {
-        return;
-    }
+    );
     let o = run(Scenario {
         profile: Profile::Ardupilot,
         mount: MountConfig::default(),

@@ -10,7 +10,7 @@
 use crhf_bridge::{Bridge, BridgeConfig, BridgeError, MountConfig, Profile, TargetEstimate};
 use crhf_clock::MonotonicClock;
 use crhf_tests::{
-    json_number, peer_script, peer_tag_in_camera as tag_in_camera, python_ready, PythonPeer,
+    json_number, peer_script, peer_tag_in_camera as tag_in_camera, require_python, PythonPeer,
 };
 use std::path::{Path, PathBuf};
 use std::process::ExitStatus;
@@ -156,13 +156,15 @@ fn key_files_open_to_group_or_others_or_malformed_are_refused_with_the_reason() 
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink, numpy, scipy"
+)]
 fn signed_px4_feed_survives_unsigned_foreign_key_replayed_and_stranger_traffic() {
-    if !python_ready(
+    require_python(
         "signed_px4_feed_survives_unsigned_foreign_key_replayed_and_stranger_traffic",
         "pymavlink, numpy, scipy",
-    ) {
-        return;
-    }
+    );
     let dir = KeyDir::new("feed");
     let key = dir.write("autopilot.key", &random_key(), 0o600);
     let mut peer = spawn_peer(&key);
@@ -232,13 +234,15 @@ fn signed_px4_feed_survives_unsigned_foreign_key_replayed_and_stranger_traffic()
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink, numpy, scipy"
+)]
 fn an_unsigned_bridge_is_rejected_by_the_signing_peer() {
-    if !python_ready(
+    require_python(
         "an_unsigned_bridge_is_rejected_by_the_signing_peer",
         "pymavlink, numpy, scipy",
-    ) {
-        return;
-    }
+    );
     // The other direction of the same check: the peer really verifies what it gets.
     let dir = KeyDir::new("unsigned");
     let key = dir.write("autopilot.key", &random_key(), 0o600);

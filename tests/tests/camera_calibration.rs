@@ -10,14 +10,9 @@ use crhf_estimator::camera::CameraModel;
 use crhf_estimator::chessboard::BoardRejection;
 use crhf_estimator::zhang::CalibrationOptions;
 use crhf_runs::synth_camera::{write_camera_calibration_run, CameraSynthOptions};
-use crhf_tests::{python, python_ready};
+use crhf_tests::{python, require_python};
 use std::path::Path;
 use std::process::Command;
-
-/// True when OpenCV can run (see `python_ready`: fails unless CRHF_SKIP_PY=1 skips explicitly).
-fn opencv_ready() -> bool {
-    python_ready("OpenCV comparison", "cv2, numpy")
-}
 
 /// OpenCV's intrinsics and RMS on the run, from the peer script's JSON line.
 fn opencv(run: &Path) -> (CameraModel, f64) {
@@ -74,7 +69,7 @@ fn rel_err(a: &CameraModel, t: &CameraModel) -> [f64; 4] {
 }
 
 #[test]
-fn calibration_recovers_the_true_camera_and_matches_opencv() {
+fn calibration_recovers_the_true_camera() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("cc");
     let opts = CameraSynthOptions::default();
@@ -113,10 +108,25 @@ fn calibration_recovers_the_true_camera_and_matches_opencv() {
     assert!(r > 250.0, "views reach only {r} px from the centre");
     let ud = undistortion_difference_within_px(cam, &truth, r);
     assert!(ud < 0.1, "undistortion differs by {ud} px within {r} px");
+}
 
-    if !opencv_ready() {
-        return;
-    }
+/// The same run calibrated by OpenCV (tests/peers/opencv_calibrate.py): ours is as good.
+#[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
+)]
+fn calibration_matches_opencv() {
+    require_python("calibration_matches_opencv", "cv2, numpy");
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("cc");
+    let opts = CameraSynthOptions::default();
+    let truth = opts.camera;
+    write_camera_calibration_run(&run, 11, &opts).unwrap();
+    let o = calibrate_run(&run, &CalibrationOptions::default()).unwrap();
+
+    let cam = &o.calibration.camera;
+    let ours = rel_err(cam, &truth);
     let (cv, cv_rms) = opencv(&run);
     let theirs = rel_err(&cv, &truth);
     println!(

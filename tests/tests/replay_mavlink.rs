@@ -20,7 +20,7 @@ use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::replay::ReplaySummary;
 use crhf_runs::rundir::{read_poses, read_truth, save_png, PoseRow, RunDir};
 use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
-use crhf_tests::{json_number, python, python_ready};
+use crhf_tests::{json_number, python, require_python};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -155,13 +155,15 @@ fn frame_of<'a>(line: &str, poses: &'a [PoseRow]) -> Option<&'a PoseRow> {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn replayed_flight_reaches_a_pymavlink_autopilot_as_the_daemon_would_send_it() {
-    if !python_ready(
+    require_python(
         "replayed_flight_reaches_a_pymavlink_autopilot_as_the_daemon_would_send_it",
         "pymavlink",
-    ) {
-        return;
-    }
+    );
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let run = synth_flight(dir.path(), "flight");
@@ -230,13 +232,15 @@ fn replayed_flight_reaches_a_pymavlink_autopilot_as_the_daemon_would_send_it() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn an_occlusion_past_the_coasting_limit_sends_nothing_and_no_stamp_is_late() {
-    if !python_ready(
+    require_python(
         "an_occlusion_past_the_coasting_limit_sends_nothing_and_no_stamp_is_late",
         "pymavlink",
-    ) {
-        return;
-    }
+    );
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let run = synth_flight(dir.path(), "occluded");
