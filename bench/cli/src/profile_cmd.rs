@@ -44,7 +44,7 @@ pub struct CheckArgs {
 pub struct PlotArgs {
     /// Profile file (TOML).
     pub profile: PathBuf,
-    /// Output PNG; default: the profile's name with `.png`.
+    /// Output PNG; default: the profile's file name with `.png`, in the current directory.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Platform geometry (TOML); default: the built-in bench platform.
@@ -74,7 +74,7 @@ pub fn run(c: ProfileCmd) -> anyhow::Result<()> {
         ProfileCmd::Plot(a) => {
             let stewart = load_platform(a.platform.as_deref())?;
             let p = Profile::load(&a.profile)?;
-            let out = a.out.unwrap_or_else(|| a.profile.with_extension("png"));
+            let out = a.out.unwrap_or_else(|| default_plot_path(&a.profile));
             plot_profile(&p, &stewart, &out).map_err(anyhow::Error::msg)?;
             println!("{}: wrote {}", a.profile.display(), out.display());
             Ok(())
@@ -88,10 +88,48 @@ pub fn run(c: ProfileCmd) -> anyhow::Result<()> {
     }
 }
 
+/// Where `crhf profile plot P` writes without `--out`: P's file name as `.png` in the current
+/// directory (never beside the profile, which may be a read-only checkout).
+pub fn default_plot_path(profile: &std::path::Path) -> PathBuf {
+    PathBuf::from(profile.file_name().unwrap_or(profile.as_os_str())).with_extension("png")
+}
+
+/// A file given to `crhf profile check` that is not a profile: a CSV track a profile plays back
+/// (`profiles/*` names both). `Some(note)` says why it is skipped and which of the listed
+/// profiles play it back, so it is checked through them.
+pub fn not_a_profile(path: &std::path::Path, all: &[PathBuf]) -> Option<String> {
+    if !path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("csv"))
+    {
+        return None;
+    }
+    let name = path.file_name()?.to_string_lossy().to_string();
+    let players: Vec<String> = all
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .filter(|p| std::fs::read_to_string(p).is_ok_and(|t| t.contains(&format!("\"{name}\""))))
+        .map(|p| p.display().to_string())
+        .collect();
+    Some(if players.is_empty() {
+        "skipped — a .csv track, not a profile (it is checked through the profile that plays it)"
+            .to_string()
+    } else {
+        format!(
+            "skipped — a track played back by {}, checked there",
+            players.join(", ")
+        )
+    })
+}
+
 fn check(a: CheckArgs) -> anyhow::Result<()> {
     let stewart = load_platform(a.platform.as_deref())?;
     let mut first_err: Option<anyhow::Error> = None;
     for path in &a.profiles {
+        if let Some(note) = not_a_profile(path, &a.profiles) {
+            println!("{}: {note}", path.display());
+            continue;
+        }
         let result = Profile::load(path)
             .map_err(anyhow::Error::from)
             .and_then(|p| {
@@ -179,4 +217,35 @@ async fn run_profile(a: RunArgs) -> anyhow::Result<()> {
     homed?;
     println!("home reached");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn the_shipped_profiles_csv_is_skipped_naming_its_player_and_plots_land_here() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../profiles");
+        let all: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        let csv = dir.join("recorded-deck.csv");
+        assert!(all.contains(&csv));
+        let note = not_a_profile(&csv, &all).unwrap();
+        assert!(note.contains("recorded-deck.toml"), "{note}");
+        for p in all
+            .iter()
+            .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        {
+            assert_eq!(not_a_profile(p, &all), None, "{}", p.display());
+        }
+        // A mistyped profile name is not skipped: loading it fails as before.
+        assert_eq!(not_a_profile(Path::new("deck.tml"), &all), None);
+        assert_eq!(
+            default_plot_path(&dir.join("calm.toml")),
+            PathBuf::from("calm.png")
+        );
+    }
 }
