@@ -16,6 +16,7 @@ fn args(out: &Path, duration: f64) -> SimArgs {
     SimArgs {
         out: out.to_path_buf(),
         offline: false,
+        force: false,
         live_cal: Default::default(),
         bench: MockBenchArgs {
             profile: None,
@@ -364,6 +365,7 @@ fn daemon_on_the_mocked_bench() {
         crhf_daemon::RunArgs {
             config: cfg_path,
             duration: None,
+            force: false,
         },
         crhf_calibration::SECTIONS,
     )
@@ -390,6 +392,7 @@ fn daemon_on_the_mocked_bench() {
         crhf_daemon::RunArgs {
             config: tmp.path().join("bad.toml"),
             duration: None,
+            force: false,
         },
         &[],
     )

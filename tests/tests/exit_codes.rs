@@ -270,6 +270,27 @@ fn cases() -> Vec<Case> {
             strs(&["replay", &s(&f.flight), "--out", &s(&d.join("p.csv")), "--mavlink", "serial:/dev/crhf-no-such-port:57600", "--autopilot", "ardupilot"])
         }),
         case("bench.toml ToF sensor on a port that does not exist", 69, "/dev/crhf-no-such-port", run_bench("", "[[tof]]\naddress = \"serial:/dev/crhf-no-such-port:115200\"\n")),
+        // Writing over an earlier run.
+        case("synth over an earlier run", 65, "is not empty", |f, d| {
+            let run = d.join("run");
+            copy_run(&f.flight, &run);
+            strs(&["synth", "flight", &s(&run), "--duration", "0.25"])
+        }),
+        case("--force on a folder that is not a run", 65, "no run.toml", |_, d| {
+            let dir = d.join("photos");
+            fs::create_dir_all(&dir).unwrap();
+            fs::write(dir.join("holiday.jpg"), b"x").unwrap();
+            strs(&["synth", "flight", &s(&dir), "--duration", "0.25", "--force"])
+        }),
+        case("crhf run recording into an earlier run", 65, "is not empty", move |f, d| {
+            let run = d.join("rec");
+            copy_run(&f.flight, &run);
+            run_bench("", "")(f, d);
+            let p = d.join("bench.toml");
+            let text = fs::read_to_string(&p).unwrap();
+            fs::write(&p, format!("{text}[record]\ndir = {:?}\n", run.display())).unwrap();
+            strs(&["run", "--config", &s(&p)])
+        }),
         // Flags.
         case("bad --mavlink address", 65, "carrier-pigeon", |f, d| {
             strs(&["replay", &s(&f.flight), "--out", &s(&d.join("p.csv")), "--mavlink", "carrier-pigeon", "--autopilot", "ardupilot"])
@@ -322,6 +343,40 @@ fn every_bad_input_gets_its_exit_code_and_names_what_is_wrong() {
             wrong.push(format!("{}: took {took:?}", c.what));
         }
     }
+    // --force empties an earlier run: only the new frames are left to score.
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    copy_run(&f.flight, &run);
+    let o = crhf(&["synth", "flight", &s(&run), "--duration", "0.25", "--force"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let frames = fs::read_dir(run.join("frames")).unwrap().count();
+    let rows = fs::read_to_string(run.join("frames.csv"))
+        .unwrap()
+        .lines()
+        .count()
+        - 1;
+    assert_eq!((frames, rows), (5, 5), "20 old frames, 5 new");
+    // Logs to a pipe carry no ANSI colour, NO_COLOR or not.
+    let o = Command::new(crhf_bin())
+        .args([
+            "replay",
+            &s(&f.flight),
+            "--out",
+            &s(&dir.path().join("p.csv")),
+        ])
+        .args([
+            "--mavlink",
+            "udpout:127.0.0.1:9",
+            "--autopilot",
+            "ardupilot",
+        ])
+        .env("CRHF_LOG", "info")
+        .env_remove("NO_COLOR")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && err.contains("INFO"), "{err}");
+    assert!(!err.contains('\x1b'), "ANSI escapes in piped logs: {err:?}");
     assert!(
         wrong.is_empty(),
         "{} of {} cases wrong:\n{}",

@@ -23,6 +23,9 @@ pub struct SimArgs {
     /// The earlier all-synthetic flight (rendered and replayed offline, no devices).
     #[arg(long)]
     pub offline: bool,
+    /// Empty `tof_calibration/` and `flight/` of an earlier run first (else they are refused).
+    #[arg(long)]
+    pub force: bool,
     /// The mocked bench: profile, height, MAVLink, fault drills, scene.
     #[command(flatten)]
     pub bench: MockBenchArgs,
@@ -49,9 +52,7 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
     let cal_dir = args.out.join("tof_calibration");
     let flight_dir = args.out.join("flight");
     for d in [&cal_dir, &flight_dir] {
-        if d.exists() {
-            std::fs::remove_dir_all(d)?;
-        }
+        crhf_runs::rundir::prepare_run_dir(d, args.force)?;
     }
     let calib_path = cal_dir.join("calib.toml");
     if args.live_cal.calibrate_live {

@@ -38,6 +38,9 @@ pub struct RunArgs {
     /// Stop after this many seconds (overrides `duration_s`).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Empty `[record] dir` first if it holds an earlier run (else a non-empty one is refused).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// A watch that turns true on Ctrl-C or SIGTERM (a second one exits at once with 130).
@@ -196,6 +199,14 @@ pub fn run(args: RunArgs, foreign: &[&str]) -> anyhow::Result<()> {
             "{}: a [sim] bench is flown by `crhf validate --config` (or use `crhf sim`)",
             args.config.display()
         );
+    }
+    if let Some(d) = cfg
+        .record
+        .dir
+        .as_ref()
+        .filter(|d| !d.to_string_lossy().contains("{time}"))
+    {
+        crhf_runs::rundir::prepare_run_dir(d, args.force)?;
     }
     let report = runtime()?.block_on(run_config(cfg, args.duration, false))?;
     print!("{report}");

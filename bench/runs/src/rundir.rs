@@ -17,7 +17,7 @@ pub use schema::{
     read_run_toml, validate_tag, CameraSection, ChessboardSection, DirSpec, RigSection, RunKind,
     RunSection, RunToml, SensorSpec, TagSection, MAX_RIG_OFFSET_M,
 };
-pub use writers::{pose_fields, CsvAppender, PosesWriter, RunDirWriter};
+pub use writers::{pose_fields, prepare_run_dir, CsvAppender, PosesWriter, RunDirWriter};
 
 use crhf_estimator::{Image, PixelFormat};
 use crhf_platform::{ErrorKind, KindedError};

@@ -109,6 +109,9 @@ pub struct SynthArgs {
     /// Which run to make.
     #[command(subcommand)]
     pub kind: SynthKind,
+    /// Empty the output run directory first if it holds an old run (else a non-empty one is refused).
+    #[arg(long, global = true)]
+    pub force: bool,
 }
 
 /// The kinds of synthetic run.
@@ -347,6 +350,12 @@ pub fn flight(
 
 /// Run `crhf synth`.
 pub fn run(args: SynthArgs) -> anyhow::Result<()> {
+    let target = match &args.kind {
+        SynthKind::CameraCalibration { out, .. }
+        | SynthKind::TofCalibration { out, .. }
+        | SynthKind::Flight { out, .. } => out.clone(),
+    };
+    crate::rundir::prepare_run_dir(&target, args.force)?;
     let (out, n) = match args.kind {
         SynthKind::CameraCalibration {
             out,

@@ -65,14 +65,65 @@ pub struct RunDirWriter {
     truth: Option<CsvAppender>,
 }
 
+/// Make `path` ready to become a new run directory. A directory with anything in it is refused
+/// (bad input, naming it): new frames written over an old run would be scored with its
+/// leftovers. With `force` it is emptied first — only when it is a run directory (it has a
+/// run.toml), so `--force` never deletes a folder that is not a run.
+pub fn prepare_run_dir(path: &Path, force: bool) -> Result<(), RunDirError> {
+    let mut entries = match fs::read_dir(path) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => {
+            if path.exists() && !path.is_dir() {
+                return Err(RunDirError::file(
+                    path,
+                    "exists and is not a directory: cannot write a run directory here",
+                ));
+            }
+            return Err(RunDirError::file(path, format!("cannot read: {e}")));
+        }
+    };
+    if entries.next().is_none() {
+        return Ok(());
+    }
+    if !force {
+        return Err(RunDirError::file(
+            path,
+            "is not empty: refusing to write a run over what is there (choose a new \
+             directory, or pass --force to empty this one first)",
+        ));
+    }
+    if !path.join("run.toml").is_file() {
+        return Err(RunDirError::file(
+            path,
+            "is not empty and has no run.toml: --force empties only run directories",
+        ));
+    }
+    for e in fs::read_dir(path).map_err(|e| RunDirError::file(path, format!("cannot read: {e}")))? {
+        let p = e
+            .map_err(|e| RunDirError::file(path, format!("cannot read: {e}")))?
+            .path();
+        let r = if p.is_dir() && !p.is_symlink() {
+            fs::remove_dir_all(&p)
+        } else {
+            fs::remove_file(&p)
+        };
+        r.map_err(|e| RunDirError::file(&p, format!("cannot remove (--force): {e}")))?;
+    }
+    tracing::info!("{}: emptied (--force)", path.display());
+    Ok(())
+}
+
 impl RunDirWriter {
-    /// Create the directory (and `frames/`), write run.toml and the CSV headers.
+    /// Create the directory (and `frames/`), write run.toml and the CSV headers. A directory
+    /// that is not empty is refused ([`prepare_run_dir`]; `--force` empties it before).
     pub fn create(
         path: &Path,
         meta: &RunToml,
         with_ranges: bool,
         with_truth: bool,
     ) -> Result<Self, RunDirError> {
+        prepare_run_dir(path, false)?;
         fs::create_dir_all(path.join("frames"))
             .map_err(|e| RunDirError::file(path, format!("cannot create directory: {e}")))?;
         let text = toml::to_string_pretty(meta)
