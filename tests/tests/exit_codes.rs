@@ -270,6 +270,9 @@ fn cases() -> Vec<Case> {
             strs(&["replay", &s(&f.flight), "--out", &s(&d.join("p.csv")), "--mavlink", "serial:/dev/crhf-no-such-port:57600", "--autopilot", "ardupilot"])
         }),
         case("bench.toml ToF sensor on a port that does not exist", 69, "/dev/crhf-no-such-port", run_bench("", "[[tof]]\naddress = \"serial:/dev/crhf-no-such-port:115200\"\n")),
+        case("Stewart controller homed elsewhere", 65, "not this platform's", |_, _| {
+            strs(&["probe", "stewart", "sim:stewart?home_offset_mm=5", "--home", "--seconds", "0.2"])
+        }),
         // Writing over an earlier run.
         case("synth over an earlier run", 65, "is not empty", |f, d| {
             let run = d.join("run");
@@ -356,6 +359,24 @@ fn every_bad_input_gets_its_exit_code_and_names_what_is_wrong() {
         .count()
         - 1;
     assert_eq!((frames, rows), (5, 5), "20 old frames, 5 new");
+    // A controller homed 5 mm off the configured home is reported at once, not after the
+    // driver's 15 s homing timeout, with its state and legs.
+    let t0 = Instant::now();
+    let o = crhf(&[
+        "probe",
+        "stewart",
+        "sim:stewart?home_offset_mm=5",
+        "--home",
+        "--seconds",
+        "0.2",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        t0.elapsed() < Duration::from_secs(5),
+        "took {:?}: {err}",
+        t0.elapsed()
+    );
+    assert!(err.contains("IDLE") && err.contains("+5.00"), "{err}");
     // Logs to a pipe carry no ANSI colour, NO_COLOR or not.
     let o = Command::new(crhf_bin())
         .args([

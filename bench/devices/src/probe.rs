@@ -63,7 +63,8 @@ pub struct StewartArgs {
     /// Platform geometry (TOML); default: the built-in bench platform.
     #[arg(long)]
     pub platform: Option<PathBuf>,
-    /// Home the platform (clears a latched fault) and wait until it is there.
+    /// Home the platform (clears a latched fault) and wait until it is there; a controller that
+    /// settles IDLE elsewhere is reported at once, its legs against the configured home.
     #[arg(long)]
     pub home: bool,
     /// How long to watch the feedback (s).
@@ -203,7 +204,19 @@ async fn probe_stewart(a: StewartArgs) -> anyhow::Result<()> {
     }
     if a.home {
         println!("homing …");
-        d.home_platform().await?;
+        let tol = StewartDriverConfig::default().home_tolerance_mm;
+        let watch = settled_elsewhere(d.feedback_watch(), home_mm, tol, clock.now_s());
+        tokio::select! {
+            r = d.home_platform() => r?,
+            report = watch => {
+                return Err(crate::DeviceError::new(
+                    addr.to_string(),
+                    crate::DeviceErrorKind::Config,
+                    report,
+                )
+                .into());
+            }
+        }
         println!("home reached");
         print_feedback(&d, &home_mm);
     }
@@ -214,6 +227,67 @@ async fn probe_stewart(a: StewartArgs) -> anyhow::Result<()> {
     );
     d.shutdown().await?;
     Ok(())
+}
+
+/// How long a controller's legs must hold still, IDLE, before it is judged settled (s).
+const SETTLED_S: f64 = 0.5;
+
+/// Wait for feedback newer than `t_from` showing the controller IDLE with legs still (within
+/// 0.05 mm) for [`SETTLED_S`] but some leg beyond `tol_mm` of `home_mm`: it has finished homing
+/// to a home that is not the configured one. Returns what it reports, leg by leg; pends for ever
+/// while the controller moves or is home (the homing itself then ends the wait).
+async fn settled_elsewhere(
+    mut fb: tokio::sync::watch::Receiver<Option<crate::stewart_driver::PlatformFeedback>>,
+    home_mm: [f64; 6],
+    tol_mm: f64,
+    t_from: f64,
+) -> String {
+    let mut still_since: Option<(f64, [f64; 6])> = None;
+    loop {
+        if fb.changed().await.is_err() {
+            return std::future::pending().await;
+        }
+        let Some(f) = fb.borrow_and_update().clone() else {
+            continue;
+        };
+        if f.t_s <= t_from {
+            continue;
+        }
+        let legs = f.legs_m.map(|l| l * 1000.0);
+        let idle = f.state == crate::ControllerState::Idle;
+        let still = still_since
+            .is_some_and(|(_, prev)| prev.iter().zip(&legs).all(|(a, b)| (a - b).abs() <= 0.05));
+        if !(idle && still) {
+            still_since = idle.then_some((f.t_s, legs));
+            continue;
+        }
+        let (since, _) = still_since.expect("still implies a start");
+        let off: Vec<f64> = legs.iter().zip(&home_mm).map(|(l, h)| l - h).collect();
+        if f.t_s - since < SETTLED_S || off.iter().all(|d| d.abs() <= tol_mm) {
+            continue;
+        }
+        let fmt = |v: &[f64], sign: bool| {
+            v.iter()
+                .map(|x| {
+                    if sign {
+                        format!("{x:+.2}")
+                    } else {
+                        format!("{x:.2}")
+                    }
+                })
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        return format!(
+            "the controller reports {} with legs {} mm, {} mm from the configured home {} mm \
+             (tolerance {tol_mm} mm): its home is not this platform's — check --platform / the \
+             platform file's home against the controller's",
+            f.state.word(),
+            fmt(&legs, false),
+            fmt(&off, true),
+            fmt(&home_mm, false),
+        );
+    }
 }
 
 fn print_feedback(d: &crate::StewartDriver, home_mm: &[f64; 6]) {

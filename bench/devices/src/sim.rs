@@ -147,8 +147,11 @@ pub async fn open_stewart(
     match addr {
         Address::Serial { .. } => StewartDriver::open(addr, stewart, cfg, clock).await,
         Address::Sim { kind, .. } if kind == "stewart" => {
-            check_params(addr, &["tau_s", "rate_mm_s", "noise_mm"])?;
+            check_params(addr, &["tau_s", "rate_mm_s", "noise_mm", "home_offset_mm"])?;
             let mut m = stewart_mock_config(&stewart);
+            // A controller whose own home differs from the platform file's (probe tests).
+            let off = param(addr, "home_offset_mm", 0.0)?;
+            m.home_mm = m.home_mm.map(|h| h + off);
             m.tau_s = param(addr, "tau_s", m.tau_s)?;
             m.rate_limit_mm_s = param(addr, "rate_mm_s", m.rate_limit_mm_s)?;
             m.noise_mm = param(addr, "noise_mm", m.noise_mm)?;
