@@ -168,6 +168,8 @@ pub struct ReceivedTarget {
 pub struct AutopilotCounts {
     /// LANDING_TARGETs received.
     pub landing_targets: u64,
+    /// The oldest on arrival, on the mock's clock (s; 0 before any synced one).
+    pub max_age_s: f64,
     /// … of which stale (older than `stale_age_s` on the mock's clock).
     pub stale: u64,
     /// … of which stamped more than `stale_age_s` in the mock's future.
@@ -551,6 +553,7 @@ impl Runner {
                 c.stale += r.stale as u64;
                 c.future += r.future as u64;
                 c.unsynced += r.age_s.is_none() as u64;
+                c.max_age_s = r.age_s.map_or(c.max_age_s, |a| c.max_age_s.max(a));
                 c.non_finite += r.non_finite as u64;
                 if let Some(e) = r.truth_error_m {
                     c.truth_checked += 1;

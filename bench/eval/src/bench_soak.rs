@@ -77,7 +77,8 @@ pub struct SoakFigures {
     pub estimated_frames: u64,
     /// The daemon's own report.
     pub daemon: DaemonReport,
-    /// Oldest target on the wire per mavlink.csv (t_sent − t_capture, s).
+    /// Oldest target on the wire per the daemon's own mavlink.csv (t_sent − t_capture, s):
+    /// shown beside the verdict, which is the mock autopilot's ([`SoakFigures::oldest_verdict`]).
     pub max_sent_age_s: f64,
     /// What the mock autopilot received and judged.
     pub autopilot: AutopilotCounts,
@@ -116,6 +117,18 @@ impl SoakFigures {
     /// Two frame periods: the oldest a target may be when sent (docs/targets.md).
     pub fn max_age_allowed_s(&self) -> f64 {
         2.0 / self.rate_hz
+    }
+
+    /// The "oldest target" verdict, judged from outside as the fault matrix does: at the mock
+    /// autopilot, on its own clock (arrival − `time_usec` through its TIMESYNC estimate), not
+    /// from what the daemon wrote about itself. Met when targets were judged, none older than
+    /// two periods and none from the future; targets before the first TIMESYNC are not judged.
+    pub fn oldest_verdict(&self) -> bool {
+        let a = &self.autopilot;
+        a.landing_targets > a.unsynced
+            && a.stale == 0
+            && a.future == 0
+            && a.max_age_s <= self.max_age_allowed_s()
     }
 }
 
@@ -473,10 +486,11 @@ pub fn format_figures(f: &SoakFigures) -> String {
     let allowed = f.max_age_allowed_s();
     let _ = writeln!(
         o,
-        "oldest target sent: {:.1} ms (docs/targets.md: ≤ 2 periods = {:.1} ms: {}); {} sent, {} refused as stale, {} suppressed",
-        ms(f.max_sent_age_s),
+        "oldest target on arrival at the mock autopilot, on its clock: {:.1} ms (docs/targets.md: ≤ 2 periods = {:.1} ms: {}); the daemon's own mavlink.csv says {:.1} ms when sent; {} sent, {} refused as stale, {} suppressed",
+        ms(f.autopilot.max_age_s),
         ms(allowed),
-        verdict(f.max_sent_age_s <= allowed),
+        verdict(f.oldest_verdict()),
+        ms(f.max_sent_age_s),
         d.targets_sent,
         d.stale_refused,
         d.targets_suppressed
@@ -551,6 +565,32 @@ mod tests {
             text.contains("growth +2.5 MB (target < 5 MB: met)"),
             "{text}"
         );
+        // The oldest-target verdict is the mock autopilot's, whatever mavlink.csv says.
+        let judged = |a: AutopilotCounts| SoakFigures {
+            autopilot: a,
+            ..f.clone()
+        };
+        let good = AutopilotCounts {
+            landing_targets: 100,
+            unsynced: 2,
+            max_age_s: 0.04,
+            ..Default::default()
+        };
+        assert!(judged(good).oldest_verdict());
+        assert!(format_figures(&judged(good)).contains("on its clock: 40.0 ms"));
+        assert!(!judged(AutopilotCounts { stale: 1, ..good }).oldest_verdict());
+        assert!(!judged(AutopilotCounts { future: 1, ..good }).oldest_verdict());
+        assert!(!judged(AutopilotCounts {
+            max_age_s: 0.08,
+            ..good
+        })
+        .oldest_verdict());
+        assert!(!judged(AutopilotCounts {
+            unsynced: 100,
+            ..good
+        })
+        .oldest_verdict());
+        assert!(!judged(AutopilotCounts::default()).oldest_verdict());
         assert!(
             text.contains("not estimated 1.00 % (target < 1 %: NOT MET)"),
             "{text}"
@@ -603,6 +643,13 @@ mod tests {
             f.max_sent_age_s <= 2.0 * f.max_age_allowed_s(),
             "oldest sent {:.1} ms",
             f.max_sent_age_s * 1e3
+        );
+        // The same bound judged where the verdict is: at the mock autopilot, on its clock.
+        assert!(f.autopilot.landing_targets > f.autopilot.unsynced);
+        assert!(
+            f.autopilot.max_age_s > 0.0 && f.autopilot.max_age_s <= 2.0 * f.max_age_allowed_s(),
+            "oldest on arrival {:.1} ms",
+            f.autopilot.max_age_s * 1e3
         );
         assert!(f.rss_start_end.0 > 0 && f.rss_growth_mb().abs() < 200.0);
         assert!(format_figures(&f).contains("minute"));
