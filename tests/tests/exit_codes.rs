@@ -91,13 +91,16 @@ fn bench_toml(f: &Fixtures) -> String {
     )
 }
 
+/// What a case runs, given the fixtures and its own empty directory: crhf's arguments.
+type MakeArgs = Box<dyn Fn(&Fixtures, &Path) -> Vec<String>>;
+
 /// One bad input: what is run (given the case's own empty directory), the exit code and a
 /// phrase the message must contain.
 struct Case {
     what: &'static str,
     code: i32,
     phrase: &'static str,
-    args: Box<dyn Fn(&Fixtures, &Path) -> Vec<String>>,
+    args: MakeArgs,
 }
 
 fn case(

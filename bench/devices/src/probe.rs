@@ -247,7 +247,7 @@ async fn settled_elsewhere(
         if fb.changed().await.is_err() {
             return std::future::pending().await;
         }
-        let Some(f) = fb.borrow_and_update().clone() else {
+        let Some(f) = *fb.borrow_and_update() else {
             continue;
         };
         if f.t_s <= t_from {
