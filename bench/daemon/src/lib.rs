@@ -13,6 +13,7 @@ pub mod recorder;
 pub mod replay_stream;
 pub mod sim_world;
 pub mod sources;
+pub mod tag_check;
 pub mod target_stream;
 
 use anyhow::Context;
@@ -38,6 +39,9 @@ pub struct RunArgs {
     /// Stop after this many seconds (overrides `duration_s`).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Empty `[record] dir` first if it holds an earlier run (else a non-empty one is refused).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// A watch that turns true on Ctrl-C or SIGTERM (a second one exits at once with 130).
@@ -196,6 +200,14 @@ pub fn run(args: RunArgs, foreign: &[&str]) -> anyhow::Result<()> {
             args.config.display()
         );
     }
+    if let Some(d) = cfg
+        .record
+        .dir
+        .as_ref()
+        .filter(|d| !d.to_string_lossy().contains("{time}"))
+    {
+        crhf_runs::rundir::prepare_run_dir(d, args.force)?;
+    }
     let report = runtime()?.block_on(run_config(cfg, args.duration, false))?;
     print!("{report}");
     Ok(())
@@ -301,6 +313,7 @@ pub async fn run_config(
         end_with_profile,
         status_interval_s: cfg.status.interval_s,
         on_status: None,
+        gate: cfg.gate,
     };
     // Under systemd (Type=notify): READY=1 now, WATCHDOG=1 from the camera watch's health.
     let _notify = notify::NotifySession::from_env(&status);

@@ -14,10 +14,10 @@ pub use rows::{
     FRAMES_HEADER, POSES_HEADER, RANGES_HEADER, TRUTH_HEADER,
 };
 pub use schema::{
-    read_run_toml, CameraSection, ChessboardSection, DirSpec, RigSection, RunKind, RunSection,
-    RunToml, SensorSpec, TagSection,
+    read_run_toml, validate_tag, CameraSection, ChessboardSection, DirSpec, RigSection, RunKind,
+    RunSection, RunToml, SensorSpec, TagSection, MAX_RIG_OFFSET_M,
 };
-pub use writers::{pose_fields, CsvAppender, PosesWriter, RunDirWriter};
+pub use writers::{pose_fields, prepare_run_dir, CsvAppender, PosesWriter, RunDirWriter};
 
 use crhf_estimator::{Image, PixelFormat};
 use crhf_platform::{ErrorKind, KindedError};
