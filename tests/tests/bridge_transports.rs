@@ -9,7 +9,7 @@
 
 use crhf_bridge::{Bridge, BridgeConfig, TargetEstimate};
 use crhf_clock::MonotonicClock;
-use crhf_tests::{crhf_bin, json_number, peer_script, python_ready, PythonPeer};
+use crhf_tests::{crhf_bin, json_number, peer_script, require_python, PythonPeer};
 use nalgebra::Isometry3;
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -30,10 +30,7 @@ fn free_port() -> u16 {
 
 fn need_pymavlink(test: &str) {
     // A test that cannot run fails: it is never counted as passed.
-    assert!(
-        python_ready(test, "pymavlink"),
-        "{test} did not run: pymavlink is missing"
-    );
+    require_python(test, "pymavlink");
 }
 
 /// crhf's bridge on `address`, fed a valid estimate every 50 ms until dropped.
@@ -135,6 +132,10 @@ fn check_autopilot_peer(peer: &mut PythonPeer, label: &str) {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn tcp_client_to_a_pymavlink_server_and_back_after_it_restarts() {
     need_pymavlink("tcp_client_to_a_pymavlink_server_and_back_after_it_restarts");
     let port = free_port();
@@ -150,6 +151,10 @@ fn tcp_client_to_a_pymavlink_server_and_back_after_it_restarts() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn tcp_server_serves_two_pymavlink_clients_at_once() {
     need_pymavlink("tcp_server_serves_two_pymavlink_clients_at_once");
     let port = free_port();
@@ -162,6 +167,10 @@ fn tcp_server_serves_two_pymavlink_clients_at_once() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn udp_listen_answers_the_pymavlink_sender() {
     need_pymavlink("udp_listen_answers_the_pymavlink_sender");
     let port = free_port();
@@ -172,6 +181,10 @@ fn udp_listen_answers_the_pymavlink_sender() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn mavros_udp_listen_url_answers_the_pymavlink_sender() {
     need_pymavlink("mavros_udp_listen_url_answers_the_pymavlink_sender");
     let port = free_port();
@@ -181,6 +194,10 @@ fn mavros_udp_listen_url_answers_the_pymavlink_sender() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn udp_send_reaches_a_pymavlink_listener() {
     need_pymavlink("udp_send_reaches_a_pymavlink_listener");
     let port = free_port();
@@ -236,6 +253,10 @@ fn lines_of(peer: &PythonPeer, msg: &str, src: &str) -> Vec<String> {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn a_gcs_shares_the_autopilot_link_through_crhf() {
     need_pymavlink("a_gcs_shares_the_autopilot_link_through_crhf");
     use crhf_daemon::target_stream::{MavlinkConfig, TargetStream};

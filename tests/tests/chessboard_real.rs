@@ -13,7 +13,7 @@
 use crhf_calibration::calibrate_camera::{calibrate_run, FrameStatus};
 use crhf_estimator::chessboard::board_points;
 use crhf_estimator::zhang::{calibrate, CalibrationOptions};
-use crhf_tests::{peer_script, python, python_ready};
+use crhf_tests::{peer_script, python, require_python};
 use nalgebra::Point2;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -101,9 +101,7 @@ fn agreement(ours: &[Point2<f64>], theirs: &[Point2<f64>]) -> Option<(f64, f64)>
 }
 
 fn check(name: &str) {
-    if !python_ready("real chessboard photographs vs OpenCV", "cv2, numpy") {
-        return;
-    }
+    require_python("real chessboard photographs vs OpenCV", "cv2, numpy");
     let run = fixture(name);
     let o = calibrate_run(&run, &CalibrationOptions::default()).unwrap();
     let (classic, sb) = opencv_corners(&run);
@@ -226,11 +224,19 @@ fn check(name: &str) {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
+)]
 fn left_camera_photographs_match_opencv() {
     check("left");
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
+)]
 fn right_camera_photographs_match_opencv() {
     check("right");
 }

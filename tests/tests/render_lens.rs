@@ -10,7 +10,7 @@ use crhf_estimator::{CameraModel, Pose};
 use crhf_hw_mocks::render::lens::Lens;
 use crhf_hw_mocks::render::{OutputFormat, RenderOptions, Renderer};
 use crhf_hw_mocks::scene::{Colour, PlanarTexture};
-use crhf_tests::{peer_script, python, python_ready};
+use crhf_tests::{peer_script, python, require_python};
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 use std::io::Write;
 use std::process::{Command, Stdio};
@@ -62,15 +62,17 @@ fn opencv_project(c: &CameraModel, pts: &[[f64; 3]]) -> Vec<[f64; 2]> {
     got
 }
 
-fn ready() -> bool {
-    python_ready("renderer lens vs OpenCV projectPoints", "cv2, numpy")
+fn ready() {
+    require_python("renderer lens vs OpenCV projectPoints", "cv2, numpy");
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
+)]
 fn lens_projection_and_rays_match_opencv_project_points() {
-    if !ready() {
-        return;
-    }
+    ready();
     let cam = camera();
     let lens = Lens::of(&cam);
     // Points over the whole field of view (up to the image corners) at 0.5–3 m.
@@ -135,10 +137,12 @@ impl PlanarTexture for Blob {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
+)]
 fn rendered_points_land_where_opencv_projects_them() {
-    if !ready() {
-        return;
-    }
+    ready();
     let cam = camera();
     let r = Renderer::new(
         cam,

@@ -9,7 +9,7 @@ use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
 use crhf_daemon::replay_stream::{replay_and_stream, StreamArgs};
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
-use crhf_tests::{json_number, peer_script, python, python_ready};
+use crhf_tests::{json_number, peer_script, python, require_python};
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -23,13 +23,13 @@ fn wall_s() -> f64 {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn replay_writes_a_tlog_that_pymavlink_reads_back() {
     let name = "replay_writes_a_tlog_that_pymavlink_reads_back";
-    // A test that cannot run fails: it is never counted as passed.
-    assert!(
-        python_ready(name, "pymavlink"),
-        "{name} did not run: pymavlink is missing"
-    );
+    require_python(name, "pymavlink");
     let dir = tempfile::tempdir().unwrap();
     let cal = dir.path().join("cal");
     tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default()).unwrap();
@@ -142,12 +142,13 @@ fn replay_writes_a_tlog_that_pymavlink_reads_back() {
 }
 
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn the_daemon_records_its_mavlink_traffic_as_a_tlog() {
     let name = "the_daemon_records_its_mavlink_traffic_as_a_tlog";
-    assert!(
-        python_ready(name, "pymavlink"),
-        "{name} did not run: pymavlink is missing"
-    );
+    require_python(name, "pymavlink");
     // `crhf sim` runs the live daemon on the mocked bench and records the flight.
     let dir = tempfile::tempdir().unwrap();
     let t_start = wall_s();
@@ -210,12 +211,13 @@ fn the_daemon_records_its_mavlink_traffic_as_a_tlog() {
 /// (as SITL) and a pymavlink GCS over UDP, routed through the daemon; the run's tlog holds what
 /// was sent (mavlink.csv) and what both peers said.
 #[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with pymavlink"
+)]
 fn crhf_run_routes_its_configured_links_and_logs_them() {
     let name = "crhf_run_routes_its_configured_links_and_logs_them";
-    assert!(
-        python_ready(name, "pymavlink"),
-        "{name} did not run: pymavlink is missing"
-    );
+    require_python(name, "pymavlink");
     let dir = tempfile::tempdir().unwrap();
     let cal = dir.path().join("cal");
     tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default()).unwrap();
@@ -276,6 +278,7 @@ fn crhf_run_routes_its_configured_links_and_logs_them() {
             crhf_daemon::RunArgs {
                 config: cfg,
                 duration: None,
+                force: false,
             },
             crhf_calibration::SECTIONS,
         )
