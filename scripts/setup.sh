@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Install what a fresh Debian machine with Rust lacks: libapriltag-dev, pkg-config (apt),
-# and the Python peers the tests use (pymavlink, SciPy, OpenCV headless). Idempotent.
+# and the Python peers the tests use (pymavlink, SciPy, OpenCV headless, mcap readers,
+# websockets). Idempotent.
 set -euo pipefail
 need_apt=()
 dpkg -s libapriltag-dev >/dev/null 2>&1 || need_apt+=(libapriltag-dev)
@@ -18,6 +19,10 @@ if [ "${1:-}" = "--python" ]; then
   $py -c 'import scipy' 2>/dev/null || missing+=(scipy)
   $py -c 'import numpy' 2>/dev/null || missing+=(numpy)
   $py -c 'import cv2' 2>/dev/null || missing+=(opencv-python-headless)
+  # The MCAP export and live-view tests' independent readers.
+  $py -c 'import mcap' 2>/dev/null || missing+=(mcap)
+  $py -c 'import mcap_protobuf' 2>/dev/null || missing+=(mcap-protobuf-support)
+  $py -c 'import websockets' 2>/dev/null || missing+=(websockets)
   if [ ${#missing[@]} -gt 0 ]; then
     echo "setup: pip install ${missing[*]}"
     $py -m pip install -q --disable-pip-version-check "${missing[@]}"

@@ -7,7 +7,7 @@ use crhf_cli::{profile_cmd, sim};
 use crhf_daemon as daemon;
 use crhf_daemon::replay_stream as replay;
 use crhf_devices::probe;
-use crhf_runs::{report, synth};
+use crhf_runs::{mcap_export, report, synth};
 use std::process::ExitCode;
 
 /// CRHF: camera and range-sensor fusion for landing on moving platforms.
@@ -36,6 +36,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Accuracy table (paper's Table 5 layout) for a run with truth.
     Report(report::ReportArgs),
+    /// Write RUN/run.mcap (Foxglove's well-known schemas) from any run directory.
+    Export(mcap_export::ExportArgs),
     /// Fly a profile, score against FK truth, PASS/FAIL per axis against `[validate]` (exit 3 on FAIL).
     Validate(validate::ValidateArgs),
     /// Check a device on the bench.
@@ -68,6 +70,7 @@ fn main() -> ExitCode {
         Command::Calibrate(CalibrateCmd::Tof(a)) => calibrate_tof::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Report(a) => report::run(a),
+        Command::Export(a) => mcap_export::run(a),
         Command::Validate(a) => validate::run(a),
         Command::Probe(c) => probe::run(c),
         Command::Profile(c) => profile_cmd::run(c),

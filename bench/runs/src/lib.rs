@@ -2,6 +2,7 @@
 
 pub mod calib;
 pub mod camera_file;
+pub mod mcap_export;
 pub mod profile_plot;
 pub mod progress;
 pub mod replay;

@@ -1,0 +1,207 @@
+//! `crhf export`: a synthesised, calibrated and replayed run written to MCAP, read back by an
+//! independent reader (Python `mcap` + `mcap-protobuf-support`, tests/peers/mcap_read.py) that
+//! decodes every message of every channel. Checked against the run directory's own files: the
+//! channel names and schemas, one message per row, and every fused pose equal to poses.csv.
+
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_hw_mocks::world::RisingCamera;
+use crhf_runs::mcap_export::{channels::TOPICS, export, mavlink_csv};
+use crhf_runs::replay::replay_to_file;
+use crhf_runs::rundir::{pose_fields, read_poses, RunDir};
+use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
+use crhf_tests::{peer_script, python, python_ready};
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+
+fn read_back(mcap: &Path) -> Value {
+    let out = Command::new(python())
+        .arg(peer_script("mcap_read.py"))
+        .arg(mcap)
+        .output()
+        .expect("running the Python MCAP reader");
+    assert!(
+        out.status.success(),
+        "mcap_read.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("the reader prints one JSON object")
+}
+
+#[test]
+fn an_exported_run_reads_back_in_an_independent_reader_row_for_row() {
+    if !python_ready(
+        "an_exported_run_reads_back_in_an_independent_reader_row_for_row",
+        "mcap, mcap_protobuf",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let scene = SceneArgs::default();
+    let cal = dir.path().join("cal");
+    tof_calibration(&cal, &scene, RisingCamera::default()).unwrap();
+    let calib = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
+    let run = dir.path().join("flight");
+    flight(
+        &run,
+        &scene,
+        Box::new(dynamic_deck(1.2, 1.0)),
+        2.0,
+        "mcap test".into(),
+    )
+    .unwrap();
+    calib.save(&run.join("calib.toml")).unwrap();
+    replay_to_file(
+        &run,
+        Some(&run.join("calib.toml")),
+        None,
+        &run.join("poses.csv"),
+        2,
+    )
+    .unwrap();
+    let poses = read_poses(&run.join("poses.csv")).unwrap();
+    // What a daemon would have sent: every valid fused estimate, 12 ms after capture.
+    let mut mav = mavlink_csv::COLUMNS.join(",") + "\n";
+    for p in poses.iter().filter(|p| p.method == "fused" && p.valid) {
+        mav += &format!(
+            "{:.6},{:.6},{},nominal,{},1.2000\n",
+            p.t_s,
+            p.t_s + 0.012,
+            p.frame,
+            pose_fields(p.pose.as_ref().unwrap())
+        );
+    }
+    std::fs::write(run.join("mavlink.csv"), &mav).unwrap();
+
+    let out = run.join("run.mcap");
+    let summary = export(&run, &out).unwrap();
+    let got = read_back(&out);
+    let rd = RunDir::open(&run).unwrap();
+
+    // Every topic of the table is in the file with its schema, but /platform: MCAP writes a
+    // channel with its first message, and a synthesised run has no platform.
+    let channels = got["channels"].as_object().unwrap();
+    assert_eq!(channels.len(), TOPICS.len() - 1, "{channels:?}");
+    for (topic, schema) in TOPICS.iter().filter(|t| t.0 != "/platform") {
+        assert_eq!(channels[*topic], *schema, "{topic}");
+    }
+    let topics = &got["topics"];
+    let count = |t: &str| topics[t]["count"].as_u64().unwrap_or(0);
+    for (topic, schema) in TOPICS {
+        if count(topic) > 0 {
+            let enc = if schema.starts_with("foxglove.") {
+                ("protobuf", "protobuf")
+            } else {
+                ("jsonschema", "json")
+            };
+            assert_eq!(topics[topic]["schema_encoding"], enc.0, "{topic}");
+            assert_eq!(topics[topic]["message_encoding"], enc.1, "{topic}");
+        }
+    }
+
+    // One message per row of each file.
+    let valid = |m: &str| {
+        poses
+            .iter()
+            .filter(|p| p.method == m && p.valid && p.pose.is_some())
+            .count() as u64
+    };
+    assert_eq!(rd.frames.len(), 40);
+    assert_eq!(count("/camera/image"), rd.frames.len() as u64);
+    assert_eq!(count("/camera/annotations"), rd.frames.len() as u64);
+    assert_eq!(count("/tof"), rd.ranges.len() as u64);
+    assert_eq!(count("/truth"), rd.truth.as_ref().unwrap().len() as u64);
+    assert_eq!(count("/mavlink/landing_target"), valid("fused"));
+    assert_eq!(count("/tf"), rd.frames.len() as u64);
+    for m in ["crhf", "atda", "fused"] {
+        assert!(valid(m) > 30, "{m}: {} valid of 40", valid(m));
+        assert_eq!(count(&format!("/pose/{m}")), valid(m), "{m}");
+    }
+    assert_eq!(count("/platform"), 0, "no platform in a synthesised run");
+    assert!(count("/log") >= 1);
+    // The calibration once a second of frames: t = 0, 1.0 (the 2 s run's frames end at 1.95).
+    assert_eq!(count("/camera/calibration"), 2);
+    for (t, n) in &summary.counts {
+        assert_eq!(count(t), *n, "{t}: the export's own count");
+    }
+
+    // Decoded content against the files.
+    let first = &got["first"];
+    let k = first["/camera/calibration"]["k"].as_array().unwrap();
+    let cam = calib.camera_model();
+    assert_eq!(k[0].as_f64().unwrap(), cam.fx);
+    assert_eq!(k[2].as_f64().unwrap(), cam.cx);
+    assert_eq!(first["/camera/image"]["format"], "png");
+    assert_eq!(first["/camera/image"]["png"], true);
+    let children: Vec<&str> = first["/tf"]["children"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_str().unwrap())
+        .collect();
+    assert_eq!(children, ["tof1", "tof2", "tof3", "tof4", "tag"]);
+    let texts = first["/camera/annotations"]["texts"].as_array().unwrap();
+    assert!(texts.iter().any(|t| t == "tag 3"), "{texts:?}");
+    assert!(texts.iter().any(|t| t == "ToF 1"), "{texts:?}");
+    assert_eq!(
+        first["/tof"]["sensor"].as_u64().unwrap(),
+        rd.ranges[0].sensor as u64
+    );
+
+    // Every fused pose equal to poses.csv, at its frame's capture time.
+    let fused = got["fused"].as_array().unwrap();
+    let rows: Vec<_> = poses
+        .iter()
+        .filter(|p| p.method == "fused" && p.valid)
+        .collect();
+    assert_eq!(fused.len(), rows.len());
+    for (m, r) in fused.iter().zip(&rows) {
+        let m: Vec<f64> = m
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(m[0], (r.t_s * 1e9).round(), "frame {} log time", r.frame);
+        let p = r.pose.unwrap();
+        let t = p.translation.vector;
+        let q = crhf_estimator::pose::quat_wxyz(&p);
+        let want = [t.x, t.y, t.z, q[0], q[1], q[2], q[3]];
+        for k in 0..7 {
+            assert!(
+                (m[1 + k] - want[k]).abs() < 1e-12,
+                "frame {} field {k}: {} vs {}",
+                r.frame,
+                m[1 + k],
+                want[k]
+            );
+        }
+    }
+    assert_eq!(got["ordered"], true, "messages in log-time order");
+}
+
+#[test]
+fn a_bad_row_names_its_file_line_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("flight");
+    flight(
+        &run,
+        &SceneArgs::default(),
+        Box::new(dynamic_deck(1.2, 1.0)),
+        0.2,
+        "bad".into(),
+    )
+    .unwrap();
+    std::fs::write(
+        run.join("mavlink.csv"),
+        mavlink_csv::COLUMNS.join(",") + "\n0.0,0.01,0,nominal,0,0,oops,1,0,0,0,\n",
+    )
+    .unwrap();
+    let e = export(&run, &run.join("run.mcap")).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("mavlink.csv:2") && msg.contains("z_m"),
+        "{msg}"
+    );
+    assert_eq!(crhf_cli::exit_code_for(&e), 65);
+}
