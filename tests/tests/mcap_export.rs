@@ -205,3 +205,59 @@ fn a_bad_row_names_its_file_line_and_field() {
     );
     assert_eq!(crhf_cli::exit_code_for(&e), 65);
 }
+
+#[test]
+fn a_daemon_recording_writes_its_mcap_at_close() {
+    if !python_ready(
+        "a_daemon_recording_writes_its_mcap_at_close",
+        "mcap, mcap_protobuf",
+    ) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let scene = SceneArgs::default();
+    let cal = dir.path().join("cal");
+    tof_calibration(&cal, &scene, RisingCamera::default()).unwrap();
+    let calib = cal.join("calib.toml");
+    calibrate(&TofCalibArgs::for_run(&cal))
+        .unwrap()
+        .save(&calib)
+        .unwrap();
+    let bench = crhf_daemon::mock_bench::MockBenchArgs {
+        profile: None,
+        duration: Some(2.0),
+        height: 1.2,
+        mavlink: None,
+        autopilot: "ardupilot".into(),
+        realtime: true,
+        frames_every: 1,
+        kill_tof: vec![],
+        kill_stewart: None,
+        status_every: 0.0,
+        scene,
+    };
+    let run = dir.path().join("flight");
+    let rt = crhf_daemon::runtime().unwrap();
+    let (r, _) = rt
+        .block_on(crhf_daemon::mock_bench::fly_live(&bench, &calib, &run))
+        .unwrap();
+    let rec = r.record.as_ref().expect("recorded");
+    assert_eq!(rec.mcap.as_deref(), Some(run.join("run.mcap").as_path()));
+    let got = read_back(&run.join("run.mcap"));
+    let count = |t: &str| got["topics"][t]["count"].as_u64().unwrap_or(0);
+    let poses = read_poses(&run.join("poses.csv")).unwrap();
+    let valid = poses
+        .iter()
+        .filter(|p| p.method == "fused" && p.valid)
+        .count() as u64;
+    assert!(valid > 10, "{valid} valid fused frames");
+    assert_eq!(count("/pose/fused"), valid);
+    assert_eq!(count("/camera/image"), rec.frames);
+    assert_eq!(count("/tof"), rec.ranges);
+    assert_eq!(count("/truth"), rec.truth);
+    assert_eq!(count("/mavlink/landing_target"), rec.mavlink);
+    assert!(rec.mavlink > 10, "{} targets sent", rec.mavlink);
+    // Health events (if any) and the mode changes of the fused estimate on /log.
+    let events = crhf_runs::mcap_export::events::read_events(&run.join("events.csv")).unwrap();
+    assert!(count("/log") > events.len() as u64);
+}

@@ -537,6 +537,7 @@ pub fn write_run(
         w.frame(k as u64, v.t_s, &v.image)?;
     }
     w.flush()?;
+    crhf_runs::mcap_export::write_beside(dir);
     Ok(())
 }
 

@@ -149,6 +149,18 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
     );
     print!("{table}");
     std::fs::write(args.out.join("report.txt"), &table)?;
+    // The runs as MCAP (Foxglove): the live recorder wrote the flight's at close; the calibration
+    // run's is written again now that its calib.toml is beside it.
+    let offline_flight = args.offline.then_some(&flight_dir);
+    for d in std::iter::once(&cal_dir).chain(offline_flight) {
+        crhf_runs::mcap_export::write_beside(d);
+    }
+    for d in [&cal_dir, &flight_dir] {
+        let m = d.join("run.mcap");
+        if m.exists() {
+            println!("MCAP (open in Foxglove): {}", m.display());
+        }
+    }
     println!("\nrun directories and report in {}", args.out.display());
     Ok(SimOutcome {
         accuracy: acc,

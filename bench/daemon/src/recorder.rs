@@ -1,7 +1,13 @@
 //! The recorder thread: writes the docs/run-directory.md run directory as the daemon runs (frames, optionally
 //! decimated or off; ranges; FK truth; poses; the MAVLink out log), append-only, flushed to the
 //! OS at a bounded interval and on close, so a killed daemon loses at most that interval.
+//!
+//! `run.mcap` is written at close, from the closed run directory (`crhf_runs::mcap_export`), not
+//! streamed: the CSV files and PNGs are the recording and are on disk first, so a crash loses no
+//! row of them (only the MCAP, which `crhf export RUN` rebuilds), and a recorded MCAP is the same
+//! file `crhf export` writes.
 
+use crate::health::HealthEvent;
 use crhf_estimator::{Image, Pose};
 use crhf_runs::rundir::{
     CsvAppender, PoseRow, PosesWriter, RangeRow, RunDirError, RunDirWriter, RunToml,
@@ -65,6 +71,8 @@ pub struct RecordSummary {
     pub poses: u64,
     /// MAVLink rows.
     pub mavlink: u64,
+    /// `run.mcap`, when it was written.
+    pub mcap: Option<PathBuf>,
 }
 
 /// A running recorder.
@@ -175,6 +183,25 @@ fn write_record(
     Ok(())
 }
 
+/// events.csv (`t_s,source,kind,detail`, docs/run-directory.md): the health events of the run.
+fn write_events(dir: &Path, events: &[HealthEvent]) -> Result<(), RunDirError> {
+    let mut w = CsvAppender::create(
+        &dir.join("events.csv"),
+        crhf_runs::mcap_export::EVENTS_HEADER,
+    )?;
+    for e in events {
+        // The detail is the last column and may hold commas; newlines would split the row.
+        let detail = e.detail.replace(['\n', '\r'], " ");
+        w.line(&format!(
+            "{:.6},{},{},{detail}",
+            e.t_s,
+            e.source,
+            e.kind.name()
+        ))?;
+    }
+    w.flush()
+}
+
 impl Recorder {
     /// Create the run directory (run.toml, CSV headers) and start writing, flushing every
     /// [`DEFAULT_FLUSH_INTERVAL_S`].
@@ -218,11 +245,24 @@ impl Recorder {
         self.tx.clone()
     }
 
-    /// Stop accepting records once every sender is dropped, write what is queued, flush, close.
-    pub fn finish(mut self) -> Result<RecordSummary, RunDirError> {
+    /// Stop accepting records once every sender is dropped, write what is queued, flush, close;
+    /// then write `run.mcap` from the closed directory.
+    pub fn finish(self) -> Result<RecordSummary, RunDirError> {
+        self.finish_with_health(&[])
+    }
+
+    /// As [`Self::finish`], the run's health events written to events.csv first (`/log` in the MCAP).
+    pub fn finish_with_health(
+        mut self,
+        events: &[HealthEvent],
+    ) -> Result<RecordSummary, RunDirError> {
         self.tx.take();
         match self.thread.take().map(|h| h.join()) {
-            Some(Ok(r)) => r,
+            Some(Ok(r)) => r.and_then(|mut s| {
+                write_events(&s.dir, events)?;
+                s.mcap = crhf_runs::mcap_export::write_beside(&s.dir);
+                Ok(s)
+            }),
             Some(Err(_)) => Err(RunDirError::file(
                 Path::new("."),
                 "recorder thread panicked",

@@ -304,6 +304,7 @@ pub(crate) async fn run_session(
     }
     result?;
     let elapsed_s = clock.now_s() - t_start;
+    crhf_runs::mcap_export::write_beside(&setup.run_dir);
 
     // The fit: every captured frame's centroids with the ranges aligned at its time, exactly as
     // `crhf calibrate tof` of the recorded run does it.

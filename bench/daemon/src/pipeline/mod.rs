@@ -296,7 +296,7 @@ pub async fn run<P: Platform + 'static>(
     drop(rec_tx);
     drop(end_tx);
     let record = match recorder {
-        Some(r) => Some(r.finish()?),
+        Some(r) => Some(r.finish_with_health(&stats.health.events())?),
         None => None,
     };
     match est_result {

@@ -4,12 +4,15 @@
 //!
 //! [`export`] reads a run directory (docs/run-directory.md) and writes every row of it, in
 //! capture-time order: each frame's PNG as-is (no re-encoding), its poses, annotations and `/tf`,
-//! every ToF reading, truth, every target sent (mavlink.csv) and the degradations (poses.csv's
-//! `mode`) on `/log`.
+//! every ToF reading, truth, every target sent (mavlink.csv), and on `/log` the degradations
+//! (poses.csv's `mode`) and the daemon's health events (events.csv).
 
 pub mod annotate;
 pub mod channels;
+pub mod events;
 pub mod mavlink_csv;
+
+pub use events::EVENTS_HEADER;
 
 use crate::calib::{load_camera_toml, CalibFile};
 use crate::rundir::{read_poses, PoseRow, RunDir, RunDirError};
@@ -173,6 +176,13 @@ pub fn export(run_path: &Path, out: &Path) -> anyhow::Result<ExportSummary> {
     if let Some(tr) = &run.truth {
         events.extend(tr.iter().enumerate().map(|(i, r)| (r.t_s, Event::Truth(i))));
     }
+    let ep = run.path.join("events.csv");
+    if ep.exists() {
+        for e in events::read_events(&ep)? {
+            let msg = format!("{} {}: {}", e.source, e.kind, e.detail);
+            events.push((e.t_s, Event::Log(e.level(), msg)));
+        }
+    }
     events.extend(
         targets
             .iter()
@@ -287,6 +297,27 @@ pub fn export(run_path: &Path, out: &Path) -> anyhow::Result<ExportSummary> {
         .close()
         .with_context(|| format!("{}: cannot finish the MCAP file", out.display()))?;
     Ok(s)
+}
+
+/// Write `dir/run.mcap` beside a recording just closed; a failure is logged and leaves the CSV
+/// recording as it is (`crhf export RUN` writes the MCAP again). Returns the file written.
+pub fn write_beside(dir: &Path) -> Option<PathBuf> {
+    let out = dir.join("run.mcap");
+    match export(dir, &out) {
+        Ok(s) => {
+            let n: u64 = s.counts.values().sum();
+            tracing::info!("{}: {n} messages", out.display());
+            Some(out)
+        }
+        Err(e) => {
+            tracing::warn!(
+                "{}: not written ({e:#}); the CSV recording is complete, `crhf export {}` retries",
+                out.display(),
+                dir.display()
+            );
+            None
+        }
+    }
 }
 
 /// `crhf export`: write the MCAP, print what went in.
