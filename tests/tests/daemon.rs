@@ -29,6 +29,7 @@ fn args(out: &Path, duration: f64) -> SimArgs {
             kill_stewart: None,
             status_every: 0.0,
             scene: SceneArgs::default(),
+            foxglove: None,
         },
     }
 }

@@ -235,6 +235,7 @@ fn a_daemon_recording_writes_its_mcap_at_close() {
         kill_stewart: None,
         status_every: 0.0,
         scene,
+        foxglove: None,
     };
     let run = dir.path().join("flight");
     let rt = crhf_daemon::runtime().unwrap();

@@ -48,6 +48,17 @@ pub struct DaemonConfig {
     /// The mocked bench instead of `[camera]`, `[[tof]]` and `[stewart]` (docs/bench-sim.toml).
     #[serde(default)]
     pub sim: Option<SimBenchConfig>,
+    /// `[foxglove]`: the live view (`crate::live_view`).
+    #[serde(default)]
+    pub foxglove: Option<FoxgloveConfig>,
+}
+
+/// `[foxglove]`: serve the live view over the Foxglove WebSocket protocol.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FoxgloveConfig {
+    /// `host:port` to listen on (e.g. "127.0.0.1:8765").
+    pub listen: String,
 }
 
 /// The top-level keys [`DaemonConfig`] owns; every other top-level key must be one a caller
@@ -64,6 +75,7 @@ pub const DAEMON_KEYS: &[&str] = &[
     "status",
     "duration_s",
     "sim",
+    "foxglove",
 ];
 
 /// `[sim]`: the mocked bench of `crhf sim` (renderer camera, PTY ToF ×4, PTY Stewart controller).

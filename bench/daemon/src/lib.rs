@@ -6,6 +6,7 @@ pub mod fault_sources;
 pub mod gate;
 pub mod health;
 pub mod latest;
+pub mod live_view;
 pub mod mock_bench;
 pub mod pipeline;
 pub mod recorder;
@@ -37,6 +38,9 @@ pub struct RunArgs {
     /// Stop after this many seconds (overrides `duration_s`).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Serve the live view (Foxglove WebSocket) on HOST:PORT (overrides `[foxglove] listen`).
+    #[arg(long, value_name = "HOST:PORT")]
+    pub foxglove: Option<String>,
 }
 
 /// A watch that turns true on Ctrl-C or SIGTERM (a second one exits at once with 130).
@@ -189,7 +193,10 @@ pub async fn open_tof(
 /// Run `crhf run`.
 /// `foreign` names the bench.toml sections other tools own (accepted, not read here).
 pub fn run(args: RunArgs, foreign: &[&str]) -> anyhow::Result<()> {
-    let cfg = DaemonConfig::load_beside(&args.config, foreign)?;
+    let mut cfg = DaemonConfig::load_beside(&args.config, foreign)?;
+    if let Some(listen) = args.foxglove {
+        cfg.foxglove = Some(config::FoxgloveConfig { listen });
+    }
     if cfg.sim.is_some() {
         anyhow::bail!(
             "{}: a [sim] bench is flown by `crhf validate --config` (or use `crhf sim`)",
@@ -300,6 +307,7 @@ pub async fn run_config(
         end_with_profile,
         status_interval_s: cfg.status.interval_s,
         on_status: None,
+        live_view: cfg.foxglove.as_ref().map(|f| f.listen.clone()),
     };
     pipeline::run(
         Devices {

@@ -75,6 +75,9 @@ pub struct MockBenchArgs {
     /// Scene and sensor options (noise, blur, ToF model, seed).
     #[command(flatten)]
     pub scene: SceneArgs,
+    /// Serve the flight live over the Foxglove WebSocket protocol on HOST:PORT.
+    #[arg(long, value_name = "HOST:PORT")]
+    pub foxglove: Option<String>,
 }
 
 fn parse_at(s: &str) -> Result<(u8, f64), String> {
@@ -217,6 +220,7 @@ pub async fn record_tof_calibration_live(
         end_with_profile: false,
         status_interval_s: 0.0,
         on_status: None,
+        live_view: None,
     };
     pipeline::run(
         Devices {
@@ -361,6 +365,7 @@ pub async fn live_bench(
         end_with_profile: args.duration.is_none(),
         status_interval_s: args.status_every,
         on_status: None,
+        live_view: args.foxglove.clone(),
     };
     Ok(LiveBench {
         devices: Devices {

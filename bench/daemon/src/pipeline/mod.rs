@@ -100,6 +100,8 @@ pub struct PipelineConfig {
     pub status_interval_s: f64,
     /// Called with each status line (default: the log).
     pub on_status: Option<StatusSink>,
+    /// Serve the live view (Foxglove WebSocket) on this `host:port` (`crate::live_view`).
+    pub live_view: Option<String>,
 }
 
 /// What a run did.
@@ -173,6 +175,7 @@ pub async fn run<P: Platform + 'static>(
     // Record first: a run that cannot be recorded should not start.
     let recorder = record::start(&cfg)?;
     let rec_tx: RecordTx = recorder.as_ref().and_then(|r| r.sender());
+    let (rec_tx, live) = record::live_view(&cfg, rec_tx)?;
     let present: Vec<u8> = devices.tof.iter().map(|(s, _)| *s).collect();
     let align = Arc::new(std::sync::Mutex::new(align::AlignState::new(
         cfg.calib.rig.len(),
@@ -299,6 +302,9 @@ pub async fn run<P: Platform + 'static>(
         Some(r) => Some(r.finish_with_health(&stats.health.events())?),
         None => None,
     };
+    if let Some(l) = live {
+        l.finish();
+    }
     match est_result {
         Ok(Ok(())) => {}
         Ok(Err(e)) => return Err(e.context("estimator")),

@@ -26,6 +26,32 @@ pub(super) fn start(cfg: &PipelineConfig) -> anyhow::Result<Option<Recorder>> {
     Ok(Some(r))
 }
 
+/// With `cfg.live_view`, the live view's tee in front of the recorder: the stages send to the
+/// returned sender, the recorder still gets every record (`crate::live_view`).
+pub(super) fn live_view(
+    cfg: &PipelineConfig,
+    rec: Option<std::sync::mpsc::Sender<Record>>,
+) -> anyhow::Result<(
+    Option<std::sync::mpsc::Sender<Record>>,
+    Option<crate::live_view::LiveView>,
+)> {
+    let Some(listen) = &cfg.live_view else {
+        return Ok((rec, None));
+    };
+    let scene = crate::live_view::LiveScene {
+        calib: cfg.calib.clone(),
+        sensors: cfg
+            .meta
+            .rig
+            .as_ref()
+            .map(|r| r.sensors.clone())
+            .unwrap_or_default(),
+        tag: (cfg.tag.id, cfg.tag.size_m),
+    };
+    let (tx, view) = crate::live_view::start(listen, scene, rec)?;
+    Ok((Some(tx), Some(view)))
+}
+
 /// Frame `n` at `t_s` as recorded: its image and its poses.csv rows (one per method), so
 /// `crhf replay RUN` estimates the same frame again.
 pub(super) fn frame(n: u64, t_s: f64, image: Image, e: &FrameEstimate) -> Record {

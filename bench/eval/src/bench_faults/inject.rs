@@ -64,6 +64,7 @@ fn sim_args(seed: u64, row: &FaultRow) -> MockBenchArgs {
             seed,
             ..SceneArgs::default()
         },
+        foxglove: None,
     }
 }
 

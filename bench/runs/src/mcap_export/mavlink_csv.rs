@@ -90,6 +90,11 @@ pub fn read_mavlink(path: &Path) -> Result<Vec<TargetRow>, RunDirError> {
     Ok(out)
 }
 
+/// One mavlink.csv data line, as the recorder is handed it.
+pub fn parse_line(l: &str) -> Result<TargetRow, RunDirError> {
+    parse(Path::new("mavlink.csv"), 0, l)
+}
+
 fn parse(path: &Path, line: usize, l: &str) -> Result<TargetRow, RunDirError> {
     let f: Vec<&str> = l.split(',').map(str::trim).collect();
     if f.len() < COLUMNS.len() {
