@@ -9,6 +9,8 @@ pub enum BenchCmd {
     Accuracy(crhf_eval::bench_accuracy::AccuracyArgs),
     /// Whole-pipeline frame rate beside the AprilTag detector's own on the same frames.
     Throughput(crhf_eval::bench_throughput::ThroughputArgs),
+    /// The estimator's frame rate with the live view (`--foxglove`, no client) beside without.
+    Liveview(crhf_eval::bench_throughput::ThroughputArgs),
     /// Fault-injection matrix on the live mocked bench: per fault, detected / output / recovered,
     /// stale or invalid targets sent and legs commanded outside limits (both must be 0), `$STOP`
     /// latency; non-zero exit if any row fails.
@@ -23,6 +25,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
         BenchCmd::Accuracy(a) => crhf_eval::bench_accuracy::run(a),
         BenchCmd::Throughput(a) => crhf_eval::bench_throughput::run(a),
+        BenchCmd::Liveview(a) => crhf_eval::bench_liveview::run(a),
         BenchCmd::Faults(a) => crhf_eval::bench_faults::run(a),
         BenchCmd::Soak(a) => crhf_eval::bench_soak::run(a),
     }

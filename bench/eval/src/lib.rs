@@ -2,6 +2,7 @@
 
 pub mod bench_accuracy;
 pub mod bench_faults;
+pub mod bench_liveview;
 pub mod bench_soak;
 pub mod bench_throughput;
 pub mod predictability;
