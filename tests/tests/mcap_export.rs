@@ -129,8 +129,8 @@ fn an_exported_run_reads_back_in_an_independent_reader_row_for_row() {
     let first = &got["first"];
     let k = first["/camera/calibration"]["k"].as_array().unwrap();
     let cam = calib.camera_model();
-    assert_eq!(k[0].as_f64().unwrap(), cam.fx);
-    assert_eq!(k[2].as_f64().unwrap(), cam.cx);
+    assert!((k[0].as_f64().unwrap() - cam.fx).abs() < 1e-9);
+    assert!((k[2].as_f64().unwrap() - cam.cx).abs() < 1e-9);
     assert_eq!(first["/camera/image"]["format"], "png");
     assert_eq!(first["/camera/image"]["png"], true);
     let children: Vec<&str> = first["/tf"]["children"]

@@ -757,6 +757,9 @@ pub fn run(a: CameraCalibArgs) -> anyhow::Result<()> {
             Some(outcome.calibration.rms_px),
         )?;
         println!("wrote {}", y.display());
+        let ros = camera_file::camera_info_path(&out);
+        camera_file::write_ros_camera_info(&ros, &outcome.calibration.camera, "crhf_camera")?;
+        println!("wrote {}", ros.display());
     }
     let views = crhf_runs::report_calib::views_csv_for(&out);
     crhf_runs::report_calib::write_views_csv(&views, &view_errors(&outcome))?;

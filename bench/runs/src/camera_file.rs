@@ -14,10 +14,12 @@
 mod camera_toml;
 mod kalibr;
 mod opencv;
+mod ros;
 pub mod yaml;
 
 pub use camera_toml::{read_camera_toml, write_camera_toml};
 pub use opencv::write_opencv_yaml;
+pub use ros::{camera_info_path, write_ros_camera_info};
 
 use crate::rundir::RunDirError;
 use crhf_estimator::CameraModel;
