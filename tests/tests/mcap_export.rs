@@ -262,3 +262,42 @@ fn a_daemon_recording_writes_its_mcap_at_close() {
     let events = crhf_runs::mcap_export::events::read_events(&run.join("events.csv")).unwrap();
     assert!(count("/log") > events.len() as u64);
 }
+
+#[test]
+fn the_shipped_layout_binds_only_to_topics_the_export_writes() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/foxglove-layout.json");
+    let layout: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut refs = Vec::new();
+    fn walk(v: &Value, key: Option<&str>, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => m.iter().for_each(|(k, v)| {
+                if k.starts_with('/') {
+                    out.push(k.clone());
+                }
+                walk(v, Some(k), out)
+            }),
+            Value::Array(a) => a.iter().for_each(|v| walk(v, key, out)),
+            Value::String(s) if s.starts_with('/') => out.push(s.clone()),
+            _ => {}
+        }
+    }
+    walk(&layout, None, &mut refs);
+    assert!(refs.len() > 10, "{refs:?}");
+    let panels: Vec<&str> = layout["configById"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(|k| k.split('!').next().unwrap())
+        .collect();
+    for p in ["Image", "3D", "Plot"] {
+        assert!(panels.contains(&p), "{panels:?}");
+    }
+    for r in &refs {
+        // A message path: the topic, then `.field…`.
+        let topic = r.split('.').next().unwrap();
+        assert!(
+            TOPICS.iter().any(|(t, _)| *t == topic),
+            "layout refers to {r}, not a topic of the export"
+        );
+    }
+}
