@@ -365,6 +365,7 @@ fn daemon_on_the_mocked_bench() {
         crhf_daemon::RunArgs {
             config: cfg_path,
             duration: None,
+            foxglove: None,
         },
         crhf_calibration::SECTIONS,
     )
@@ -391,6 +392,7 @@ fn daemon_on_the_mocked_bench() {
         crhf_daemon::RunArgs {
             config: tmp.path().join("bad.toml"),
             duration: None,
+            foxglove: None,
         },
         &[],
     )

@@ -268,20 +268,20 @@ fn the_shipped_layout_binds_only_to_topics_the_export_writes() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/foxglove-layout.json");
     let layout: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     let mut refs = Vec::new();
-    fn walk(v: &Value, key: Option<&str>, out: &mut Vec<String>) {
+    fn walk(v: &Value, out: &mut Vec<String>) {
         match v {
             Value::Object(m) => m.iter().for_each(|(k, v)| {
                 if k.starts_with('/') {
                     out.push(k.clone());
                 }
-                walk(v, Some(k), out)
+                walk(v, out)
             }),
-            Value::Array(a) => a.iter().for_each(|v| walk(v, key, out)),
+            Value::Array(a) => a.iter().for_each(|v| walk(v, out)),
             Value::String(s) if s.starts_with('/') => out.push(s.clone()),
             _ => {}
         }
     }
-    walk(&layout, None, &mut refs);
+    walk(&layout, &mut refs);
     assert!(refs.len() > 10, "{refs:?}");
     let panels: Vec<&str> = layout["configById"]
         .as_object()
@@ -300,4 +300,66 @@ fn the_shipped_layout_binds_only_to_topics_the_export_writes() {
             "layout refers to {r}, not a topic of the export"
         );
     }
+}
+
+#[test]
+fn a_run_without_truth_still_gets_a_report() {
+    // A landing has no truth.csv: the report shows what the estimators did, what was sent and
+    // how the ToF sensors were, and exits 0.
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("flight");
+    flight(
+        &run,
+        &SceneArgs::default(),
+        Box::new(dynamic_deck(1.2, 1.0)),
+        1.0,
+        "no truth".into(),
+    )
+    .unwrap();
+    replay_to_file(&run, None, None, &run.join("poses.csv"), 2).unwrap();
+    std::fs::remove_file(run.join("truth.csv")).unwrap();
+    let poses = read_poses(&run.join("poses.csv")).unwrap();
+    let mut mav = mavlink_csv::COLUMNS.join(",") + "\n";
+    for (k, p) in poses
+        .iter()
+        .filter(|p| p.method == "atda" && p.valid)
+        .enumerate()
+    {
+        // Latencies 10, 20, 30 ms in turn.
+        let lat = 0.010 * (1 + k % 3) as f64;
+        mav += &format!(
+            "{:.6},{:.6},{},nominal,{},\n",
+            p.t_s,
+            p.t_s + lat,
+            p.frame,
+            pose_fields(p.pose.as_ref().unwrap())
+        );
+    }
+    std::fs::write(run.join("mavlink.csv"), &mav).unwrap();
+    let out = Command::new(crhf_tests::crhf_bin())
+        .arg("report")
+        .arg(&run)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let sent = mav.lines().count() - 1;
+    assert!(text.contains(&format!("{sent} LANDING_TARGET")), "{text}");
+    assert!(text.contains("p50 20.0 ms"), "{text}");
+    let rd = RunDir::open(&run).unwrap();
+    let n1 = rd.ranges.iter().filter(|r| r.sensor == 1).count();
+    assert!(
+        text.lines().any(|l| l
+            .split_whitespace()
+            .take(2)
+            .eq(["1".to_string(), n1.to_string()].iter().map(String::as_str))),
+        "sensor 1 with {n1} readings: {text}"
+    );
+    let html = std::fs::read_to_string(run.join("report/index.html")).unwrap();
+    assert!(html.contains("estimates.png") && html.contains("timeline"));
+    assert!(run.join("report/estimates.png").is_file());
 }

@@ -161,6 +161,28 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
             println!("MCAP (open in Foxglove): {}", m.display());
         }
     }
+    // The flight's and the calibration's reports (figures are not fatal: a host without fonts).
+    let flight_report = flight_dir.join("report");
+    let reports = [
+        crhf_runs::report_plots::write_report(&flight_report, "flight", &poses, &truth, &table),
+        crhf_runs::report_calib::report_calibration(
+            &cal_dir,
+            crhf_runs::rundir::RunKind::TofCalibration,
+            Some(&calib_path),
+            None,
+            false,
+        ),
+    ];
+    for (what, r) in ["flight", "calibration"].into_iter().zip(reports) {
+        match r {
+            Ok(files) => {
+                if let Some(i) = files.iter().find(|f| f.ends_with("index.html")) {
+                    println!("report ({what}): {}", i.display());
+                }
+            }
+            Err(e) => eprintln!("warning: {what} report: {e:#}"),
+        }
+    }
     println!("\nrun directories and report in {}", args.out.display());
     Ok(SimOutcome {
         accuracy: acc,

@@ -1,7 +1,7 @@
 //! `crhf report RUN`: accuracy of every method in poses.csv against truth.csv, per axis, in the
 //! paper's Table 5 layout (mean absolute error in mm and degrees), with max errors and coverage.
 
-use crate::rundir::{read_poses, read_truth, PoseRow, TruthRow};
+use crate::rundir::{read_poses, read_truth, PoseRow, RangeRow, TruthRow};
 use crhf_estimator::pose::euler_error;
 use crhf_estimator::Pose;
 use std::collections::BTreeMap;
@@ -228,6 +228,154 @@ pub fn load(run: &Path, poses: Option<&Path>) -> anyhow::Result<(Vec<PoseRow>, V
     Ok((poses, truth))
 }
 
+/// What a run without truth can say: validity per method, the fused estimate's mode timeline,
+/// what went on the wire and its capture → wire latency (mavlink.csv), ToF rate and dropouts per
+/// sensor (ranges.csv).
+pub fn flight_summary(run: &Path, poses: &[PoseRow]) -> anyhow::Result<String> {
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let mut methods: Vec<&str> = poses.iter().map(|p| p.method.as_str()).collect();
+    methods.sort();
+    methods.dedup();
+    let _ = writeln!(s, "Estimates (poses.csv):");
+    for m in &methods {
+        let rows: Vec<&PoseRow> = poses.iter().filter(|p| p.method == *m).collect();
+        let valid = rows.iter().filter(|p| p.valid).count();
+        let _ = writeln!(
+            s,
+            "  {m:<6} {valid:>6} valid of {:>6} frames ({:.1} %)",
+            rows.len(),
+            100.0 * valid as f64 / rows.len().max(1) as f64
+        );
+    }
+    // The fused estimate's mode timeline: each change, and time per mode.
+    let mut fused: Vec<&PoseRow> = poses.iter().filter(|p| p.method == "fused").collect();
+    fused.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    let mode_of = |p: &PoseRow| -> String {
+        match (&p.mode, p.valid) {
+            (Some(m), true) if !m.is_empty() => m.clone(),
+            (_, true) => "valid".into(),
+            (_, false) => "invalid".into(),
+        }
+    };
+    let mut per_mode: BTreeMap<String, usize> = BTreeMap::new();
+    let mut changes = Vec::new();
+    let mut last: Option<String> = None;
+    for p in &fused {
+        let m = mode_of(p);
+        *per_mode.entry(m.clone()).or_default() += 1;
+        if last.as_ref() != Some(&m) {
+            changes.push(format!("{:>9.3} s  frame {:>6}  {m}", p.t_s, p.frame));
+            last = Some(m);
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\nFused mode / validity timeline ({} changes):",
+        changes.len()
+    );
+    for c in changes.iter().take(50) {
+        let _ = writeln!(s, "  {c}");
+    }
+    if changes.len() > 50 {
+        let _ = writeln!(s, "  … {} more", changes.len() - 50);
+    }
+    for (m, n) in &per_mode {
+        let _ = writeln!(s, "  {m:<12} {n:>6} frames");
+    }
+    let mp = run.join("mavlink.csv");
+    if mp.exists() {
+        let sent = crate::mcap_export::mavlink_csv::read_mavlink(&mp)?;
+        let _ = writeln!(
+            s,
+            "\nSent to the autopilot (mavlink.csv): {} LANDING_TARGET",
+            sent.len()
+        );
+        let mut by: BTreeMap<&str, usize> = BTreeMap::new();
+        for r in &sent {
+            *by.entry(r.degradation.as_str()).or_default() += 1;
+        }
+        for (d, n) in &by {
+            let _ = writeln!(s, "  {d:<12} {n:>6}");
+        }
+        let mut lat: Vec<f64> = sent
+            .iter()
+            .map(|r| (r.t_sent_s - r.t_capture_s) * 1e3)
+            .collect();
+        lat.sort_by(f64::total_cmp);
+        if !lat.is_empty() {
+            let q = |f: f64| lat[((lat.len() - 1) as f64 * f).round() as usize];
+            let _ = writeln!(
+                s,
+                "  capture → wire latency: p50 {:.1} ms, p90 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+                q(0.5),
+                q(0.9),
+                q(0.99),
+                q(1.0)
+            );
+            let _ = writeln!(s, "  latency histogram (5 ms bins):");
+            let mut bins = [0usize; 21];
+            for v in &lat {
+                bins[((v / 5.0).max(0.0) as usize).min(20)] += 1;
+            }
+            let peak = bins.iter().copied().max().unwrap_or(1).max(1);
+            for (i, n) in bins.iter().enumerate().filter(|(_, n)| **n > 0) {
+                let label = if i == 20 {
+                    "≥ 100 ms".to_string()
+                } else {
+                    format!("{:>3}–{:<3} ms", i * 5, i * 5 + 5)
+                };
+                let bar = "#".repeat((40 * n).div_ceil(peak));
+                let _ = writeln!(s, "    {label:>11} {n:>6} {bar}");
+            }
+        }
+    } else {
+        let _ = writeln!(s, "\nNothing sent (no mavlink.csv).");
+    }
+    let rp = run.join("ranges.csv");
+    if rp.exists() {
+        let ranges = crate::rundir::read_ranges(&rp, 0)?;
+        let (t0, t1) = ranges
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
+                (a.min(r.t_s), b.max(r.t_s))
+            });
+        let span = (t1 - t0).max(1e-9);
+        let mut sensors: Vec<u8> = ranges.iter().map(|r| r.sensor).collect();
+        sensors.sort();
+        sensors.dedup();
+        let _ = writeln!(s, "\nToF (ranges.csv, {span:.1} s):");
+        let _ = writeln!(
+            s,
+            "  sensor  readings  rate (Hz)  dropouts  longest gap (s)"
+        );
+        for k in sensors {
+            let rows: Vec<&RangeRow> = ranges.iter().filter(|r| r.sensor == k).collect();
+            let good: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.d_m.is_some())
+                .map(|r| r.t_s)
+                .collect();
+            let gap = good.windows(2).map(|w| w[1] - w[0]).fold(0.0f64, f64::max);
+            let _ = writeln!(
+                s,
+                "  {k:>6}  {:>8}  {:>9.1}  {:>8}  {gap:>15.3}",
+                rows.len(),
+                good.len() as f64 / span,
+                rows.len() - good.len()
+            );
+        }
+    }
+    Ok(s)
+}
+
+/// The report's title: the run directory's name.
+fn run_title(run: &Path) -> String {
+    run.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| run.display().to_string())
+}
+
 /// Run `crhf report`.
 pub fn run(args: ReportArgs) -> anyhow::Result<()> {
     // Calibration runs get the calibration report (pixel tables, per-view errors).
@@ -244,6 +392,28 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    if !args.run.join("truth.csv").exists() {
+        // A real landing has no truth: what the estimators did, what was sent, how the sensors were.
+        let pp = args
+            .poses
+            .clone()
+            .unwrap_or_else(|| args.run.join("poses.csv"));
+        let poses = read_poses(&pp)?;
+        let summary = flight_summary(&args.run, &poses)?;
+        print!("{summary}");
+        if args.no_plots {
+            return Ok(());
+        }
+        let dir = args
+            .plots
+            .clone()
+            .unwrap_or_else(|| args.run.join("report"));
+        let title = run_title(&args.run);
+        for f in crate::report_plots::write_report_without_truth(&dir, &title, &poses, &summary)? {
+            println!("wrote {}", f.display());
+        }
+        return Ok(());
+    }
     let (poses, truth) = load(&args.run, args.poses.as_deref())?;
     let table = format_table(&accuracy(&poses, &truth));
     print!("{table}");
@@ -251,11 +421,7 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let dir = args.plots.unwrap_or_else(|| args.run.join("report"));
-    let title = args
-        .run
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| args.run.display().to_string());
+    let title = run_title(&args.run);
     for f in crate::report_plots::write_report(&dir, &title, &poses, &truth, &table)? {
         println!("wrote {}", f.display());
     }

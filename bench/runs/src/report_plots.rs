@@ -51,7 +51,7 @@ pub struct PlotData {
     pub truth: Series,
     /// Estimates per method (paper order: crhf, atda, fused, others).
     pub estimates: Vec<Series>,
-    /// Absolute errors per method, same order and units as `estimates`.
+    /// Signed errors (estimate − truth) per method, same order and units as `estimates`.
     pub errors: Vec<Series>,
 }
 
@@ -160,11 +160,8 @@ pub fn plot_data(poses: &[PoseRow], truth: &[TruthRow]) -> PlotData {
                     let dr = euler_error(&p.rotation, &t.rotation);
                     for k in 0..6 {
                         if claimed(k) {
-                            rv[k] = Some(if k < 3 {
-                                dt[k].abs()
-                            } else {
-                                dr[k - 3].abs().to_degrees()
-                            });
+                            // Signed (estimate − truth), so a bias shows.
+                            rv[k] = Some(if k < 3 { dt[k] } else { dr[k - 3].to_degrees() });
                         }
                     }
                 }
@@ -365,7 +362,11 @@ fn xyz_pieces(s: &Series) -> Vec<Vec<(f64, f64, f64)>> {
 
 /// XY, XZ, YZ projections and a 3-D view of every series.
 fn trajectory_figure(path: &Path, d: &PlotData) -> anyhow::Result<()> {
-    let series: Vec<&Series> = std::iter::once(&d.truth).chain(&d.estimates).collect();
+    let series: Vec<&Series> = d
+        .estimates
+        .iter()
+        .chain(std::iter::once(&d.truth))
+        .collect();
     let lines: Vec<Line<(f64, f64, f64)>> = series
         .iter()
         .enumerate()
@@ -477,7 +478,7 @@ fn index_html(title: &str, table: &str) -> String {
     h.push_str("</pre>\n");
     for (file, caption) in [
         (ESTIMATES_PNG, "Estimates vs truth per axis"),
-        (ERRORS_PNG, "Absolute error per axis"),
+        (ERRORS_PNG, "Signed error per axis (estimate − truth)"),
         (TRAJECTORIES_PNG, "Trajectories"),
     ] {
         h.push_str(&format!(
@@ -486,6 +487,56 @@ fn index_html(title: &str, table: &str) -> String {
     }
     h.push_str("</body></html>\n");
     h
+}
+
+/// A run without truth (every real landing): the estimates per axis and the trajectories, and
+/// index.html with `summary` (validity, modes, what was sent, latency, ToF; `report::flight_summary`).
+pub fn write_report_without_truth(
+    dir: &Path,
+    title: &str,
+    poses: &[PoseRow],
+    summary: &str,
+) -> anyhow::Result<Vec<PathBuf>> {
+    use anyhow::Context;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let d = plot_data(poses, &[]);
+    let tr = time_range(&d);
+    let mut out = Vec::new();
+    let p = dir.join(ESTIMATES_PNG);
+    let est: Vec<&Series> = d.estimates.iter().collect();
+    time_figure(&p, "estimates per method (no truth)", &est, tr)
+        .with_context(|| format!("drawing {}", p.display()))?;
+    out.push(p);
+    let p = dir.join(TRAJECTORIES_PNG);
+    trajectory_figure(&p, &d).with_context(|| format!("drawing {}", p.display()))?;
+    out.push(p);
+    let mut h = String::new();
+    h.push_str("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\">\n");
+    h.push_str(&format!(
+        "<title>crhf report: {}</title>\n",
+        html_escape(title)
+    ));
+    h.push_str("<style>body{font-family:sans-serif;margin:2em} img{max-width:100%} pre{background:#f6f6f6;padding:1em;overflow-x:auto}</style>\n");
+    h.push_str("</head><body>\n");
+    h.push_str(&format!(
+        "<h1>crhf report: {} (no truth)</h1>\n<pre>",
+        html_escape(title)
+    ));
+    h.push_str(&html_escape(summary));
+    h.push_str("</pre>\n");
+    for (file, caption) in [
+        (ESTIMATES_PNG, "Estimates per method and axis"),
+        (TRAJECTORIES_PNG, "Trajectories"),
+    ] {
+        h.push_str(&format!(
+            "<h2>{caption}</h2>\n<a href=\"{file}\"><img src=\"{file}\" alt=\"{caption}\"></a>\n"
+        ));
+    }
+    h.push_str("</body></html>\n");
+    let p = dir.join(INDEX_HTML);
+    std::fs::write(&p, h).with_context(|| format!("writing {}", p.display()))?;
+    out.push(p);
+    Ok(out)
 }
 
 /// Write the three figures and index.html into `dir` (created); returns the files, in order.
@@ -502,13 +553,18 @@ pub fn write_report(
     let tr = time_range(&d);
     let mut out = Vec::new();
     let p = dir.join(ESTIMATES_PNG);
-    let est: Vec<&Series> = std::iter::once(&d.truth).chain(&d.estimates).collect();
+    // Truth drawn last, above the estimates.
+    let est: Vec<&Series> = d
+        .estimates
+        .iter()
+        .chain(std::iter::once(&d.truth))
+        .collect();
     time_figure(&p, "estimate vs truth", &est, tr.clone())
         .with_context(|| format!("drawing {}", p.display()))?;
     out.push(p);
     let p = dir.join(ERRORS_PNG);
     let err: Vec<&Series> = d.errors.iter().collect();
-    time_figure(&p, "absolute error", &err, tr)
+    time_figure(&p, "signed error (estimate − truth)", &err, tr)
         .with_context(|| format!("drawing {}", p.display()))?;
     out.push(p);
     let p = dir.join(TRAJECTORIES_PNG);
@@ -562,7 +618,8 @@ mod tests {
         assert!((d.errors[1].v[0][0].unwrap() - 10.0).abs() < 1e-9);
         // Yaw 3.1 vs truth −3.1: drawn on truth's turn (3.1 − 2π), error 2π − 6.2.
         assert!((a.v[0][5].unwrap() - (3.1 - TAU).to_degrees()).abs() < 1e-6);
-        assert!((d.errors[1].v[0][5].unwrap() - (TAU - 6.2).to_degrees()).abs() < 1e-6);
+        // Signed: estimate − truth wrapped, −(2π − 6.2).
+        assert!((d.errors[1].v[0][5].unwrap() + (TAU - 6.2).to_degrees()).abs() < 1e-6);
         let segs = segments(a.t.len(), |i| a.v[i][2]);
         assert_eq!(segs.len(), 2);
         assert_eq!(xyz_pieces(a).len(), 1);
