@@ -256,6 +256,8 @@ pub(crate) fn panel(
             .iter()
             .flat_map(|l| l.pieces.iter().flatten().map(|p| &p.1)),
     );
+    // Head room above the data for the legend, so it covers no line.
+    let y = y.start..(y.end + (0.08 + 0.07 * lines.len() as f64) * (y.end - y.start));
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 20))
         .margin(10)
