@@ -2,7 +2,7 @@
 # Install what a fresh Debian machine with Rust lacks: libapriltag-dev, pkg-config, and
 # libclang-dev + linux-libc-dev (bindgen generates the V4L2 bindings of v4l2-sys-mit from
 # <linux/videodev2.h> through libclang at build time) (apt), and the Python peers the tests use
-# (pymavlink, SciPy, OpenCV headless). Idempotent.
+# (pymavlink, SciPy, OpenCV headless, mcap readers, websockets). Idempotent.
 set -euo pipefail
 need_apt=()
 dpkg -s libapriltag-dev >/dev/null 2>&1 || need_apt+=(libapriltag-dev)
@@ -22,6 +22,11 @@ if [ "${1:-}" = "--python" ]; then
   $py -c 'import scipy' 2>/dev/null || missing+=(scipy)
   $py -c 'import numpy' 2>/dev/null || missing+=(numpy)
   $py -c 'import cv2' 2>/dev/null || missing+=(opencv-python-headless)
+  # The MCAP export and live-view tests' independent readers.
+  $py -c 'import mcap' 2>/dev/null || missing+=(mcap)
+  $py -c 'import mcap_protobuf' 2>/dev/null || missing+=(mcap-protobuf-support)
+  $py -c 'import websockets' 2>/dev/null || missing+=(websockets)
+  $py -c 'import yaml' 2>/dev/null || missing+=(pyyaml)
   if [ ${#missing[@]} -gt 0 ]; then
     echo "setup: pip install ${missing[*]}"
     $py -m pip install -q --disable-pip-version-check "${missing[@]}"

@@ -30,6 +30,7 @@ fn args(out: &Path, duration: f64) -> SimArgs {
             kill_stewart: None,
             status_every: 0.0,
             scene: SceneArgs::default(),
+            foxglove: None,
         },
     }
 }
@@ -366,6 +367,7 @@ fn daemon_on_the_mocked_bench() {
             config: cfg_path,
             duration: None,
             force: false,
+            foxglove: None,
         },
         crhf_calibration::SECTIONS,
     )
@@ -393,6 +395,7 @@ fn daemon_on_the_mocked_bench() {
             config: tmp.path().join("bad.toml"),
             duration: None,
             force: false,
+            foxglove: None,
         },
         &[],
     )

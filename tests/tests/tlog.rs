@@ -279,6 +279,7 @@ fn crhf_run_routes_its_configured_links_and_logs_them() {
                 config: cfg,
                 duration: None,
                 force: false,
+                foxglove: None,
             },
             crhf_calibration::SECTIONS,
         )

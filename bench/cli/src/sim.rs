@@ -150,6 +150,40 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
     );
     print!("{table}");
     std::fs::write(args.out.join("report.txt"), &table)?;
+    // The runs as MCAP (Foxglove): the live recorder wrote the flight's at close; the calibration
+    // run's is written again now that its calib.toml is beside it.
+    let offline_flight = args.offline.then_some(&flight_dir);
+    for d in std::iter::once(&cal_dir).chain(offline_flight) {
+        crhf_runs::mcap_export::write_beside(d);
+    }
+    for d in [&cal_dir, &flight_dir] {
+        let m = d.join("run.mcap");
+        if m.exists() {
+            println!("MCAP (open in Foxglove): {}", m.display());
+        }
+    }
+    // The flight's and the calibration's reports (figures are not fatal: a host without fonts).
+    let flight_report = flight_dir.join("report");
+    let reports = [
+        crhf_runs::report_plots::write_report(&flight_report, "flight", &poses, &truth, &table),
+        crhf_runs::report_calib::report_calibration(
+            &cal_dir,
+            crhf_runs::rundir::RunKind::TofCalibration,
+            Some(&calib_path),
+            None,
+            false,
+        ),
+    ];
+    for (what, r) in ["flight", "calibration"].into_iter().zip(reports) {
+        match r {
+            Ok(files) => {
+                if let Some(i) = files.iter().find(|f| f.ends_with("index.html")) {
+                    println!("report ({what}): {}", i.display());
+                }
+            }
+            Err(e) => eprintln!("warning: {what} report: {e:#}"),
+        }
+    }
     println!("\nrun directories and report in {}", args.out.display());
     Ok(SimOutcome {
         accuracy: acc,

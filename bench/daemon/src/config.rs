@@ -51,6 +51,17 @@ pub struct DaemonConfig {
     /// The target gate's residual limits (`crate::gate::ResidualLimits`).
     #[serde(default)]
     pub gate: crate::gate::ResidualLimits,
+    /// `[foxglove]`: the live view (`crate::live_view`).
+    #[serde(default)]
+    pub foxglove: Option<FoxgloveConfig>,
+}
+
+/// `[foxglove]`: serve the live view over the Foxglove WebSocket protocol.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FoxgloveConfig {
+    /// `host:port` to listen on (e.g. "127.0.0.1:8765").
+    pub listen: String,
 }
 
 /// The top-level keys [`DaemonConfig`] owns; every other top-level key must be one a caller
@@ -68,6 +79,7 @@ pub const DAEMON_KEYS: &[&str] = &[
     "duration_s",
     "sim",
     "gate",
+    "foxglove",
 ];
 
 /// `[sim]`: the mocked bench of `crhf sim` (renderer camera, PTY ToF ×4, PTY Stewart controller).

@@ -6,6 +6,7 @@ pub mod fault_sources;
 pub mod gate;
 pub mod health;
 pub mod latest;
+pub mod live_view;
 pub mod mock_bench;
 pub mod notify;
 pub mod pipeline;
@@ -42,6 +43,9 @@ pub struct RunArgs {
     /// Empty `[record] dir` first if it holds an earlier run (else a non-empty one is refused).
     #[arg(long)]
     pub force: bool,
+    /// Serve the live view (Foxglove WebSocket) on HOST:PORT (overrides `[foxglove] listen`).
+    #[arg(long, value_name = "HOST:PORT")]
+    pub foxglove: Option<String>,
 }
 
 /// A watch that turns true on Ctrl-C or SIGTERM (a second one exits at once with 130).
@@ -193,7 +197,10 @@ pub async fn open_tof(
 /// Run `crhf run`.
 /// `foreign` names the bench.toml sections other tools own (accepted, not read here).
 pub fn run(args: RunArgs, foreign: &[&str]) -> anyhow::Result<()> {
-    let cfg = DaemonConfig::load_beside(&args.config, foreign)?;
+    let mut cfg = DaemonConfig::load_beside(&args.config, foreign)?;
+    if let Some(listen) = args.foxglove {
+        cfg.foxglove = Some(config::FoxgloveConfig { listen });
+    }
     if cfg.sim.is_some() {
         anyhow::bail!(
             "{}: a [sim] bench is flown by `crhf validate --config` (or use `crhf sim`)",
@@ -314,6 +321,7 @@ pub async fn run_config(
         status_interval_s: cfg.status.interval_s,
         on_status: None,
         gate: cfg.gate,
+        live_view: cfg.foxglove.as_ref().map(|f| f.listen.clone()),
     };
     // Under systemd (Type=notify): READY=1 now, WATCHDOG=1 from the camera watch's health.
     let _notify = notify::NotifySession::from_env(&status);

@@ -75,6 +75,9 @@ pub struct MockBenchArgs {
     /// Scene and sensor options (noise, blur, ToF model, seed).
     #[command(flatten)]
     pub scene: SceneArgs,
+    /// Serve the flight live over the Foxglove WebSocket protocol on HOST:PORT.
+    #[arg(long, value_name = "HOST:PORT")]
+    pub foxglove: Option<String>,
 }
 
 fn parse_at(s: &str) -> Result<(u8, f64), String> {
@@ -218,6 +221,7 @@ pub async fn record_tof_calibration_live(
         status_interval_s: 0.0,
         on_status: None,
         gate: Default::default(),
+        live_view: None,
     };
     pipeline::run(
         Devices {
@@ -363,6 +367,7 @@ pub async fn live_bench(
         status_interval_s: args.status_every,
         on_status: None,
         gate: Default::default(),
+        live_view: args.foxglove.clone(),
     };
     Ok(LiveBench {
         devices: Devices {
