@@ -192,7 +192,7 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
     }
     let (cols, rows) = (board.cols as usize, board.rows as usize);
     let (width, height) = (rd.meta.camera.width, rd.meta.camera.height);
-    let bar = progress_bar(rd.frames.len() as u64);
+    let bar = crhf_runs::progress::bar(rd.frames.len() as u64, "detecting boards");
     // Detection in parallel over the frames (the machine has 2 cores).
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
@@ -293,15 +293,6 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
         nominal: rd.meta.camera.nominal(),
         corners,
     })
-}
-
-fn progress_bar(len: u64) -> indicatif::ProgressBar {
-    let pb = indicatif::ProgressBar::new(len);
-    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    pb.set_message("detecting boards");
-    pb
 }
 
 /// The table of frames, the RMS and intrinsics, as printed.

@@ -411,7 +411,12 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
             .clone()
             .unwrap_or_else(|| args.run.join("report"));
         let title = run_title(&args.run);
-        for f in crate::report_plots::write_report_without_truth(&dir, &title, &poses, &summary)? {
+        let pb = crate::progress::bar(1, "drawing figures");
+        let files =
+            crate::report_plots::write_report_without_truth(&dir, &title, &poses, &summary)?;
+        pb.inc(1);
+        pb.finish_and_clear();
+        for f in files {
             println!("wrote {}", f.display());
         }
         return Ok(());
@@ -424,7 +429,11 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
     }
     let dir = args.plots.unwrap_or_else(|| args.run.join("report"));
     let title = run_title(&args.run);
-    for f in crate::report_plots::write_report(&dir, &title, &poses, &truth, &table)? {
+    let pb = crate::progress::bar(1, "drawing figures");
+    let files = crate::report_plots::write_report(&dir, &title, &poses, &truth, &table)?;
+    pb.inc(1);
+    pb.finish_and_clear();
+    for f in files {
         println!("wrote {}", f.display());
     }
     Ok(())
