@@ -3,6 +3,7 @@
 
 pub mod autopilot_mock;
 pub mod chessboard;
+pub mod clutter;
 pub mod device_state;
 pub mod movable_rig;
 pub mod pty;

@@ -135,6 +135,8 @@ pub struct TagBoard {
     half_image_m: f64,
     half_board_m: f64,
     colours: TagBoardColours,
+    /// What lies around the board (`None`: nothing, the renderer's background).
+    deck: Option<crate::clutter::ClutterTexture>,
 }
 
 impl TagBoard {
@@ -191,7 +193,25 @@ impl TagBoard {
             half_board_m: board_size_m / 2.0,
             code,
             colours,
+            deck: None,
         })
+    }
+
+    /// The same board lying on a cluttered deck (`None`: on nothing).
+    pub fn with_deck(
+        mut self,
+        deck: Option<crate::clutter::DeckClutter>,
+    ) -> Result<Self, SceneError> {
+        if let Some(d) = &deck {
+            if !d.is_valid() {
+                return Err(SceneError::NotPositive {
+                    field: "deck.cell_m / deck.size_m",
+                    value: d.cell_m,
+                });
+            }
+        }
+        self.deck = deck.map(|d| d.texture());
+        Ok(self)
     }
 
     /// Edge of the black border square, metres.
@@ -216,7 +236,7 @@ impl PlanarTexture for TagBoard {
     #[inline]
     fn colour(&self, x: f64, y: f64) -> Option<Colour> {
         if x.abs() > self.half_board_m || y.abs() > self.half_board_m {
-            return None;
+            return self.deck.as_ref().and_then(|d| d.colour(x, y));
         }
         if x.abs() >= self.half_image_m || y.abs() >= self.half_image_m {
             return Some(self.colours.board);
@@ -228,7 +248,10 @@ impl PlanarTexture for TagBoard {
     fn coverage(&self, x0: f64, y0: f64, x1: f64, y1: f64) -> Coverage {
         let (hb, hi) = (self.half_board_m, self.half_image_m);
         if x0 > hb || x1 < -hb || y0 > hb || y1 < -hb {
-            return Coverage::Uniform(None);
+            return match &self.deck {
+                Some(d) => d.coverage(x0, y0, x1, y1),
+                None => Coverage::Uniform(None),
+            };
         }
         if x0 < -hb || x1 > hb || y0 < -hb || y1 > hb {
             return Coverage::Mixed;
@@ -501,6 +524,11 @@ mod tests {
     #[test]
     fn coverage_agrees_with_point_samples() {
         check_coverage(&board(), 1, 0.05);
+        let on_deck = board()
+            .with_deck(Some(crate::clutter::DeckClutter::default()))
+            .unwrap();
+        check_coverage(&on_deck, 3, 0.05);
+        assert!(on_deck.colour(0.31, 0.0).is_some());
         let pads = PadFloor::new(
             crate::range_model::paper_rig()
                 .iter()

@@ -280,6 +280,9 @@ pub struct TagConfig {
     /// Colours of tag and board.
     #[serde(default)]
     pub colours: TagBoardColours,
+    /// A cluttered deck around the board (`None`: the board alone on the background).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deck: Option<crate::clutter::DeckClutter>,
 }
 
 fn default_board_size_m() -> f64 {
@@ -296,6 +299,7 @@ impl Default for TagConfig {
             },
             board_size_m: default_board_size_m(),
             colours: TagBoardColours::default(),
+            deck: None,
         }
     }
 }
@@ -519,7 +523,8 @@ impl World {
             tag.spec.size_m,
             tag.board_size_m,
             tag.colours,
-        )?;
+        )?
+        .with_deck(tag.deck)?;
         Self::new(cfg, SceneTexture::Tag(board), motion)
     }
 

@@ -51,6 +51,47 @@ pub struct SceneArgs {
     /// Lens distortion k1,k2,p1,p2,k3 (default none).
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub distortion: Option<Vec<f64>>,
+    /// Image size WxH (default the paper's 512x512); focal lengths scale with the width,
+    /// the principal point sits at the centre, unless `--intrinsics` gives them.
+    #[arg(long, value_parser = parse_size)]
+    pub size: Option<(u32, u32)>,
+    /// Intrinsics fx,fy,cx,cy in pixels (default: follow `--size`).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub intrinsics: Option<Vec<f64>>,
+    /// What lies around the tag board: `plain` (nothing) or `cluttered` (a textured deck).
+    #[arg(long, default_value = "plain", value_parser = ["plain", "cluttered"])]
+    pub deck: String,
+}
+
+/// Parse `WxH` (e.g. `1280x720`).
+pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("size {s:?} is not WxH (e.g. 1280x720)"))?;
+    let dim = |v: &str| match v.trim().parse::<u32>() {
+        Ok(n) if (16..=8192).contains(&n) => Ok(n),
+        _ => Err(format!(
+            "size {s:?}: {v:?} is not a whole number of pixels in 16..=8192"
+        )),
+    };
+    Ok((dim(w)?, dim(h)?))
+}
+
+/// The paper's camera resized to `width` × `height`: fx, fy scale with the width (the same
+/// field of view across), the principal point at the image centre ((W − 1)/2, (H − 1)/2 in
+/// docs/conventions.md pixels), no distortion.
+pub fn camera_for_size(width: u32, height: u32) -> crhf_estimator::CameraModel {
+    let p = crhf_estimator::CameraModel::paper_default();
+    let s = width as f64 / p.width as f64;
+    crhf_estimator::CameraModel {
+        width,
+        height,
+        fx: p.fx * s,
+        fy: p.fy * s,
+        cx: (width as f64 - 1.0) / 2.0,
+        cy: (height as f64 - 1.0) / 2.0,
+        dist: [0.0; 5],
+    }
 }
 
 impl Default for SceneArgs {
@@ -68,6 +109,9 @@ impl Default for SceneArgs {
             gain: 1.0,
             gray: false,
             distortion: None,
+            size: None,
+            intrinsics: None,
+            deck: "plain".into(),
         }
     }
 }
@@ -88,6 +132,17 @@ impl SceneArgs {
         if self.gray {
             cfg.render.format = OutputFormat::Gray;
         }
+        if let Some((w, h)) = self.size {
+            cfg.camera = camera_for_size(w, h);
+        }
+        if let Some(k) = &self.intrinsics {
+            if k.len() != 4 || k.iter().any(|v| !v.is_finite()) || k[0] <= 0.0 || k[1] <= 0.0 {
+                anyhow::bail!(
+                    "--intrinsics needs 4 finite values fx,fy,cx,cy (fx, fy > 0), got {k:?}"
+                );
+            }
+            (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy) = (k[0], k[1], k[2], k[3]);
+        }
         if let Some(d) = &self.distortion {
             if d.len() != 5 {
                 anyhow::bail!(
@@ -100,6 +155,16 @@ impl SceneArgs {
             }
         }
         Ok(cfg)
+    }
+}
+
+impl SceneArgs {
+    /// The flight tag (the default tag) on the deck `--deck` names.
+    pub fn tag_config(&self) -> TagConfig {
+        TagConfig {
+            deck: (self.deck == "cluttered").then(crhf_hw_mocks::clutter::DeckClutter::default),
+            ..TagConfig::default()
+        }
     }
 }
 
@@ -338,7 +403,7 @@ pub fn flight(
     description: String,
 ) -> anyhow::Result<usize> {
     let cfg = scene.world_config()?;
-    let tag = TagConfig::default();
+    let tag = scene.tag_config();
     let world = World::flight(&cfg, &tag, motion).context("building the flight scene")?;
     let colours: Vec<&str> = crhf_hw_mocks::range_model::PAPER_RIG_COLOURS.to_vec();
     let meta = meta_for(&world, RunKind::Flight, Some(&tag), &colours, description);

@@ -22,7 +22,7 @@ use crhf_estimator::{CameraModel, Image, PixelFormat, Pose};
 use nalgebra::Point2;
 use rand::{rngs::StdRng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
-use sampling::sample_offset;
+use sampling::{pixel_offsets, sample_offset};
 use sensor::{gaussian_blur, illumination_map};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -330,15 +330,20 @@ impl Renderer {
             Rays::Affine => {
                 let c = &self.camera;
                 let n = self.opts.supersampling as usize;
+                // Multiplications by the reciprocal focal lengths: no division per sample.
+                let (ifx, ify) = (1.0 / c.fx, 1.0 / c.fy);
                 self.cast_rows(
                     &plane,
                     texture,
                     row0,
                     out,
                     ch,
-                    |u, v, s| {
-                        let (du, dv) = sample_offset(u, v, s, n);
-                        ((u as f64 + du - c.cx) / c.fx, (v as f64 + dv - c.cy) / c.fy)
+                    |u, v, out: &mut [(f64, f64)]| {
+                        pixel_offsets(u, v, n, out);
+                        let (x0, y0) = ((u as f64 - c.cx) * ifx, (v as f64 - c.cy) * ify);
+                        for o in out.iter_mut() {
+                            *o = (x0 + o.0 * ifx, y0 + o.1 * ify);
+                        }
                     },
                     |k, l| {
                         (
@@ -356,9 +361,11 @@ impl Renderer {
                     row0,
                     out,
                     ch,
-                    |u, v, s| {
-                        let p = samples[(v * w + u) * nn + s];
-                        (p[0] as f64, p[1] as f64)
+                    |u, v, out: &mut [(f64, f64)]| {
+                        let at = &samples[(v * w + u) * nn..(v * w + u + 1) * nn];
+                        for (o, p) in out.iter_mut().zip(at) {
+                            *o = (p[0] as f64, p[1] as f64);
+                        }
                     },
                     |k, l| {
                         let p = corners[l * (w + 1) + k];
@@ -387,7 +394,7 @@ impl Renderer {
 
     /// Cast the pixels of rows `row0..` into `out` (whole rows, `ch` channels).
     ///
-    /// `ray(u, v, s)` is sample s of pixel (u, v); `corner(k, l)` the ray through pixel corner
+    /// `rays(u, v, out)` writes the n² sample rays of pixel (u, v); `corner(k, l)` the ray through pixel corner
     /// (k − ½, l − ½). The image is walked in blocks of 8 × 8 pixels. A block (then a pixel)
     /// whose boundary corners all hit the plane, and whose footprint's bounding box (with a
     /// 1 % margin, which covers the slight curvature lens distortion gives the footprint's
@@ -402,11 +409,11 @@ impl Renderer {
         row0: usize,
         out: &mut [f32],
         ch: usize,
-        ray: R,
+        rays: R,
         corner: C,
     ) where
         T: PlanarTexture + ?Sized,
-        R: Fn(usize, usize, usize) -> (f64, f64),
+        R: Fn(usize, usize, &mut [(f64, f64)]),
         C: Fn(usize, usize) -> (f64, f64),
     {
         const G: usize = BLOCK + 1;
@@ -440,6 +447,7 @@ impl Renderer {
         };
         // Plane hits at the corners of the current block's pixels, (BLOCK + 1)² row-major.
         let mut grid = [None; G * G];
+        let mut samples = [(0.0, 0.0); sampling::MAX_N * sampling::MAX_N];
         for by in (0..rows).step_by(BLOCK) {
             let bh = BLOCK.min(rows - by);
             for bx in (0..w).step_by(BLOCK) {
@@ -486,8 +494,9 @@ impl Renderer {
                             Some(c) => c,
                             None => {
                                 let mut acc = [0f32; 3];
-                                for s in 0..n * n {
-                                    let (x, y) = ray(u, row0 + r, s);
+                                let buf = &mut samples[..n * n];
+                                rays(u, row0 + r, buf);
+                                for &(x, y) in buf.iter() {
                                     let c = match plane.hit(x, y) {
                                         Some((px, py)) => texture.colour(px, py).unwrap_or(bg),
                                         None => bg,

@@ -17,11 +17,45 @@ pub(super) fn sample_offset(u: usize, v: usize, s: usize, n: usize) -> (f64, f64
     let sy = permute(j as u32, nn, p.wrapping_mul(0x63d8_3595)) as f64;
     let jx = rand_unit(s32, p.wrapping_mul(0xa399_d265));
     let jy = rand_unit(s32, p.wrapping_mul(0x711a_d6a5));
+    let inv = 1.0 / nf;
     (
-        -0.5 + (i as f64 + (sy + jx) / nf) / nf,
-        -0.5 + (j as f64 + (sx + jy) / nf) / nf,
+        -0.5 + (i as f64 + (sy + jx) * inv) * inv,
+        -0.5 + (j as f64 + (sx + jy) * inv) * inv,
     )
 }
+
+/// All n² offsets of pixel (u, v) at once, `out[s]` = [`sample_offset`]`(u, v, s, n)` exactly:
+/// the pixel's hash and its 2n row and column permutations are computed once instead of once
+/// per sample (the renderer's edge pixels spend most of their time here).
+#[inline]
+pub(super) fn pixel_offsets(u: usize, v: usize, n: usize, out: &mut [(f64, f64)]) {
+    debug_assert!(out.len() >= n * n && n <= MAX_N);
+    let inv = 1.0 / n as f64;
+    let p = pixel_hash(u as u32, v as u32);
+    let nn = n as u32;
+    let (px, py) = (p.wrapping_mul(0xa511_e9b3), p.wrapping_mul(0x63d8_3595));
+    let (pjx, pjy) = (p.wrapping_mul(0xa399_d265), p.wrapping_mul(0x711a_d6a5));
+    let mut sx = [0f64; MAX_N];
+    let mut sy = [0f64; MAX_N];
+    for k in 0..n {
+        sx[k] = permute(k as u32, nn, px) as f64;
+        sy[k] = permute(k as u32, nn, py) as f64;
+    }
+    for j in 0..n {
+        for i in 0..n {
+            let s = j * n + i;
+            let jx = rand_unit(s as u32, pjx);
+            let jy = rand_unit(s as u32, pjy);
+            out[s] = (
+                -0.5 + (i as f64 + (sy[j] + jx) * inv) * inv,
+                -0.5 + (j as f64 + (sx[i] + jy) * inv) * inv,
+            );
+        }
+    }
+}
+
+/// The largest supersampling the renderer accepts (samples per pixel side).
+pub(super) const MAX_N: usize = 16;
 
 /// A 32-bit hash of a pixel position (the per-pixel pattern seed).
 fn pixel_hash(u: u32, v: u32) -> u32 {
@@ -107,6 +141,16 @@ mod tests {
             let all: Vec<usize> = (0..n * n).collect();
             assert_eq!(cols, all, "n = {n}");
             assert_eq!(rows, all, "n = {n}");
+        }
+        // The whole-pixel pattern is the per-sample one, bit for bit.
+        for n in 1..=6 {
+            let mut all = [(0.0, 0.0); 36];
+            for (u, v) in [(0, 0), (5, 9), (1279, 719)] {
+                pixel_offsets(u, v, n, &mut all);
+                for (s, o) in all[..n * n].iter().enumerate() {
+                    assert_eq!(*o, sample_offset(u, v, s, n), "n {n} ({u}, {v}) s {s}");
+                }
+            }
         }
         // The pattern changes from pixel to pixel.
         assert_ne!(sample_offset(0, 0, 0, 4), sample_offset(1, 0, 0, 4));

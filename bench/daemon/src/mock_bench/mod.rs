@@ -313,7 +313,7 @@ pub async fn live_bench(
     }
     let duration = args.duration.unwrap_or(profile.duration() + 2.0);
     let calib_file = CalibFile::load(calib_path)?;
-    let tag_cfg = TagConfig::default();
+    let tag_cfg = args.scene.tag_config();
     let tag = tag_cfg.spec.clone();
     let clocks = BenchClocks::new(faults.camera_and_clock);
     let mount = camera_from_home(args.height);
