@@ -218,7 +218,8 @@ pub struct DetectorOptions {
     pub quad_decimate: f32,
     /// Gaussian blur σ before quad search (0 = none).
     pub quad_sigma: f32,
-    /// Worker threads inside the library.
+    /// Worker threads inside the library (`nthreads` in bench.toml works too).
+    #[serde(alias = "nthreads")]
     pub threads: u32,
     /// Refine edges of decimated quads against the full image.
     pub refine_edges: bool,
@@ -226,6 +227,11 @@ pub struct DetectorOptions {
     pub decode_sharpening: f64,
     /// Reject detections with more corrected bits than this.
     pub max_hamming: u32,
+    /// `full`: every frame searched whole at `quad_decimate`; `roi`: a window around the
+    /// tracked tag at full resolution, the whole frame only to (re)acquire (docs/daemon.md).
+    pub mode: crate::roi::DetectorMode,
+    /// The tracked-window search (`mode = "roi"`).
+    pub roi: crate::roi::RoiOptions,
 }
 
 impl Default for DetectorOptions {
@@ -233,10 +239,13 @@ impl Default for DetectorOptions {
         Self {
             quad_decimate: 1.0,
             quad_sigma: 0.0,
-            threads: 1,
+            // Two: the bench machine's cores; a window search is short either way.
+            threads: 2,
             refine_edges: true,
             decode_sharpening: 0.25,
             max_hamming: 1,
+            mode: crate::roi::DetectorMode::Full,
+            roi: crate::roi::RoiOptions::default(),
         }
     }
 }
@@ -266,6 +275,50 @@ pub struct Detector {
     td: *mut sys::apriltag_detector_t,
     family: TagFamily,
     max_hamming: u32,
+    /// Luma of an RGB/YUYV frame or window, reused from frame to frame.
+    scratch: Vec<u8>,
+}
+
+/// A rectangle of an image: pixels [x0, x0 + width) × [y0, y0 + height).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    /// First column.
+    pub x0: u32,
+    /// First row.
+    pub y0: u32,
+    /// Columns.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+}
+
+impl Window {
+    /// The whole of a `width` × `height` image.
+    pub fn full(width: u32, height: u32) -> Self {
+        Self {
+            x0: 0,
+            y0: 0,
+            width,
+            height,
+        }
+    }
+
+    /// This window cut to a `width` × `height` image (possibly empty).
+    pub fn clipped(self, width: u32, height: u32) -> Self {
+        let x0 = self.x0.min(width);
+        let y0 = self.y0.min(height);
+        Self {
+            x0,
+            y0,
+            width: self.width.min(width - x0),
+            height: self.height.min(height - y0),
+        }
+    }
+
+    /// Pixels in the window.
+    pub fn area(&self) -> u64 {
+        self.width as u64 * self.height as u64
+    }
 }
 
 /// The library's pixel origin: the top-left pixel's centre is (0.5, 0.5) (apriltag#121).
@@ -311,6 +364,7 @@ impl Detector {
             td,
             family,
             max_hamming: opts.max_hamming,
+            scratch: Vec::new(),
         })
     }
 
@@ -321,14 +375,56 @@ impl Detector {
 
     /// Detect tags in the luma of `img` (gray, RGB or YUYV).
     pub fn detect(&mut self, img: &Image) -> Vec<TagDetection> {
-        let gray;
-        let luma: &[u8] = if img.format == crate::image::PixelFormat::Gray8 {
-            &img.data
+        self.detect_in(img, None, None)
+    }
+
+    /// Detect tags in `window` of `img` (the whole image if `None`) at quad decimation
+    /// `decimate` (the detector's own if `None`); corners, centre and homography come back in
+    /// whole-image pixels. A gray image is handed to the library as a strided view of its own
+    /// bytes (no copy); RGB and YUYV have the window's luma extracted into a reused buffer.
+    ///
+    /// With the window's origin on the library's 4-pixel threshold tiles and the tag's
+    /// neighbourhood inside it, the library sees exactly the pixels, tiles and thresholds a
+    /// full-frame search at decimation 1 sees around the tag, so the corners are the same
+    /// (`crate::roi::align_window` aligns windows that way).
+    pub fn detect_in(
+        &mut self,
+        img: &Image,
+        window: Option<Window>,
+        decimate: Option<f32>,
+    ) -> Vec<TagDetection> {
+        let win = window
+            .unwrap_or(Window::full(img.width, img.height))
+            .clipped(img.width, img.height);
+        if win.area() == 0 || img.data.len() < img.format.row_bytes(img.width) * img.height as usize
+        {
+            return Vec::new();
+        }
+        if img.format == crate::image::PixelFormat::Gray8 {
+            let stride = img.width as usize;
+            let start = win.y0 as usize * stride + win.x0 as usize;
+            let view = sys::image_u8_t {
+                width: win.width as i32,
+                height: win.height as i32,
+                stride: stride as i32,
+                buf: img.data[start..].as_ptr() as *mut u8,
+            };
+            // SAFETY: the view's rows lie inside img.data (win is clipped to the image).
+            unsafe { self.run(view, decimate, win) }
         } else {
-            gray = img.to_gray();
-            &gray.data
-        };
-        self.detect_gray(img.width, img.height, luma)
+            let mut buf = std::mem::take(&mut self.scratch);
+            img.luma_window_into(win.x0, win.y0, win.width, win.height, &mut buf);
+            let view = sys::image_u8_t {
+                width: win.width as i32,
+                height: win.height as i32,
+                stride: win.width as i32,
+                buf: buf.as_ptr() as *mut u8,
+            };
+            // SAFETY: buf holds width × height bytes for the call.
+            let out = unsafe { self.run(view, decimate, win) };
+            self.scratch = buf;
+            out
+        }
     }
 
     /// Detect tags in a packed gray buffer.
@@ -336,52 +432,73 @@ impl Detector {
         if luma.len() < width as usize * height as usize || width == 0 || height == 0 {
             return Vec::new();
         }
-        // The library reads but does not write the buffer; the view is ours, not freed by C.
-        let mut view = sys::image_u8_t {
+        let view = sys::image_u8_t {
             width: width as i32,
             height: height as i32,
             stride: width as i32,
             buf: luma.as_ptr() as *mut u8,
         };
-        // SAFETY: td valid; view points at width*height readable bytes for the call.
-        let zs = unsafe { sys::apriltag_detector_detect(self.td, &mut view) };
+        // SAFETY: view points at width*height readable bytes for the call.
+        unsafe { self.run(view, None, Window::full(width, height)) }
+    }
+
+    /// Run the library on `view` (window `win` of the image) and shift the results back.
+    ///
+    /// # Safety
+    /// `view` must describe `height` rows of `width` readable bytes `stride` apart.
+    unsafe fn run(
+        &mut self,
+        mut view: sys::image_u8_t,
+        decimate: Option<f32>,
+        win: Window,
+    ) -> Vec<TagDetection> {
+        // The library reads but does not write the buffer; the view is ours, not freed by C.
+        let saved = (*self.td).quad_decimate;
+        if let Some(d) = decimate {
+            (*self.td).quad_decimate = d.clamp(1.0, 8.0);
+        }
+        let zs = sys::apriltag_detector_detect(self.td, &mut view);
+        (*self.td).quad_decimate = saved;
         if zs.is_null() {
             return Vec::new();
         }
         let mut out = Vec::new();
-        unsafe {
-            let za = &*zs;
-            for i in 0..za.size.max(0) as usize {
-                let detp = *(za.data.add(i * za.el_sz) as *const *mut sys::apriltag_detection_t);
-                let d = &*detp;
-                if d.hamming < 0 || d.hamming as u32 > self.max_hamming {
-                    continue;
-                }
-                let o = LIBRARY_PIXEL_OFFSET;
-                let corners = [0, 1, 2, 3].map(|k| Point2::new(d.p[k][0] - o, d.p[k][1] - o));
-                let mut h = Matrix3::zeros();
-                let hm = &*d.H;
-                if hm.nrows == 3 && hm.ncols == 3 {
-                    let data = hm.data.as_ptr();
-                    for r in 0..3 {
-                        for c in 0..3 {
-                            h[(r, c)] = *data.add(r * 3 + c);
-                        }
+        let za = &*zs;
+        // Library pixels of the window → docs/conventions.md pixels of the whole image.
+        let (ox, oy) = (
+            win.x0 as f64 - LIBRARY_PIXEL_OFFSET,
+            win.y0 as f64 - LIBRARY_PIXEL_OFFSET,
+        );
+        for i in 0..za.size.max(0) as usize {
+            let detp = *(za.data.add(i * za.el_sz) as *const *mut sys::apriltag_detection_t);
+            let d = &*detp;
+            if d.hamming < 0 || d.hamming as u32 > self.max_hamming {
+                continue;
+            }
+            let corners = [0, 1, 2, 3].map(|k| Point2::new(d.p[k][0] + ox, d.p[k][1] + oy));
+            let mut h = Matrix3::zeros();
+            let hm = &*d.H;
+            if hm.nrows == 3 && hm.ncols == 3 {
+                let data = hm.data.as_ptr();
+                for r in 0..3 {
+                    for c in 0..3 {
+                        h[(r, c)] = *data.add(r * 3 + c);
                     }
                 }
-                // Shift the homography to pixels as docs/conventions.md defines them: [1 0 -o; 0 1 -o; 0 0 1] · H.
-                let shift = Matrix3::new(1.0, 0.0, -o, 0.0, 1.0, -o, 0.0, 0.0, 1.0);
-                out.push(TagDetection {
-                    id: d.id as u32,
-                    hamming: d.hamming as u32,
-                    decision_margin: d.decision_margin,
-                    corners,
-                    center: Point2::new(d.c[0] - o, d.c[1] - o),
-                    homography: shift * h,
-                });
             }
-            sys::apriltag_detections_destroy(zs);
+            // Shift the homography to pixels as docs/conventions.md defines them:
+            // [1 0 ox; 0 1 oy; 0 0 1] · H (ox = window origin − the library's ½).
+            let shift = Matrix3::new(1.0, 0.0, ox, 0.0, 1.0, oy, 0.0, 0.0, 1.0);
+            out.push(TagDetection {
+                id: d.id as u32,
+                hamming: d.hamming as u32,
+                decision_margin: d.decision_margin,
+                corners,
+                center: Point2::new(d.c[0] + ox, d.c[1] + oy),
+                homography: shift * h,
+            });
         }
+        sys::apriltag_detections_destroy(zs);
         out
     }
 }

@@ -168,6 +168,39 @@ impl Image {
         out
     }
 
+    /// The luma of the window [x0, x0 + w) × [y0, y0 + h) packed into `out` (resized to
+    /// w × h), the values [`Self::luma`] gives: YUYV's Y bytes as they are, RGB through
+    /// BT.601. The caller keeps `out` from frame to frame, so no allocation once it is grown.
+    pub fn luma_window_into(&self, x0: u32, y0: u32, w: u32, h: u32, out: &mut Vec<u8>) {
+        let (w, h) = (
+            w.min(self.width.saturating_sub(x0)),
+            h.min(self.height.saturating_sub(y0)),
+        );
+        out.clear();
+        out.reserve(w as usize * h as usize);
+        let row = self.format.row_bytes(self.width);
+        for y in y0..y0 + h {
+            let r = &self.data[y as usize * row..(y as usize + 1) * row];
+            match self.format {
+                PixelFormat::Gray8 => out.extend_from_slice(&r[x0 as usize..(x0 + w) as usize]),
+                PixelFormat::Yuyv => out.extend(
+                    r[2 * x0 as usize..2 * (x0 + w) as usize]
+                        .iter()
+                        .step_by(2)
+                        .copied(),
+                ),
+                PixelFormat::Rgb8 => out.extend(
+                    r[3 * x0 as usize..3 * (x0 + w) as usize]
+                        .chunks_exact(3)
+                        .map(|p| {
+                            let (l, _, _) = rgb_to_ycbcr(p[0], p[1], p[2]);
+                            l.round().clamp(0.0, 255.0) as u8
+                        }),
+                ),
+            }
+        }
+    }
+
     /// Convert to packed RGB (YUYV through BT.601, gray replicated).
     pub fn to_rgb(&self) -> Image {
         if self.format == PixelFormat::Rgb8 {
@@ -243,6 +276,29 @@ mod tests {
         let (y, cb, cr) = rgb.ycbcr(1, 1);
         let (y2, cb2, cr2) = yuyv.ycbcr(1, 1);
         assert!((y - y2).abs() <= 0.5 && (cb - cb2).abs() <= 0.5 && (cr - cr2).abs() <= 0.5);
+    }
+
+    #[test]
+    fn window_luma_is_the_pixels_luma() {
+        let mut rgb = Image::new(6, 4, PixelFormat::Rgb8);
+        for (i, v) in rgb.data.iter_mut().enumerate() {
+            *v = (i * 37 % 251) as u8;
+        }
+        let yuyv = rgb.to_yuyv().unwrap();
+        let gray = rgb.to_gray();
+        let mut out = Vec::new();
+        for img in [&rgb, &yuyv, &gray] {
+            img.luma_window_into(1, 1, 4, 2, &mut out);
+            assert_eq!(out.len(), 8);
+            for y in 0..2 {
+                for x in 0..4 {
+                    assert_eq!(out[(y * 4 + x) as usize], img.luma(x + 1, y + 1));
+                }
+            }
+            // Cut to the image.
+            img.luma_window_into(4, 3, 9, 9, &mut out);
+            assert_eq!(out, vec![img.luma(4, 3), img.luma(5, 3)]);
+        }
     }
 
     #[test]

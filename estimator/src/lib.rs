@@ -22,6 +22,7 @@ pub mod pose;
 pub mod pose_filter;
 pub mod predictor;
 pub mod range_filter;
+pub mod roi;
 pub mod segment;
 pub mod tof;
 pub mod zhang;
