@@ -1,6 +1,29 @@
 //! Aligning asynchronous ToF readings to a frame's capture time (docs/run-directory.md): linear interpolation
 //! between the valid readings around it, or the nearest within the window; none → sensor missing.
 
+/// How a frame's ranges are chosen (`[estimator] alignment`, docs/daemon.md "Latency").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Alignment {
+    /// Accuracy first: interpolate between the readings around the capture time, so the
+    /// estimate waits for every sensor's next reading and the range filter's look-ahead.
+    #[default]
+    Lookahead,
+    /// Latency first: only readings stamped up to the capture time (what has arrived when
+    /// detection ends), the range filter extrapolating them to it; no wait.
+    Causal,
+}
+
+impl Alignment {
+    /// How far past a frame's time its readings may lie, given the range filter's look-ahead.
+    pub fn lead_s(self, forward_s: f64) -> f64 {
+        match self {
+            Alignment::Lookahead => forward_s.max(0.0),
+            Alignment::Causal => 0.0,
+        }
+    }
+}
+
 /// Readings of all sensors, each sorted by time, queried at frame times.
 #[derive(Debug, Clone, Default)]
 pub struct RangeAligner {
@@ -90,6 +113,25 @@ impl RangeAligner {
     /// Ranges of every sensor at `t_s`.
     pub fn all_at(&self, t_s: f64) -> Vec<Option<f64>> {
         (0..self.series.len()).map(|i| self.at(i, t_s)).collect()
+    }
+
+    /// Range of sensor `idx` at `t_s` from readings stamped up to `t_s` only: the latest one
+    /// within the window (readings after `t_s`, even if already stored, are not looked at).
+    pub fn at_causal(&self, idx: usize, t_s: f64) -> Option<f64> {
+        let s = self.series.get(idx)?;
+        let i = s.partition_point(|&(t, _)| t <= t_s);
+        let (t0, d0) = s.get(i.checked_sub(1)?).copied()?;
+        (t_s - t0 <= self.window_s).then_some(d0)
+    }
+
+    /// Ranges of every sensor at `t_s` as `alignment` chooses them.
+    pub fn frame_ranges(&self, t_s: f64, alignment: Alignment) -> Vec<Option<f64>> {
+        match alignment {
+            Alignment::Lookahead => self.all_at(t_s),
+            Alignment::Causal => (0..self.series.len())
+                .map(|i| self.at_causal(i, t_s))
+                .collect(),
+        }
     }
 }
 

@@ -48,6 +48,9 @@ pub struct EstimatorOptions {
     pub range_window_s: f64,
     /// The fused method.
     pub fused: FusionOptions,
+    /// `lookahead` (accuracy first, the default) or `causal` (latency first): which range
+    /// readings a frame may use (docs/daemon.md, "Latency").
+    pub alignment: crate::align::Alignment,
 }
 
 impl Default for EstimatorOptions {
@@ -58,6 +61,7 @@ impl Default for EstimatorOptions {
             tracker: CornerTrackerOptions::default(),
             range_window_s: 0.05,
             fused: FusionOptions::default(),
+            alignment: crate::align::Alignment::default(),
         }
     }
 }

@@ -19,9 +19,7 @@ use anyhow::Context;
 use crhf_bridge::address::Address;
 use crhf_bridge::Profile;
 use crhf_clock::Clock;
-use crhf_runs::replay::{
-    default_threads, pose_rows, replay_frames, replay_to_file, setup, ReplaySummary,
-};
+use crhf_runs::replay::{default_threads, pose_rows, replay_frames, setup, ReplaySummary};
 use crhf_runs::rundir::{PosesWriter, RunDir, RunKind};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -47,6 +45,10 @@ pub struct ReplayArgs {
     /// Worker threads for decoding and detection (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Detector mode, overriding `--options`: `full` (every frame searched whole) or `roi`
+    /// (a window around the tracked tag, the whole frame to re-acquire; docs/daemon.md).
+    #[arg(long, conflicts_with = "mavlink")]
+    pub detector: Option<crhf_estimator::roi::DetectorMode>,
     /// Stream the estimates to an autopilot as the live daemon would.
     #[command(flatten)]
     pub stream: StreamArgs,
@@ -273,12 +275,13 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         println!("{stats}");
         s
     } else {
-        replay_to_file(
+        crhf_runs::replay::replay_to_file_with(
             &args.run,
             args.calib.as_deref(),
             args.options.as_deref(),
             &out,
             threads,
+            args.detector,
         )?
     };
     let pct = |n: usize| 100.0 * n as f64 / s.frames.max(1) as f64;

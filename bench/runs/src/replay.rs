@@ -4,10 +4,11 @@
 use crate::calib::{tag_spec, CalibFile};
 use crate::rundir::{read_toml, FrameRow, PoseRow, PosesWriter, RunDir, RunDirError, RunKind};
 use anyhow::Context;
-use crhf_estimator::apriltag::{Detector, TagDetection};
+use crhf_estimator::apriltag::TagDetection;
 use crhf_estimator::frame::{
     Calibration, EstimatorOptions, FrameEstimate, FrameEstimator, TagSpec,
 };
+use crhf_estimator::roi::TagFinder;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::mpsc;
@@ -122,14 +123,17 @@ pub fn replay_frames(
     let family = setup.tag.family.clone();
     let det_opts = setup.opts.detector;
     let tag_id = setup.tag.id;
-    let range_lead_s = setup.opts.fused.range.forward_s.max(0.0);
+    let alignment = setup.opts.alignment;
+    let range_lead_s = alignment.lead_s(setup.opts.fused.range.forward_s);
     let mut est = FrameEstimator::new(setup.calib, setup.tag, setup.opts)?;
     // Raw readings for the fused method's range filter, fed in time order up to each frame's
     // time plus the filter's forward window (what a live daemon would have received by then).
     let mut by_time: Vec<&crate::rundir::RangeRow> = run.ranges.iter().collect();
     by_time.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     let mut range_cursor = 0usize;
-    let threads = threads.clamp(1, 16);
+    // A tracked-window search needs the frames in order: one detection worker.
+    let roi = det_opts.mode == crhf_estimator::roi::DetectorMode::Roi;
+    let threads = if roi { 1 } else { threads.clamp(1, 16) };
     let frames = &run.frames;
     let pb = crate::progress::bar(frames.len() as u64, "replaying");
     let mut summary = ReplaySummary::default();
@@ -143,15 +147,14 @@ pub fn replay_frames(
             let family = family.clone();
             scope.spawn(move || {
                 // The detector is created on the thread that uses it (docs/architecture.md).
-                let mut det = match Detector::new(&family, &det_opts) {
+                let mut det = match TagFinder::new(&family, &det_opts) {
                     Ok(d) => d,
                     Err(_) => return,
                 };
                 for i in (w..frames.len()).step_by(threads) {
                     let res = run.load_frame(&frames[i]).map(|img| {
-                        det.detect(&img)
+                        det.find(&img, frames[i].t_s, &[tag_id])
                             .into_iter()
-                            .filter(|d| d.id == tag_id)
                             .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
                     });
                     if tx.send((i, res)).is_err() {
@@ -169,7 +172,7 @@ pub fn replay_frames(
             while let Some(res) = pending.remove(&next) {
                 let f = &frames[next];
                 let det = res?;
-                let ranges = aligner.all_at(f.t_s);
+                let ranges = aligner.frame_ranges(f.t_s, alignment);
                 while let Some(r) = by_time.get(range_cursor) {
                     if r.t_s > f.t_s + range_lead_s {
                         break;
@@ -234,6 +237,19 @@ pub fn replay_to_file(
     out: &Path,
     threads: usize,
 ) -> anyhow::Result<ReplaySummary> {
+    replay_to_file_with(run_path, calib, options, out, threads, None)
+}
+
+/// [`replay_to_file`] with the detector mode (`crhf replay --detector roi|full`) overriding
+/// the options file's.
+pub fn replay_to_file_with(
+    run_path: &Path,
+    calib: Option<&Path>,
+    options: Option<&Path>,
+    out: &Path,
+    threads: usize,
+    mode: Option<crhf_estimator::roi::DetectorMode>,
+) -> anyhow::Result<ReplaySummary> {
     let run = RunDir::open(run_path)?;
     if run.meta.run.kind == RunKind::CameraCalibration {
         anyhow::bail!(
@@ -241,7 +257,10 @@ pub fn replay_to_file(
             run_path.display()
         );
     }
-    let s = setup(&run, calib, options)?;
+    let mut s = setup(&run, calib, options)?;
+    if let Some(m) = mode {
+        s.opts.detector.mode = m;
+    }
     let mut w = PosesWriter::create(out, true)?;
     let summary = replay_frames(&run, s, threads, |f, e| {
         for r in pose_rows(f, e) {

@@ -8,7 +8,7 @@ use crate::health::HealthKind;
 use crate::recorder::Record;
 use crhf_clock::SharedClock;
 use crhf_devices::{RangeReading, RangeSource, RangeStatus};
-use crhf_estimator::align::RangeAligner;
+use crhf_estimator::align::{Alignment, RangeAligner};
 use crhf_runs::rundir::RangeRow;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
@@ -32,6 +32,8 @@ pub(super) struct AlignState {
     pub(super) last_valid: Vec<f64>,
     pub(super) last_any: Vec<f64>,
     pub(super) dead: Vec<bool>,
+    /// Look-ahead (wait for the readings around a frame) or causal (take what has arrived).
+    pub(super) alignment: Alignment,
 }
 
 /// The aligner shared by the range task (writer) and the estimator (reader).
@@ -54,12 +56,24 @@ impl AlignState {
             last_valid: vec![f64::NEG_INFINITY; nsens],
             last_any: vec![f64::NEG_INFINITY; nsens],
             dead,
+            alignment: Alignment::Lookahead,
         }
+    }
+
+    /// The same with `alignment`; causal alignment looks no reading past a frame's time.
+    pub(super) fn with_alignment(mut self, alignment: Alignment) -> Self {
+        self.lead_s = alignment.lead_s(self.lead_s);
+        self.alignment = alignment;
+        self
     }
 
     /// Every reading that `RangeAligner::at(t)` or the range filter (up to t + lead) can use has
     /// arrived, or cannot arrive any more.
     pub(super) fn ready(&self, t: f64, now: f64) -> bool {
+        if self.alignment == Alignment::Causal {
+            // Every reading stamped up to t arrived before the frame was even detected.
+            return true;
+        }
         let w = self.aligner.window_s;
         let lead = self.lead_s;
         if now > t + w.max(lead) + ALIGN_SLACK_S {
@@ -111,7 +125,7 @@ pub(super) fn ranges_for_frame(
     }
     let mut a = lock(align);
     let lead = a.lead_s;
-    (a.aligner.all_at(t), a.take_raw(t + lead))
+    (a.aligner.frame_ranges(t, a.alignment), a.take_raw(t + lead))
 }
 
 /// What a ToF task tells the range task.
@@ -346,6 +360,28 @@ mod tests {
 
     fn state() -> AlignState {
         AlignState::new(2, 0.05, 0.012, &[1, 2])
+    }
+
+    #[test]
+    fn causal_alignment_takes_only_readings_up_to_the_frame_at_once() {
+        let mut a = state().with_alignment(Alignment::Causal);
+        assert_eq!(a.lead_s, 0.0);
+        a.push(0, 0.99, Some(1.0));
+        a.push(0, 1.01, Some(2.0));
+        a.push(1, 0.995, Some(3.0));
+        // Ready with sensor 2's next reading still to come, and no look at 1.01.
+        assert!(a.ready(1.0, 1.0));
+        assert_eq!(
+            a.aligner.frame_ranges(1.0, a.alignment),
+            vec![Some(1.0), Some(3.0)]
+        );
+        let raw = a.take_raw(1.0 + a.lead_s);
+        assert_eq!(raw, vec![(0, 0.99, Some(1.0)), (1, 0.995, Some(3.0))]);
+        // Look-ahead interpolates with the later reading instead.
+        assert_eq!(
+            a.aligner.frame_ranges(1.0, Alignment::Lookahead)[0],
+            Some(1.5)
+        );
     }
 
     #[test]

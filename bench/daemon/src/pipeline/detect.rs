@@ -9,6 +9,7 @@ use crate::health::{CornerGate, HealthKind, JumpVerdict};
 use crhf_clock::SharedClock;
 use crhf_devices::CapturedFrame;
 use crhf_estimator::apriltag::{Detector, DetectorOptions, TagDetection};
+use crhf_estimator::roi::TagFinder;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -24,11 +25,26 @@ pub fn detect_tag(
         .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
 }
 
+/// The tracked tag found by `finder` in a frame captured at `t_s` (`[estimator.detector]
+/// mode`: the whole frame, or a window around the tracked corners): best decision margin.
+pub fn find_tag(
+    finder: &mut TagFinder,
+    img: &crhf_estimator::Image,
+    t_s: f64,
+    id: u32,
+) -> Option<TagDetection> {
+    finder
+        .find(img, t_s, &[id])
+        .into_iter()
+        .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
+}
+
 /// One detected frame: number, frame, the tag's detection, the time detection took.
 pub(super) type Detected = (u64, CapturedFrame, Option<TagDetection>, Duration);
 
 /// The detector loop: frames from `latest` until it closes, detections to `out` in frame order.
-/// The detector is created here, on the thread that uses it (docs/architecture.md, step 3).
+/// The detector is created here, on the thread that uses it (docs/architecture.md, step 3);
+/// luma is taken from the frame here too, so the estimator never waits on a conversion.
 pub(super) fn run_detector(
     latest: &FrameSlot,
     family: &str,
@@ -36,10 +52,10 @@ pub(super) fn run_detector(
     tag_id: u32,
     out: mpsc::SyncSender<Detected>,
 ) -> anyhow::Result<()> {
-    let mut det = Detector::new(family, opts)?;
+    let mut finder = TagFinder::new(family, opts)?;
     while let Some((n, f)) = latest.take() {
         let t0 = Instant::now();
-        let d = detect_tag(&mut det, &f.image, tag_id);
+        let d = find_tag(&mut finder, &f.image, f.t_s, tag_id);
         if out.send((n, f, d, t0.elapsed())).is_err() {
             break;
         }

@@ -29,7 +29,7 @@ pub use super::health::{
     flat_frame, HealthEvent, HealthKind, HealthLog, CLOCK_HOLD_S, LINK_LOST_S,
 };
 pub use crate::gate::{target_of, target_with_std, TargetStd};
-pub use detect::detect_tag;
+pub use detect::{detect_tag, find_tag};
 pub use platform::Platform;
 pub use stats::LatencyHistogram;
 
@@ -135,6 +135,10 @@ pub struct DaemonReport {
     pub latency_s: Option<(f64, f64, f64)>,
     /// Mean estimator time per frame (s), detection included.
     pub mean_estimate_s: f64,
+    /// Detection time per frame (s): p50, p99, max.
+    pub detection_s: Option<(f64, f64, f64)>,
+    /// Estimator time after detection per frame (s): p50, p99, max.
+    pub solve_s: Option<(f64, f64, f64)>,
     /// The MAVLink stream's own summary line.
     pub stream: Option<String>,
     /// Sensors (1..=4) lost during the run.
@@ -174,12 +178,15 @@ pub async fn run<P: Platform + 'static>(
     let recorder = record::start(&cfg)?;
     let rec_tx: RecordTx = recorder.as_ref().and_then(|r| r.sender());
     let present: Vec<u8> = devices.tof.iter().map(|(s, _)| *s).collect();
-    let align = Arc::new(std::sync::Mutex::new(align::AlignState::new(
-        cfg.calib.rig.len(),
-        cfg.opts.range_window_s,
-        cfg.opts.fused.range.forward_s,
-        &present,
-    )));
+    let align = Arc::new(std::sync::Mutex::new(
+        align::AlignState::new(
+            cfg.calib.rig.len(),
+            cfg.opts.range_window_s,
+            cfg.opts.fused.range.forward_s,
+            &present,
+        )
+        .with_alignment(cfg.opts.alignment),
+    ));
     let latest: capture::FrameSlot = Arc::new(Latest::new());
     let sending = Arc::new(AtomicBool::new(true));
     let (stop_cam_tx, stop_cam) = watch::channel(false);
@@ -351,6 +358,8 @@ fn report(end: Ending<'_>) -> DaemonReport {
         not_sent_stopping: stats.at_stop.load(Ordering::Relaxed),
         max_sent_age_s: *lock(&stats.max_sent_age),
         latency_s: lock(&stats.latencies).percentiles(),
+        detection_s: lock(&stats.detect_times).percentiles(),
+        solve_s: lock(&stats.solve_times).percentiles(),
         mean_estimate_s: stats.est_ns.load(Ordering::Relaxed) as f64 * 1e-9 / est_n.max(1) as f64,
         stream: end.stream,
         tof_lost: (0..4)
