@@ -7,8 +7,12 @@ pub enum BenchCmd {
     /// Scenario matrix (altitude, ToF noise, blur, dropouts, occlusion): MAE per axis for crhf,
     /// atda and fused, with fused / best-of-others ratios.
     Accuracy(crhf_eval::bench_accuracy::AccuracyArgs),
-    /// Whole-pipeline frame rate beside the AprilTag detector's own on the same frames.
+    /// Full-frame and tracked-window (ROI) detection and the whole pipeline on the same frames
+    /// (rendered at `--size` or from `--run`): `roi/full <ratio>x pipeline/roi <ratio>x`.
     Throughput(crhf_eval::bench_throughput::ThroughputArgs),
+    /// The mocked bench in real time with look-ahead and with causal alignment: capture → wire
+    /// p99 of each beside detection p99, and the fused method's accuracy of each.
+    Latency(crhf_eval::bench_latency::LatencyArgs),
     /// Fault-injection matrix on the live mocked bench: per fault, detected / output / recovered,
     /// stale or invalid targets sent and legs commanded outside limits (both must be 0), `$STOP`
     /// latency; non-zero exit if any row fails.
@@ -23,6 +27,7 @@ pub fn run(c: BenchCmd) -> anyhow::Result<()> {
     match c {
         BenchCmd::Accuracy(a) => crhf_eval::bench_accuracy::run(a),
         BenchCmd::Throughput(a) => crhf_eval::bench_throughput::run(a),
+        BenchCmd::Latency(a) => crhf_eval::bench_latency::run(a),
         BenchCmd::Faults(a) => crhf_eval::bench_faults::run(a),
         BenchCmd::Soak(a) => crhf_eval::bench_soak::run(a),
     }

@@ -81,13 +81,15 @@ fn estimator_thread(
             for (i, tr, d) in raw {
                 est.push_range(i, tr, d);
             }
-            let t0 = Instant::now()
-                .checked_sub(det_time)
-                .unwrap_or_else(Instant::now);
+            let t1 = Instant::now();
+            let t0 = t1.checked_sub(det_time).unwrap_or(t1);
             let e = est.process_detection(t, det, &ranges);
+            let solve = t1.elapsed();
             stats
                 .est_ns
                 .fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+            lock(&stats.detect_times).add(det_time.as_secs_f64());
+            lock(&stats.solve_times).add(solve.as_secs_f64());
             lock(&align).aligner.forget_before(t);
             count(&stats, &e);
             if let Some(tx) = &rec {

@@ -28,6 +28,10 @@ pub(super) struct Stats {
     pub(super) tof_lost: [AtomicBool; 4],
     pub(super) feedback: AtomicU64,
     pub(super) latencies: Mutex<LatencyHistogram>,
+    /// Detection time per frame (the detect stage, luma extraction included).
+    pub(super) detect_times: Mutex<LatencyHistogram>,
+    /// Estimator time per frame after detection (the fused solve, CRHF, ATDA, filters).
+    pub(super) solve_times: Mutex<LatencyHistogram>,
     pub(super) max_sent_age: Mutex<f64>,
     pub(super) platform: Mutex<String>,
     pub(super) health: HealthLog,
