@@ -33,6 +33,12 @@ pub struct JointOptions {
     pub same_rotation_rad: f64,
     /// A range further than this many σ from the solution is dropped and the frame re-solved.
     pub reject_range_sigmas: f64,
+    /// A start this close (rotation, rad) to a solution already found, and within
+    /// `start_merge_m` of it, lies in its basin and is not refined again: it would converge
+    /// to the same solution (the planar ambiguity's basins are tenths of a radian apart).
+    pub start_merge_rad: f64,
+    /// Translation part of the `start_merge_rad` test (m).
+    pub start_merge_m: f64,
 }
 
 impl Default for JointOptions {
@@ -42,6 +48,8 @@ impl Default for JointOptions {
             max_iterations: 30,
             same_rotation_rad: 1e-3,
             reject_range_sigmas: 8.0,
+            start_merge_rad: 0.01,
+            start_merge_m: 0.01,
         }
     }
 }
@@ -150,28 +158,57 @@ pub struct JointSolution {
 
 struct Eval {
     /// Whitened residuals.
-    r: Vec<f64>,
+    r: Residuals,
     /// Rows that are corners (the first `nc`).
     nc: usize,
 }
 
+/// Most residuals a frame has: 8 corner coordinates and up to 24 ranges.
+const MAX_RESIDUALS: usize = 32;
+
+/// Whitened residuals held inline: the LM loop evaluates them ~15 times per iteration, and a
+/// heap allocation each time cost more than the arithmetic.
+#[derive(Clone, Copy)]
+struct Residuals {
+    v: [f64; MAX_RESIDUALS],
+    n: usize,
+}
+
+impl Residuals {
+    fn push(&mut self, x: f64) -> Option<()> {
+        *self.v.get_mut(self.n)? = x;
+        self.n += 1;
+        Some(())
+    }
+}
+
+impl std::ops::Deref for Residuals {
+    type Target = [f64];
+    fn deref(&self) -> &[f64] {
+        &self.v[..self.n]
+    }
+}
+
 impl JointProblem<'_> {
     fn residuals(&self, pose: &Pose) -> Option<Eval> {
-        let mut r = Vec::with_capacity(8 + self.ranges.len());
+        let mut r = Residuals {
+            v: [0.0; MAX_RESIDUALS],
+            n: 0,
+        };
         let mut nc = 0;
         if let Some(c) = &self.corners {
             for (x, m) in tag_square(self.tag_size_m).iter().zip(c) {
                 let p = self
                     .camera
                     .project(&(pose.rotation * x + pose.translation.vector))?;
-                r.push((p.x - m.x) / self.corner_sigma_px);
-                r.push((p.y - m.y) / self.corner_sigma_px);
+                r.push((p.x - m.x) / self.corner_sigma_px)?;
+                r.push((p.y - m.y) / self.corner_sigma_px)?;
             }
             nc = 8;
         }
         for o in &self.ranges {
             let rho = predicted_range(pose, &o.origin, &o.direction)?;
-            r.push((rho - o.range_m) / o.sigma_m);
+            r.push((rho - o.range_m) / o.sigma_m)?;
         }
         Some(Eval { r, nc })
     }
@@ -325,6 +362,13 @@ fn solve_joint_once(
     let mut sols: Vec<(StartKind, Pose, f64, usize)> = Vec::new();
     for (kind, s) in starts {
         if s.translation.vector.z <= 0.0 {
+            continue;
+        }
+        let in_basin = sols.iter().any(|(_, x, _, _)| {
+            x.rotation.angle_to(&s.rotation) < opts.start_merge_rad
+                && (x.translation.vector - s.translation.vector).norm() < opts.start_merge_m
+        });
+        if in_basin {
             continue;
         }
         if let Some((x, c, it)) = refine(p, s, opts) {
