@@ -55,7 +55,8 @@ pub(super) fn run_detector(
     let mut finder = TagFinder::new(family, opts)?;
     while let Some((n, f)) = latest.take() {
         let t0 = Instant::now();
-        let d = find_tag(&mut finder, &f.image, f.t_s, tag_id);
+        // The capture time as frames.csv stores it: a replay predicts the same windows.
+        let d = find_tag(&mut finder, &f.image, super::q6(f.t_s), tag_id);
         if out.send((n, f, d, t0.elapsed())).is_err() {
             break;
         }
