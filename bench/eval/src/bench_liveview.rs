@@ -4,7 +4,6 @@
 //! recorder's, with nothing behind it) and once through the live view's tee with its WebSocket
 //! server listening and no client; alternate rounds, printed side by side. Target: ratio ≥ 0.98.
 
-use crate::bench_throughput::ThroughputArgs;
 use anyhow::Context;
 use crhf_daemon::live_view::{self, LiveScene};
 use crhf_daemon::pipeline::{detect_tag, q6};
@@ -17,6 +16,20 @@ use crhf_hw_mocks::world::{TagConfig, TofSchedule, World, WorldConfig};
 use crhf_runs::rundir::{FrameRow, RangeRow, SensorSpec};
 use std::sync::mpsc;
 use std::time::Instant;
+
+/// Arguments of `crhf bench liveview`.
+#[derive(clap::Args, Debug)]
+pub struct LiveviewArgs {
+    /// Frames rendered (the built-in dynamic deck at 20 Hz).
+    #[arg(long, default_value_t = 200)]
+    pub frames: usize,
+    /// Alternating rounds without and with the live view (best rates, median paired ratio).
+    #[arg(long, default_value_t = 7)]
+    pub rounds: usize,
+    /// AprilTag quad decimation (1 = full resolution).
+    #[arg(long, default_value_t = 1.0)]
+    pub quad_decimate: f32,
+}
 
 /// One round: every frame detected, estimated and handed to `tx` with its ranges; frames/s.
 fn round(
@@ -65,8 +78,8 @@ fn round(
     Ok(frames.len() as f64 / t0.elapsed().as_secs_f64())
 }
 
-/// Run `crhf bench liveview` (same options as `crhf bench throughput`).
-pub fn run(a: ThroughputArgs) -> anyhow::Result<()> {
+/// Run `crhf bench liveview`.
+pub fn run(a: LiveviewArgs) -> anyhow::Result<()> {
     let cfg = WorldConfig::default();
     let tag_cfg = TagConfig::default();
     let world = World::builtin_flight(&cfg, &tag_cfg).context("building the world")?;
