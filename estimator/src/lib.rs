@@ -23,6 +23,7 @@ pub mod pose_filter;
 pub mod predictor;
 pub mod range_filter;
 pub mod segment;
+pub mod time_offset;
 pub mod tof;
 pub mod zhang;
 
