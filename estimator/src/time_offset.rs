@@ -33,11 +33,11 @@ pub struct LagOptions {
     pub max_gap_s: f64,
     /// Reference samples needed over all channels.
     pub min_samples: usize,
-    /// The cost at a lag `observable_lag_s` away from the best must exceed the best cost by this
-    /// factor, else the motion does not tell lags apart.
-    pub min_contrast: f64,
-    /// See `min_contrast` (s).
-    pub observable_lag_s: f64,
+    /// Largest standard error of an estimate (s): a run whose motion does not pin the lag this
+    /// well has no estimate.
+    pub max_std_error_s: f64,
+    /// Half-width of the parabola measuring the cost's curvature (s).
+    pub curvature_span_s: f64,
 }
 
 impl Default for LagOptions {
@@ -47,8 +47,8 @@ impl Default for LagOptions {
             step_s: 0.001,
             max_gap_s: 0.05,
             min_samples: 40,
-            min_contrast: 2.0,
-            observable_lag_s: 0.03,
+            max_std_error_s: 0.003,
+            curvature_span_s: 0.02,
         }
     }
 }
@@ -60,6 +60,8 @@ pub struct LagEstimate {
     pub lag_s: f64,
     /// RMS disagreement at the estimate (m).
     pub rms_m: f64,
+    /// Standard error of `lag_s` (s), from the cost's curvature and the residual at the estimate.
+    pub std_error_s: f64,
     /// Reference samples used.
     pub samples: usize,
 }
@@ -146,14 +148,18 @@ pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEst
     if ib == 0 || ib + 1 == grid.len() {
         return None;
     }
-    // Contrast: the motion must make a lag `observable_lag_s` off clearly worse.
-    let off = (opts.observable_lag_s / opts.step_s).round() as usize;
-    let worse = [ib.checked_sub(off), Some(ib + off)]
-        .into_iter()
-        .flatten()
-        .filter_map(|j| grid.get(j).map(|g| g.1))
-        .fold(f64::INFINITY, f64::min);
-    if !(worse.is_finite() && worse > opts.min_contrast * c_b.max(1e-12)) {
+    // Curvature: C(τ) ≈ C₀ + var(v)·(τ − τ₀)² with v the range rate, so a least-squares lag has
+    // variance C₀ / (N·var(v)). Readings 100 Hz against frames 20 Hz: each frame sample counts once.
+    let w = ((opts.curvature_span_s / opts.step_s).round() as usize).max(1);
+    let (Some(lo), Some(hi)) = (
+        ib.checked_sub(w).and_then(|j| grid.get(j)),
+        grid.get(ib + w),
+    ) else {
+        return None;
+    };
+    let span = w as f64 * opts.step_s;
+    let curvature = (lo.1 + hi.1 - 2.0 * c_b) / (2.0 * span * span);
+    if !(curvature > 0.0 && curvature.is_finite()) {
         return None;
     }
     // Parabola through the best grid point and its neighbours.
@@ -166,9 +172,14 @@ pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEst
     };
     let lag_s = lag_b + frac * opts.step_s;
     let (c, samples) = cost(channels, &usable, lag_s, gap)?;
+    let std_error_s = (c.max(0.0) / (samples as f64 * curvature)).sqrt();
+    if !(std_error_s <= opts.max_std_error_s) {
+        return None;
+    }
     Some(LagEstimate {
         lag_s,
         rms_m: c.sqrt(),
+        std_error_s,
         samples,
     })
 }
@@ -240,6 +251,7 @@ mod tests {
                 e.lag_s
             );
             assert!(e.rms_m < 0.002, "rms {}", e.rms_m);
+            assert!(e.std_error_s < 0.0005, "std error {}", e.std_error_s);
         }
     }
 

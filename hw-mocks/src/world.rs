@@ -644,6 +644,11 @@ impl World {
         self.tof.mounts()
     }
 
+    /// The master seed of image and ToF noise.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
     /// Pad colour names in sensor order (ToF-calibration scenes; empty otherwise).
     pub fn pad_colours(&self) -> &[String] {
         &self.pad_colours

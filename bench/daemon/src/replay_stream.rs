@@ -19,9 +19,7 @@ use anyhow::Context;
 use crhf_bridge::address::Address;
 use crhf_bridge::Profile;
 use crhf_clock::Clock;
-use crhf_runs::replay::{
-    default_threads, pose_rows, replay_frames, replay_to_file, setup, ReplaySummary,
-};
+use crhf_runs::replay::{default_threads, pose_rows, replay_frames, setup, ReplaySummary};
 use crhf_runs::rundir::{PosesWriter, RunDir, RunKind};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -47,6 +45,10 @@ pub struct ReplayArgs {
     /// Worker threads for decoding and detection (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// ToF readings were stamped this long after they were measured (ms; 0 = as recorded).
+    /// Default: estimated from the run and applied (docs/calibration.md, "ToF latency").
+    #[arg(long)]
+    pub tof_latency_ms: Option<f64>,
     /// Stream the estimates to an autopilot as the live daemon would.
     #[command(flatten)]
     pub stream: StreamArgs,
@@ -296,14 +298,36 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         println!("{stats}");
         s
     } else {
-        replay_to_file(
+        let latency = match args.tof_latency_ms {
+            Some(ms) if ms.is_finite() => crhf_runs::replay::TofLatency::Fixed(ms / 1000.0),
+            Some(ms) => anyhow::bail!("--tof-latency-ms {ms}: not a number of milliseconds"),
+            None => crhf_runs::replay::TofLatency::Estimate,
+        };
+        crhf_runs::replay::replay_to_file_with(
             &args.run,
             args.calib.as_deref(),
             args.options.as_deref(),
             &out,
             threads,
+            latency,
         )?
     };
+    let l = s.tof_latency;
+    match l.estimated_s {
+        Some(e) => println!(
+            "ToF latency estimated {:.1} ms (± {:.1} ms), applied {:.1} ms",
+            e * 1000.0,
+            l.std_error_s.unwrap_or(0.0) * 1000.0,
+            l.applied_s * 1000.0
+        ),
+        None if l.applied_s != 0.0 => {
+            println!("ToF latency {:.1} ms (given)", l.applied_s * 1000.0)
+        }
+        None if args.tof_latency_ms.is_none() && args.stream.mavlink.is_none() => {
+            println!("ToF latency not estimated (the run's motion does not tell it)")
+        }
+        None => {}
+    }
     let pct = |n: usize| 100.0 * n as f64 / s.frames.max(1) as f64;
     println!(
         "{} frames: tag detected {:.1}%, crhf valid {:.1}%, atda valid {:.1}%, fused valid {:.1}%",

@@ -27,6 +27,8 @@ pub struct ReplaySummary {
     pub fused_valid: usize,
     /// Mean of the per-frame ToF intrinsics (fx, fy, cx, cy), when tables exist.
     pub tof_intrinsics_mean: Option<[f64; 4]>,
+    /// ToF latency: estimated and applied.
+    pub tof_latency: LatencyReport,
 }
 
 /// Calibration, tag and options for replaying `run`.
@@ -37,6 +39,8 @@ pub struct ReplaySetup {
     pub tag: TagSpec,
     /// Options.
     pub opts: EstimatorOptions,
+    /// ToF stamps: as recorded (the default of [`setup`]), estimated or a given latency.
+    pub tof_latency: TofLatency,
 }
 
 /// Resolve calibration and options for a run (`calib` = explicit file or RUN/calib.toml).
@@ -104,37 +108,175 @@ pub fn setup(
         calib: calibration,
         tag,
         opts,
+        tof_latency: TofLatency::AsRecorded,
     })
 }
 
-/// Run the estimator over every frame in time order, calling `on_frame` with each result.
-pub fn replay_frames(
+/// How a replay treats the ToF stamps.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum TofLatency {
+    /// Use the stamps as recorded.
+    #[default]
+    AsRecorded,
+    /// Estimate the ToF–camera lag from the run (estimator::time_offset) and apply it.
+    Estimate,
+    /// The readings were stamped this long after they were measured (s); 0 = as recorded.
+    Fixed(f64),
+}
+
+/// An estimate below this (s), or below three of its standard errors, is not told from zero and
+/// is not applied, so a run without latency replays exactly as its stamps say.
+pub const LATENCY_DEAD_BAND_S: f64 = 0.001;
+
+/// What a replay did about ToF latency.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LatencyReport {
+    /// The estimate (s), when the run's motion tells it.
+    pub estimated_s: Option<f64>,
+    /// RMS disagreement between camera-predicted and measured ranges at the estimate (m).
+    pub rms_m: Option<f64>,
+    /// Standard error of the estimate (s).
+    pub std_error_s: Option<f64>,
+    /// The latency taken off every ToF stamp (s).
+    pub applied_s: f64,
+}
+
+/// The ToF–camera lag of `run`: each sensor's readings against the range its beam would read on
+/// the tag plane of every frame's ATDA pose (`detections[i]` is frame i's).
+pub fn estimate_tof_latency(
     run: &RunDir,
-    setup: ReplaySetup,
-    threads: usize,
-    mut on_frame: impl FnMut(&FrameRow, &FrameEstimate) -> anyhow::Result<()>,
-) -> anyhow::Result<ReplaySummary> {
-    let nsensors = setup.calib.rig.len();
-    let mut aligner = crhf_estimator::align::RangeAligner::new(nsensors, setup.opts.range_window_s);
-    for r in &run.ranges {
-        aligner.push(r.sensor as usize - 1, r.t_s, r.d_m);
+    calib: &Calibration,
+    tag_size_m: f64,
+    detections: &[Option<TagDetection>],
+) -> Option<crhf_estimator::time_offset::LagEstimate> {
+    use crhf_estimator::time_offset::{beam_range, estimate_lag, LagChannel, LagOptions};
+    let mut channels = vec![LagChannel::default(); calib.rig.len()];
+    for (f, det) in run.frames.iter().zip(detections) {
+        let Some(d) = det else { continue };
+        let Some(p) = crhf_estimator::apriltag::atda_pose(d, &calib.camera, tag_size_m) else {
+            continue;
+        };
+        for (c, s) in channels.iter_mut().zip(&calib.rig) {
+            if let Some(r) = beam_range(&p.pose, &s.position, &s.direction) {
+                c.reference.push((f.t_s, r));
+            }
+        }
     }
-    let family = setup.tag.family.clone();
-    let det_opts = setup.opts.detector;
-    let tag_id = setup.tag.id;
-    let range_lead_s = setup.opts.fused.range.forward_s.max(0.0);
-    let mut est = FrameEstimator::new(setup.calib, setup.tag, setup.opts)?;
-    // Raw readings for the fused method's range filter, fed in time order up to each frame's
-    // time plus the filter's forward window (what a live daemon would have received by then).
-    let mut by_time: Vec<&crate::rundir::RangeRow> = run.ranges.iter().collect();
-    by_time.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
-    let mut range_cursor = 0usize;
+    for r in &run.ranges {
+        if let (Some(c), Some(d)) = (
+            (r.sensor as usize)
+                .checked_sub(1)
+                .and_then(|i| channels.get_mut(i)),
+            r.d_m,
+        ) {
+            c.measured.push((r.t_s, d));
+        }
+    }
+    for c in &mut channels {
+        c.measured.sort_by(|a, b| a.0.total_cmp(&b.0));
+    }
+    estimate_lag(&channels, &LagOptions::default())
+}
+
+/// The estimator stage: ranges fed in time order, frames estimated in order.
+struct Stage {
+    est: FrameEstimator,
+    aligner: crhf_estimator::align::RangeAligner,
+    by_time: Vec<crate::rundir::RangeRow>,
+    cursor: usize,
+    nsensors: usize,
+    range_lead_s: f64,
+    summary: ReplaySummary,
+    k_sum: [f64; 4],
+    k_n: usize,
+}
+
+impl Stage {
+    fn new(
+        setup: ReplaySetup,
+        ranges: &[crate::rundir::RangeRow],
+        shift_s: f64,
+    ) -> anyhow::Result<Self> {
+        let nsensors = setup.calib.rig.len();
+        let mut aligner =
+            crhf_estimator::align::RangeAligner::new(nsensors, setup.opts.range_window_s);
+        let mut by_time: Vec<crate::rundir::RangeRow> = ranges
+            .iter()
+            .map(|r| crate::rundir::RangeRow {
+                t_s: r.t_s - shift_s,
+                ..*r
+            })
+            .collect();
+        by_time.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+        for r in &by_time {
+            aligner.push(r.sensor as usize - 1, r.t_s, r.d_m);
+        }
+        let range_lead_s = setup.opts.fused.range.forward_s.max(0.0);
+        Ok(Self {
+            est: FrameEstimator::new(setup.calib, setup.tag, setup.opts)?,
+            aligner,
+            by_time,
+            cursor: 0,
+            nsensors,
+            range_lead_s,
+            summary: ReplaySummary::default(),
+            k_sum: [0.0; 4],
+            k_n: 0,
+        })
+    }
+
+    fn step(&mut self, f: &FrameRow, det: Option<TagDetection>) -> FrameEstimate {
+        let ranges = self.aligner.all_at(f.t_s);
+        // Raw readings for the fused method's range filter, fed in time order up to the frame's
+        // time plus the filter's forward window (what a live daemon would have received by then).
+        while let Some(r) = self.by_time.get(self.cursor) {
+            if r.t_s > f.t_s + self.range_lead_s {
+                break;
+            }
+            if r.sensor >= 1 && (r.sensor as usize) <= self.nsensors {
+                self.est.push_range(r.sensor as usize - 1, r.t_s, r.d_m);
+            }
+            self.cursor += 1;
+        }
+        let e = self.est.process_detection(f.t_s, det, &ranges);
+        let s = &mut self.summary;
+        s.frames += 1;
+        s.detected += e.detection.is_some() as usize;
+        s.crhf_valid += e.crhf.valid() as usize;
+        s.atda_valid += e.atda.valid() as usize;
+        s.fused_valid += e.fused.valid() as usize;
+        if let Some(k) = e.tof_intrinsics {
+            self.k_sum[0] += k.fx;
+            self.k_sum[1] += k.fy;
+            self.k_sum[2] += k.cx;
+            self.k_sum[3] += k.cy;
+            self.k_n += 1;
+        }
+        e
+    }
+
+    fn finish(self) -> ReplaySummary {
+        let mut s = self.summary;
+        if self.k_n > 0 {
+            s.tof_intrinsics_mean = Some(self.k_sum.map(|v| v / self.k_n as f64));
+        }
+        s
+    }
+}
+
+/// Detect the tracked tag in every frame on worker threads, handing results to `sink` in frame
+/// order.
+fn detect_in_order(
+    run: &RunDir,
+    tag: &TagSpec,
+    det_opts: &crhf_estimator::apriltag::DetectorOptions,
+    threads: usize,
+    mut sink: impl FnMut(usize, Option<TagDetection>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let family = tag.family.clone();
+    let tag_id = tag.id;
     let threads = threads.clamp(1, 16);
     let frames = &run.frames;
-    let pb = crate::progress::bar(frames.len() as u64, "replaying");
-    let mut summary = ReplaySummary::default();
-    let mut k_sum = [0.0; 4];
-    let mut k_n = 0usize;
     std::thread::scope(|scope| -> anyhow::Result<()> {
         let (tx, rx) =
             mpsc::sync_channel::<(usize, Result<Option<TagDetection>, RunDirError>)>(4 * threads);
@@ -143,7 +285,7 @@ pub fn replay_frames(
             let family = family.clone();
             scope.spawn(move || {
                 // The detector is created on the thread that uses it (docs/architecture.md).
-                let mut det = match Detector::new(&family, &det_opts) {
+                let mut det = match Detector::new(&family, det_opts) {
                     Ok(d) => d,
                     Err(_) => return,
                 };
@@ -167,33 +309,7 @@ pub fn replay_frames(
         for msg in rx.iter() {
             pending.insert(msg.0, msg.1);
             while let Some(res) = pending.remove(&next) {
-                let f = &frames[next];
-                let det = res?;
-                let ranges = aligner.all_at(f.t_s);
-                while let Some(r) = by_time.get(range_cursor) {
-                    if r.t_s > f.t_s + range_lead_s {
-                        break;
-                    }
-                    if r.sensor >= 1 && (r.sensor as usize) <= nsensors {
-                        est.push_range(r.sensor as usize - 1, r.t_s, r.d_m);
-                    }
-                    range_cursor += 1;
-                }
-                let e = est.process_detection(f.t_s, det, &ranges);
-                summary.frames += 1;
-                summary.detected += e.detection.is_some() as usize;
-                summary.crhf_valid += e.crhf.valid() as usize;
-                summary.atda_valid += e.atda.valid() as usize;
-                summary.fused_valid += e.fused.valid() as usize;
-                if let Some(k) = e.tof_intrinsics {
-                    k_sum[0] += k.fx;
-                    k_sum[1] += k.fy;
-                    k_sum[2] += k.cx;
-                    k_sum[3] += k.cy;
-                    k_n += 1;
-                }
-                on_frame(f, &e)?;
-                pb.inc(1);
+                sink(next, res?)?;
                 next += 1;
             }
         }
@@ -201,12 +317,68 @@ pub fn replay_frames(
             anyhow::bail!("detector could not be created for family {family:?}");
         }
         Ok(())
-    })?;
+    })
+}
+
+/// Run the estimator over every frame in time order, calling `on_frame` with each result.
+/// With [`TofLatency::Estimate`] every frame is detected first, the lag estimated, then the
+/// frames estimated with the ToF stamps shifted; otherwise frames stream through.
+pub fn replay_frames(
+    run: &RunDir,
+    setup: ReplaySetup,
+    threads: usize,
+    mut on_frame: impl FnMut(&FrameRow, &FrameEstimate) -> anyhow::Result<()>,
+) -> anyhow::Result<ReplaySummary> {
+    let frames = &run.frames;
+    let pb = crate::progress::bar(frames.len() as u64, "replaying");
+    let tag = setup.tag.clone();
+    let det_opts = setup.opts.detector;
+    let mut report = LatencyReport::default();
+    let summary = match setup.tof_latency {
+        TofLatency::Estimate => {
+            let mut dets: Vec<Option<TagDetection>> = Vec::with_capacity(frames.len());
+            detect_in_order(run, &tag, &det_opts, threads, |_, d| {
+                dets.push(d);
+                Ok(())
+            })?;
+            if let Some(e) = estimate_tof_latency(run, &setup.calib, tag.size_m, &dets) {
+                report.estimated_s = Some(e.lag_s);
+                report.rms_m = Some(e.rms_m);
+                report.std_error_s = Some(e.std_error_s);
+                if e.lag_s.abs() >= LATENCY_DEAD_BAND_S.max(3.0 * e.std_error_s) {
+                    report.applied_s = e.lag_s;
+                }
+            }
+            let mut stage = Stage::new(setup, &run.ranges, report.applied_s)?;
+            for (f, d) in frames.iter().zip(dets) {
+                let e = stage.step(f, d);
+                on_frame(f, &e)?;
+                pb.inc(1);
+            }
+            stage.finish()
+        }
+        policy => {
+            let shift = match policy {
+                TofLatency::Fixed(l) => l,
+                _ => 0.0,
+            };
+            report.applied_s = shift;
+            let mut stage = Stage::new(setup, &run.ranges, shift)?;
+            detect_in_order(run, &tag, &det_opts, threads, |i, d| {
+                let f = &frames[i];
+                let e = stage.step(f, d);
+                on_frame(f, &e)?;
+                pb.inc(1);
+                Ok(())
+            })?;
+            stage.finish()
+        }
+    };
     pb.finish_and_clear();
-    if k_n > 0 {
-        summary.tof_intrinsics_mean = Some(k_sum.map(|v| v / k_n as f64));
-    }
-    Ok(summary)
+    Ok(ReplaySummary {
+        tof_latency: report,
+        ..summary
+    })
 }
 
 /// The poses.csv rows of one frame: one per method.
@@ -226,13 +398,25 @@ pub fn pose_rows(f: &FrameRow, e: &FrameEstimate) -> [PoseRow; 3] {
     ]
 }
 
-/// Replay `run_path` into `out` (poses.csv).
+/// Replay `run_path` into `out` (poses.csv), the ToF latency estimated and applied.
 pub fn replay_to_file(
     run_path: &Path,
     calib: Option<&Path>,
     options: Option<&Path>,
     out: &Path,
     threads: usize,
+) -> anyhow::Result<ReplaySummary> {
+    replay_to_file_with(run_path, calib, options, out, threads, TofLatency::Estimate)
+}
+
+/// [`replay_to_file`] with the ToF stamps treated as `latency` says.
+pub fn replay_to_file_with(
+    run_path: &Path,
+    calib: Option<&Path>,
+    options: Option<&Path>,
+    out: &Path,
+    threads: usize,
+    latency: TofLatency,
 ) -> anyhow::Result<ReplaySummary> {
     let run = RunDir::open(run_path)?;
     if run.meta.run.kind == RunKind::CameraCalibration {
@@ -241,7 +425,8 @@ pub fn replay_to_file(
             run_path.display()
         );
     }
-    let s = setup(&run, calib, options)?;
+    let mut s = setup(&run, calib, options)?;
+    s.tof_latency = latency;
     let mut w = PosesWriter::create(out, true)?;
     let summary = replay_frames(&run, s, threads, |f, e| {
         for r in pose_rows(f, e) {

@@ -103,6 +103,50 @@ impl SceneArgs {
     }
 }
 
+/// How the ToF readings are stamped: at byte arrival, `latency_ms` (± `jitter_ms`, uniform)
+/// after they were measured. Known only to the simulator: run.toml does not say so.
+#[derive(clap::Args, Debug, Clone, Copy, Default, PartialEq)]
+pub struct TofTimingArgs {
+    /// ToF latency (ms): each reading is stamped this long after it was measured.
+    #[arg(long, default_value_t = 0.0)]
+    pub tof_latency_ms: f64,
+    /// ToF latency jitter (ms): the latency varies uniformly by ± this much (a sensor's
+    /// readings still arrive in order).
+    #[arg(long, default_value_t = 0.0)]
+    pub tof_jitter_ms: f64,
+}
+
+impl TofTimingArgs {
+    /// Arrival stamps for `samples` (measurement times), reproducible from `seed`.
+    fn stamp(
+        &self,
+        samples: &mut [crhf_hw_mocks::world::TofSample],
+        seed: u64,
+    ) -> anyhow::Result<()> {
+        use rand::{Rng, SeedableRng};
+        let (l, j) = (self.tof_latency_ms, self.tof_jitter_ms);
+        if !(l.is_finite() && l >= 0.0 && j.is_finite() && j >= 0.0 && j <= l) {
+            anyhow::bail!(
+                "--tof-latency-ms {l} / --tof-jitter-ms {j}: need 0 ≤ jitter ≤ latency (finite)"
+            );
+        }
+        if l == 0.0 {
+            return Ok(());
+        }
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x1A7E_4C70_0000_0017);
+        let mut last: std::collections::HashMap<u8, f64> = Default::default();
+        for s in samples.iter_mut() {
+            let jit = if j > 0.0 { rng.gen_range(-j..=j) } else { 0.0 };
+            let arrival = s.t_s + (l + jit) / 1000.0;
+            let prev = last.get(&s.sensor).copied().unwrap_or(f64::NEG_INFINITY);
+            s.t_s = arrival.max(prev);
+            last.insert(s.sensor, s.t_s);
+        }
+        samples.sort_by(|a, b| a.t_s.total_cmp(&b.t_s).then(a.sensor.cmp(&b.sensor)));
+        Ok(())
+    }
+}
+
 /// Arguments of `crhf synth`.
 #[derive(clap::Args, Debug)]
 pub struct SynthArgs {
@@ -150,6 +194,9 @@ pub enum SynthKind {
         /// Duration of the rise (s).
         #[arg(long, default_value_t = 3.75)]
         duration: f64,
+        /// ToF stamping.
+        #[command(flatten)]
+        timing: TofTimingArgs,
     },
     /// A tag on a moving deck: the built-in dynamic deck, or a static deck with --static-height.
     Flight {
@@ -170,6 +217,9 @@ pub enum SynthKind {
         /// Scale of the dynamic deck's motion amplitudes (1 = as documented).
         #[arg(long, default_value_t = 1.0)]
         motion_scale: f64,
+        /// ToF stamping.
+        #[command(flatten)]
+        timing: TofTimingArgs,
     },
 }
 
@@ -203,6 +253,28 @@ pub fn write_world_run(
     tof_rate_hz: f64,
     duration_s: f64,
 ) -> anyhow::Result<usize> {
+    write_world_run_timed(
+        out,
+        world,
+        meta,
+        rate_hz,
+        tof_rate_hz,
+        duration_s,
+        &TofTimingArgs::default(),
+    )
+}
+
+/// [`write_world_run`] with the ToF readings stamped as `timing` says (readings arriving after
+/// the run's end are not written).
+pub fn write_world_run_timed(
+    out: &Path,
+    world: &World,
+    meta: &RunToml,
+    rate_hz: f64,
+    tof_rate_hz: f64,
+    duration_s: f64,
+    timing: &TofTimingArgs,
+) -> anyhow::Result<usize> {
     let n = (duration_s * rate_hz).round() as u64;
     if n == 0 {
         anyhow::bail!("duration {duration_s} s at {rate_hz} Hz gives no frames");
@@ -212,7 +284,9 @@ pub fn write_world_run(
         rate_hz: tof_rate_hz,
         ..TofSchedule::default()
     };
-    for s in world.tof_stream(&schedule, duration_s)? {
+    let mut samples = world.tof_stream(&schedule, duration_s)?;
+    timing.stamp(&mut samples, world.seed())?;
+    for s in samples.into_iter().filter(|s| s.t_s < duration_s) {
         w.range(&RangeRow {
             t_s: s.t_s,
             sensor: s.sensor,
@@ -285,6 +359,16 @@ fn meta_for(
 
 /// Write a ToF-calibration run.
 pub fn tof_calibration(out: &Path, scene: &SceneArgs, rise: RisingCamera) -> anyhow::Result<usize> {
+    tof_calibration_timed(out, scene, &TofTimingArgs::default(), rise)
+}
+
+/// [`tof_calibration`] with the ToF readings stamped as `timing` says.
+pub fn tof_calibration_timed(
+    out: &Path,
+    scene: &SceneArgs,
+    timing: &TofTimingArgs,
+    rise: RisingCamera,
+) -> anyhow::Result<usize> {
     let cfg = scene.world_config()?;
     let pads = PadConfig::default();
     let world =
@@ -300,13 +384,14 @@ pub fn tof_calibration(out: &Path, scene: &SceneArgs, rise: RisingCamera) -> any
             rise.start_m, rise.end_m, rise.duration_s, scene.seed
         ),
     );
-    write_world_run(
+    write_world_run_timed(
         out,
         &world,
         &meta,
         scene.rate,
         scene.tof_rate,
         rise.duration_s,
+        timing,
     )
 }
 
@@ -337,12 +422,39 @@ pub fn flight(
     duration_s: f64,
     description: String,
 ) -> anyhow::Result<usize> {
+    flight_timed(
+        out,
+        scene,
+        &TofTimingArgs::default(),
+        motion,
+        duration_s,
+        description,
+    )
+}
+
+/// [`flight`] with the ToF readings stamped as `timing` says.
+pub fn flight_timed(
+    out: &Path,
+    scene: &SceneArgs,
+    timing: &TofTimingArgs,
+    motion: Box<dyn DeckMotion>,
+    duration_s: f64,
+    description: String,
+) -> anyhow::Result<usize> {
     let cfg = scene.world_config()?;
     let tag = TagConfig::default();
     let world = World::flight(&cfg, &tag, motion).context("building the flight scene")?;
     let colours: Vec<&str> = crhf_hw_mocks::range_model::PAPER_RIG_COLOURS.to_vec();
     let meta = meta_for(&world, RunKind::Flight, Some(&tag), &colours, description);
-    write_world_run(out, &world, &meta, scene.rate, scene.tof_rate, duration_s)
+    write_world_run_timed(
+        out,
+        &world,
+        &meta,
+        scene.rate,
+        scene.tof_rate,
+        duration_s,
+        timing,
+    )
 }
 
 /// Run `crhf synth`.
@@ -373,13 +485,14 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
             start_m,
             end_m,
             duration,
+            timing,
         } => {
             let rise = RisingCamera {
                 start_m,
                 end_m,
                 duration_s: duration,
             };
-            let n = tof_calibration(&out, &scene, rise)?;
+            let n = tof_calibration_timed(&out, &scene, &timing, rise)?;
             (out, n)
         }
         SynthKind::Flight {
@@ -389,6 +502,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
             static_height,
             height,
             motion_scale,
+            timing,
         } => {
             let (motion, desc): (Box<dyn DeckMotion>, String) = match static_height {
                 Some(h) => (Box::new(StaticDeck::level(h)), format!("static level deck at {h} m")),
@@ -397,9 +511,10 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
                     format!("built-in dynamic deck (SineDeck::builtin) at {height} m, scale {motion_scale}"),
                 ),
             };
-            let n = flight(
+            let n = flight_timed(
                 &out,
                 &scene,
+                &timing,
                 motion,
                 duration,
                 format!("crhf synth flight: {desc}, seed {}", scene.seed),

@@ -1,0 +1,130 @@
+//! ToF latency (issue 17): readings stamped 20 ms after they were measured, nothing in run.toml
+//! saying so. The replay estimates the lag from the run, applies it, and the fused z gets closer
+//! to the renderer's truth than with the stamps as recorded.
+
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_hw_mocks::world::RisingCamera;
+use crhf_runs::replay::{replay_to_file, replay_to_file_with, TofLatency};
+use crhf_runs::report::{accuracy, MethodAccuracy};
+use crhf_runs::rundir::{read_poses, read_truth};
+use crhf_runs::synth::{dynamic_deck, flight_timed, tof_calibration, SceneArgs, TofTimingArgs};
+use std::path::{Path, PathBuf};
+
+fn calibrated(dir: &Path, scene: &SceneArgs) -> PathBuf {
+    let cal = dir.join("cal");
+    tof_calibration(&cal, scene, RisingCamera::default()).unwrap();
+    let c = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
+    let p = cal.join("calib.toml");
+    c.save(&p).unwrap();
+    p
+}
+
+fn method(run: &Path, poses: &str, m: &str) -> MethodAccuracy {
+    accuracy(
+        &read_poses(&run.join(poses)).unwrap(),
+        &read_truth(&run.join("truth.csv")).unwrap(),
+    )
+    .into_iter()
+    .find(|a| a.method == m)
+    .unwrap_or_else(|| panic!("no {m} rows"))
+}
+
+fn heaving_flight(run: &Path, scene: &SceneArgs, latency_ms: f64, jitter_ms: f64) {
+    let timing = TofTimingArgs {
+        tof_latency_ms: latency_ms,
+        tof_jitter_ms: jitter_ms,
+    };
+    flight_timed(
+        run,
+        scene,
+        &timing,
+        Box::new(dynamic_deck(1.2, 1.0)),
+        10.0,
+        "heaving deck, ToF stamped late".into(),
+    )
+    .unwrap();
+}
+
+#[test]
+fn replay_estimates_and_applies_a_20_ms_tof_latency() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = SceneArgs::default();
+    let calib = calibrated(dir.path(), &scene);
+    let run = dir.path().join("flight");
+    heaving_flight(&run, &scene, 20.0, 2.0);
+    // The stamps are arrival times: the first reading is measured 3.7 ms in, stamped ≥ 21.7 ms.
+    let ranges = crhf_runs::rundir::RunDir::open(&run).unwrap().ranges;
+    assert!(ranges[0].t_s >= 0.0037 + 0.018 - 1e-9, "{}", ranges[0].t_s);
+
+    let s = replay_to_file(&run, Some(&calib), None, &run.join("poses.csv"), 2).unwrap();
+    let est = s
+        .tof_latency
+        .estimated_s
+        .expect("a heaving deck tells the lag");
+    assert!((est - 0.020).abs() <= 0.003, "estimated {} ms", est * 1e3);
+    assert_eq!(s.tof_latency.applied_s, est);
+
+    let raw = replay_to_file_with(
+        &run,
+        Some(&calib),
+        None,
+        &run.join("poses-raw.csv"),
+        2,
+        TofLatency::Fixed(0.0),
+    )
+    .unwrap();
+    assert_eq!(raw.tof_latency.estimated_s, None);
+    assert_eq!(raw.tof_latency.applied_s, 0.0);
+
+    let applied = method(&run, "poses.csv", "fused");
+    let as_recorded = method(&run, "poses-raw.csv", "fused");
+    assert!(applied.coverage() > 0.99 && as_recorded.coverage() > 0.99);
+    assert!(
+        applied.mae_t[2] < as_recorded.mae_t[2],
+        "fused z MAE {} m with the estimate applied, {} m as recorded",
+        applied.mae_t[2],
+        as_recorded.mae_t[2]
+    );
+    // A given latency is applied as given, the same as the estimate to within its error.
+    let given = replay_to_file_with(
+        &run,
+        Some(&calib),
+        None,
+        &run.join("poses-given.csv"),
+        2,
+        TofLatency::Fixed(0.020),
+    )
+    .unwrap();
+    assert_eq!(given.tof_latency.applied_s, 0.020);
+    let given_acc = method(&run, "poses-given.csv", "fused");
+    assert!(given_acc.mae_t[2] < as_recorded.mae_t[2]);
+}
+
+#[test]
+fn a_run_without_latency_replays_as_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = SceneArgs::default();
+    let run = dir.path().join("flight");
+    heaving_flight(&run, &scene, 0.0, 0.0);
+    let s = replay_to_file(&run, None, None, &run.join("poses.csv"), 2).unwrap();
+    let est = s
+        .tof_latency
+        .estimated_s
+        .expect("a heaving deck tells the lag");
+    assert!(est.abs() < 0.001, "estimated {} ms", est * 1e3);
+    assert_eq!(s.tof_latency.applied_s, 0.0);
+    let raw = replay_to_file_with(
+        &run,
+        None,
+        None,
+        &run.join("poses-raw.csv"),
+        2,
+        TofLatency::Fixed(0.0),
+    )
+    .unwrap();
+    assert_eq!(s.fused_valid, raw.fused_valid);
+    assert_eq!(
+        std::fs::read_to_string(run.join("poses.csv")).unwrap(),
+        std::fs::read_to_string(run.join("poses-raw.csv")).unwrap()
+    );
+}
