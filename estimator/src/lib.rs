@@ -24,6 +24,7 @@ pub mod predictor;
 pub mod range_filter;
 pub mod roi;
 pub mod segment;
+pub mod time_offset;
 pub mod tof;
 pub mod zhang;
 

@@ -49,6 +49,10 @@ pub struct ReplayArgs {
     /// (a window around the tracked tag, the whole frame to re-acquire; docs/daemon.md).
     #[arg(long, conflicts_with = "mavlink")]
     pub detector: Option<crhf_estimator::roi::DetectorMode>,
+    /// ToF readings were stamped this long after they were measured (ms; 0 = as recorded).
+    /// Default: estimated from the run and applied (docs/calibration.md, "ToF latency").
+    #[arg(long)]
+    pub tof_latency_ms: Option<f64>,
     /// Stream the estimates to an autopilot as the live daemon would.
     #[command(flatten)]
     pub stream: StreamArgs,
@@ -305,15 +309,39 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         println!("{stats}");
         s
     } else {
+        let latency = match args.tof_latency_ms {
+            Some(ms) if ms.is_finite() => crhf_runs::replay::TofLatency::Fixed(ms / 1000.0),
+            Some(ms) => anyhow::bail!("--tof-latency-ms {ms}: not a number of milliseconds"),
+            None => crhf_runs::replay::TofLatency::Estimate,
+        };
         crhf_runs::replay::replay_to_file_with(
             &args.run,
             args.calib.as_deref(),
             args.options.as_deref(),
             &out,
             threads,
-            args.detector,
+            crhf_runs::replay::ReplayOverrides {
+                mode: args.detector,
+                latency,
+            },
         )?
     };
+    let l = s.tof_latency;
+    match l.estimated_s {
+        Some(e) => println!(
+            "ToF latency estimated {:.1} ms (± {:.1} ms), applied {:.1} ms",
+            e * 1000.0,
+            l.std_error_s.unwrap_or(0.0) * 1000.0,
+            l.applied_s * 1000.0
+        ),
+        None if l.applied_s != 0.0 => {
+            println!("ToF latency {:.1} ms (given)", l.applied_s * 1000.0)
+        }
+        None if args.tof_latency_ms.is_none() && args.stream.mavlink.is_none() => {
+            println!("ToF latency not estimated (the run's motion does not tell it)")
+        }
+        None => {}
+    }
     let pct = |n: usize| 100.0 * n as f64 / s.frames.max(1) as f64;
     println!(
         "{} frames: tag detected {:.1}%, crhf valid {:.1}%, atda valid {:.1}%, fused valid {:.1}%",
