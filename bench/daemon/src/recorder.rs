@@ -39,6 +39,11 @@ pub enum Record {
     Truth(f64, Pose),
     /// One line of mavlink.csv (already formatted).
     Mavlink(String),
+    /// One Stewart feedback (platform.csv, `/platform`).
+    Platform(crhf_runs::mcap_export::platform_csv::PlatformRow),
+    /// A health event as it happens (the live view's `/log`; the recording writes events.csv
+    /// at close).
+    Health(HealthEvent),
 }
 
 /// Header of mavlink.csv: what went on the wire per frame.
@@ -71,6 +76,8 @@ pub struct RecordSummary {
     pub poses: u64,
     /// MAVLink rows.
     pub mavlink: u64,
+    /// platform.csv rows.
+    pub platform: u64,
     /// `run.mcap`, when it was written.
     pub mcap: Option<PathBuf>,
 }
@@ -81,11 +88,31 @@ pub struct Recorder {
     thread: Option<JoinHandle<Result<RecordSummary, RunDirError>>>,
 }
 
+/// The files a recording appends to.
+struct Files {
+    run: RunDirWriter,
+    poses: PosesWriter,
+    mav: CsvAppender,
+    /// platform.csv, created with the first feedback (a run without a platform has none).
+    plat: Option<CsvAppender>,
+}
+
+impl Files {
+    /// Everything buffered to the OS.
+    fn flush(&mut self) -> Result<(), RunDirError> {
+        self.run.flush()?;
+        self.poses.flush()?;
+        self.mav.flush()?;
+        if let Some(p) = self.plat.as_mut() {
+            p.flush()?;
+        }
+        Ok(())
+    }
+}
+
 fn write_loop(
     rx: mpsc::Receiver<Record>,
-    mut w: RunDirWriter,
-    mut poses: PosesWriter,
-    mut mav: CsvAppender,
+    mut files: Files,
     frames: FrameRecording,
     dir: PathBuf,
     flush_every: Duration,
@@ -108,37 +135,23 @@ fn write_loop(
         };
         if let Some(r) = r {
             dirty_since.get_or_insert_with(Instant::now);
-            write_record(
-                r,
-                &mut w,
-                &mut poses,
-                &mut mav,
-                frames,
-                &mut estimated,
-                &mut s,
-            )?;
+            write_record(r, &mut files, frames, &mut estimated, &mut s)?;
         }
         if dirty_since.is_some_and(|t| t.elapsed() >= flush_every) {
             // Bounded loss if the process dies: nothing waits in a buffer longer than this.
             // (To the OS, not to the disk: a killed process loses nothing flushed; a power
             // cut can lose what the kernel had not written back.)
-            w.flush()?;
-            poses.flush()?;
-            mav.flush()?;
+            files.flush()?;
             dirty_since = None;
         }
     }
-    w.flush()?;
-    poses.flush()?;
-    mav.flush()?;
+    files.flush()?;
     Ok(s)
 }
 
 fn write_record(
     r: Record,
-    w: &mut RunDirWriter,
-    poses: &mut PosesWriter,
-    mav: &mut CsvAppender,
+    f: &mut Files,
     frames: FrameRecording,
     estimated: &mut u64,
     s: &mut RecordSummary,
@@ -146,7 +159,7 @@ fn write_record(
     {
         match r {
             Record::Range(row) => {
-                w.range(&row)?;
+                f.run.range(&row)?;
                 s.ranges += 1;
             }
             Record::Frame {
@@ -162,22 +175,36 @@ fn write_record(
                 };
                 *estimated += 1;
                 if save {
-                    w.frame(frame, t_s, &image)?;
+                    f.run.frame(frame, t_s, &image)?;
                     s.frames += 1;
                 }
                 for p in &rows {
-                    poses.row(p)?;
+                    f.poses.row(p)?;
                     s.poses += 1;
                 }
             }
             Record::Truth(t, p) => {
-                w.truth(t, &p)?;
+                f.run.truth(t, &p)?;
                 s.truth += 1;
             }
             Record::Mavlink(l) => {
-                mav.line(&l)?;
+                f.mav.line(&l)?;
                 s.mavlink += 1;
             }
+            Record::Platform(row) => {
+                if f.plat.is_none() {
+                    f.plat = Some(CsvAppender::create(
+                        &s.dir.join("platform.csv"),
+                        crhf_runs::mcap_export::PLATFORM_HEADER,
+                    )?);
+                }
+                if let Some(p) = f.plat.as_mut() {
+                    p.line(&row.line())?;
+                    s.platform += 1;
+                }
+            }
+            // events.csv is written at close, from the health log.
+            Record::Health(_) => {}
         }
     }
     Ok(())
@@ -230,9 +257,15 @@ impl Recorder {
         mav.flush()?;
         let (tx, rx) = mpsc::channel();
         let d = dir.to_path_buf();
+        let files = Files {
+            run: w,
+            poses,
+            mav,
+            plat: None,
+        };
         let thread = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || write_loop(rx, w, poses, mav, frames, d, flush_every))
+            .spawn(move || write_loop(rx, files, frames, d, flush_every))
             .map_err(|e| RunDirError::file(dir, format!("cannot start the recorder: {e}")))?;
         Ok(Recorder {
             tx: Some(tx),
