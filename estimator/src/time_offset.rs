@@ -106,12 +106,57 @@ fn cost(channels: &[LagChannel], usable: &[Vec<bool>], lag: f64, gap: f64) -> Op
     (n > 0).then(|| (sum / n as f64, n))
 }
 
+/// A series with its outliers removed (a Hampel filter): a sample further than
+/// max(6 σ, `floor_m`) from the median of its ±3 neighbours (fewer at the ends) goes, σ being 1.4826 × the median of
+/// those distances over the series. A ToF sensor's stray returns (a reading metres off) and a
+/// misdetected frame would otherwise pull the least-squares lag anywhere in the search.
+pub fn without_outliers(series: &[(f64, f64)], floor_m: f64) -> Vec<(f64, f64)> {
+    let n = series.len();
+    if n < 7 {
+        return series.to_vec();
+    }
+    let dev: Vec<f64> = (0..n)
+        .map(|i| {
+            // Symmetric, so a steady slope leaves the median on the sample (shrunk at the ends).
+            let h = 3.min(i).min(n - 1 - i);
+            let mut w: Vec<f64> = series[i - h..=i + h].iter().map(|p| p.1).collect();
+            w.sort_by(f64::total_cmp);
+            (series[i].1 - w[w.len() / 2]).abs()
+        })
+        .collect();
+    let mut sorted = dev.clone();
+    sorted.sort_by(f64::total_cmp);
+    let sigma = 1.4826 * sorted[n / 2];
+    let limit = (6.0 * sigma).max(floor_m);
+    series
+        .iter()
+        .zip(&dev)
+        .filter(|(_, d)| **d <= limit)
+        .map(|(p, _)| *p)
+        .collect()
+}
+
+/// Blocks of the reference's time span left out one at a time for the jackknife error.
+const JACKKNIFE_BLOCKS: usize = 4;
+
 /// The lag of the measured series behind the reference, `None` when the series cannot tell it
-/// (too few samples, too little motion, or the best lag at the edge of the search).
+/// (too few samples, too little motion, or the best lag at the edge of the search). Outliers
+/// are removed from both series first ([`without_outliers`], 5 mm floor). The standard error is
+/// the larger of the cost's curvature (independent residuals) and a block jackknife (the run's
+/// time span in four blocks, each left out once): residuals of a smooth motion are not
+/// independent, and the curvature alone claimed ±2 ms for a 9 ms lag of a latency-free run.
 pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstimate> {
     if !(opts.step_s > 0.0 && opts.max_lag_s > opts.step_s) {
         return None;
     }
+    let cleaned: Vec<LagChannel> = channels
+        .iter()
+        .map(|c| LagChannel {
+            reference: without_outliers(&c.reference, 0.005),
+            measured: without_outliers(&c.measured, 0.005),
+        })
+        .collect();
+    let channels = &cleaned[..];
     let gap = opts.max_gap_s;
     // A reference sample counts only where the measured series exists at every lag searched.
     let usable: Vec<Vec<bool>> = channels
@@ -134,11 +179,61 @@ pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEst
     if total < opts.min_samples {
         return None;
     }
+    let best = best_lag(channels, &usable, opts)?;
+    // Block jackknife over time.
+    let (t0, t1) = channels
+        .iter()
+        .flat_map(|c| c.reference.iter().map(|p| p.0))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| {
+            (a.min(t), b.max(t))
+        });
+    let span = (t1 - t0).max(1e-9);
+    let mut lags = Vec::with_capacity(JACKKNIFE_BLOCKS);
+    for k in 0..JACKKNIFE_BLOCKS {
+        let (lo, hi) = (
+            t0 + span * k as f64 / JACKKNIFE_BLOCKS as f64,
+            t0 + span * (k + 1) as f64 / JACKKNIFE_BLOCKS as f64,
+        );
+        let u: Vec<Vec<bool>> = channels
+            .iter()
+            .zip(&usable)
+            .map(|(c, ok)| {
+                c.reference
+                    .iter()
+                    .zip(ok)
+                    .map(|(p, &o)| o && !(p.0 >= lo && p.0 <= hi))
+                    .collect()
+            })
+            .collect();
+        // A block whose absence leaves nothing to tell the lag: the run cannot vouch for it.
+        lags.push(best_lag(channels, &u, opts)?.lag_s);
+    }
+    let n = lags.len() as f64;
+    let mean = lags.iter().sum::<f64>() / n;
+    let jack = ((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt();
+    let std_error_s = best.std_error_s.max(jack);
+    if !(std_error_s <= opts.max_std_error_s) {
+        return None;
+    }
+    Some(LagEstimate {
+        std_error_s,
+        ..best
+    })
+}
+
+/// The grid search and its refinement over the `usable` reference samples: the lag, the cost
+/// there and the curvature-based standard error.
+fn best_lag(
+    channels: &[LagChannel],
+    usable: &[Vec<bool>],
+    opts: &LagOptions,
+) -> Option<LagEstimate> {
+    let gap = opts.max_gap_s;
     let k = (opts.max_lag_s / opts.step_s).round() as i64;
     let grid: Vec<(f64, f64)> = (-k..=k)
         .filter_map(|i| {
             let lag = i as f64 * opts.step_s;
-            cost(channels, &usable, lag, gap).map(|(c, _)| (lag, c))
+            cost(channels, usable, lag, gap).map(|(c, _)| (lag, c))
         })
         .collect();
     let (ib, &(lag_b, c_b)) = grid
@@ -171,11 +266,8 @@ pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEst
         0.0
     };
     let lag_s = lag_b + frac * opts.step_s;
-    let (c, samples) = cost(channels, &usable, lag_s, gap)?;
+    let (c, samples) = cost(channels, usable, lag_s, gap)?;
     let std_error_s = (c.max(0.0) / (samples as f64 * curvature)).sqrt();
-    if !(std_error_s <= opts.max_std_error_s) {
-        return None;
-    }
     Some(LagEstimate {
         lag_s,
         rms_m: c.sqrt(),
@@ -206,6 +298,24 @@ pub fn beam_range(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn stray_returns_are_removed_and_the_signal_kept() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut s: Vec<(f64, f64)> = (0..400)
+            .map(|k| {
+                let t = k as f64 * 0.01;
+                (t, heave(t) + rng.gen_range(-0.002..0.002))
+            })
+            .collect();
+        for k in [17usize, 18, 150, 333] {
+            s[k].1 = heave(s[k].0) + rng.gen_range(0.3..5.0);
+        }
+        let kept = without_outliers(&s, 0.005);
+        let gone: Vec<usize> = (0..s.len()).filter(|i| !kept.contains(&s[*i])).collect();
+        assert_eq!(gone, vec![17, 18, 150, 333]);
+        assert!(kept.iter().all(|p| (p.1 - heave(p.0)).abs() < 0.003));
+    }
 
     fn heave(t: f64) -> f64 {
         1.2 + 0.04 * (std::f64::consts::TAU * 0.5 * t).sin()

@@ -342,10 +342,12 @@ pub fn replay_frames(
     let summary = match setup.tof_latency {
         TofLatency::Estimate => {
             let mut dets: Vec<Option<TagDetection>> = Vec::with_capacity(frames.len());
-            detect_in_order(run, &tag, &det_opts, threads, |_, d| {
+            // A frame that cannot be read ends the detection there; the frames before it are
+            // still estimated and handed on (nothing already read is lost), then the error.
+            let detected = detect_in_order(run, &tag, &det_opts, threads, |_, d| {
                 dets.push(d);
                 Ok(())
-            })?;
+            });
             if let Some(e) = estimate_tof_latency(run, &setup.calib, tag.size_m, &dets) {
                 report.estimated_s = Some(e.lag_s);
                 report.rms_m = Some(e.rms_m);
@@ -360,6 +362,7 @@ pub fn replay_frames(
                 on_frame(f, &e)?;
                 pb.inc(1);
             }
+            detected?;
             stage.finish()
         }
         policy => {
