@@ -181,6 +181,8 @@ fn guided_calibration_under_a_pty_covers_the_range_and_matches_offline() {
     let t0 = Instant::now();
     let text = run_on_pty(&[
         "sim",
+        "--bench",
+        "ideal",
         "--calibrate-live",
         "--duration",
         "1",
@@ -272,6 +274,8 @@ fn platform_heave_adds_the_fine_steps() {
     .unwrap();
     let text = run_on_pty(&[
         "sim",
+        "--bench",
+        "ideal",
         "--calibrate-live",
         "--use-platform",
         "--calibrate-config",

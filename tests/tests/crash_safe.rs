@@ -46,7 +46,16 @@ fn kill_9_mid_flight_leaves_a_run_directory_replay_accepts() {
     let out = tmp.path().join("sim");
     let log = std::fs::File::create(tmp.path().join("sim.log")).unwrap();
     let mut child = Command::new(&bin)
-        .args(["sim", "--duration", "30", "--status-every", "0", "--out"])
+        .args([
+            "sim",
+            "--bench",
+            "ideal",
+            "--duration",
+            "30",
+            "--status-every",
+            "0",
+            "--out",
+        ])
         .arg(&out)
         .stdout(Stdio::null())
         .stderr(log)

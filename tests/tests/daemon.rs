@@ -29,7 +29,12 @@ fn args(out: &Path, duration: f64) -> SimArgs {
             kill_tof: vec![],
             kill_stewart: None,
             status_every: 0.0,
-            scene: SceneArgs::default(),
+            // The exact model: this test holds the daemon's machinery (recording, replay bit for
+            // bit, faults); tests/realistic_bench.rs flies the realistic one.
+            scene: SceneArgs {
+                bench: Some("ideal".into()),
+                ..SceneArgs::default()
+            },
             foxglove: None,
         },
     }

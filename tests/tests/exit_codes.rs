@@ -234,7 +234,9 @@ fn cases() -> Vec<Case> {
         case("camera calibration of a flight", 65, "run.kind", |f, d| {
             strs(&["calibrate", "camera", &s(&f.flight), "--out", &s(&d.join("c.toml"))])
         }),
-        case("report without truth.csv", 65, "truth.csv", |f, d| {
+        // A run without truth.csv is a real flight and gets its report (exit 0); an empty
+        // poses.csv is bad input.
+        case("report on an empty poses.csv", 65, "poses.csv: empty file", |f, d| {
             let run = d.join("run");
             copy_run(&f.flight, &run);
             fs::write(run.join("poses.csv"), "").unwrap();

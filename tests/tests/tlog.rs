@@ -153,7 +153,7 @@ fn the_daemon_records_its_mavlink_traffic_as_a_tlog() {
     let dir = tempfile::tempdir().unwrap();
     let t_start = wall_s();
     let o = Command::new(crhf_tests::crhf_bin())
-        .args(["sim", "--duration", "2", "--out"])
+        .args(["sim", "--bench", "ideal", "--duration", "2", "--out"])
         .arg(dir.path())
         .output()
         .unwrap();

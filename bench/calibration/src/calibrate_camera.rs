@@ -715,6 +715,16 @@ pub fn view_errors(o: &CameraCalibOutcome) -> Vec<crhf_runs::report_calib::ViewE
         .collect()
 }
 
+/// Calibrate `run` with the default options and write camera.toml to `out` (no YAML, no plots):
+/// the camera step of `crhf sim` on the realistic bench.
+pub fn calibrate_to_file(run: &Path, out: &Path) -> anyhow::Result<CameraCalibOutcome> {
+    let opts = CalibrationOptions::default();
+    let outcome = calibrate_run(run, &opts)?;
+    let meta = meta_of(&outcome, run, &opts);
+    camera_file::write_camera_toml(out, &outcome.calibration.camera, Some(&meta))?;
+    Ok(outcome)
+}
+
 /// Run `crhf calibrate camera`.
 pub fn run(a: CameraCalibArgs) -> anyhow::Result<()> {
     if let Some(src) = &a.import {

@@ -46,14 +46,51 @@ pub struct SimOutcome {
     pub peer_landing_targets: Option<u64>,
 }
 
+/// The realistic bench's camera calibration: chessboard views through the simulator's real lens
+/// (synthesised), calibrated; the intrinsics every later step uses (`camera.toml`).
+fn calibrate_camera(args: &SimArgs, dir: &std::path::Path) -> anyhow::Result<PathBuf> {
+    let lens = args.bench.scene.world_config()?.camera;
+    eprintln!(
+        "[0/4] camera calibration: 20 chessboard views through the simulated lens ({}x{})",
+        lens.width, lens.height
+    );
+    let opts = crhf_runs::synth_camera::CameraSynthOptions {
+        camera: lens,
+        bad_views: false,
+        ..Default::default()
+    };
+    crhf_runs::synth_camera::write_camera_calibration_run(dir, args.bench.scene.seed, &opts)?;
+    let out = dir.join("camera.toml");
+    let outcome = crhf_calibration::calibrate_camera::calibrate_to_file(dir, &out)?;
+    let c = &outcome.calibration;
+    let drawn = args.bench.scene.nominal_camera()?;
+    eprintln!(
+        "      fx {:.2} fy {:.2} cx {:.2} cy {:.2} (the drawing says {:.2} {:.2} {:.2} {:.2}), RMS {:.3} px",
+        c.camera.fx, c.camera.fy, c.camera.cx, c.camera.cy, drawn.fx, drawn.fy, drawn.cx, drawn.cy, c.rms_px
+    );
+    Ok(out)
+}
+
 /// Run the simulated bench and return its accuracy.
 pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
+    // The realistic bench unless --bench says otherwise (docs/fusion.md, "The realistic bench").
+    let mut args = args.clone();
+    args.bench.scene = args.bench.scene.with_default_bench("realistic");
+    let args = &args;
     std::fs::create_dir_all(&args.out)?;
+    let cam_dir = args.out.join("camera_calibration");
     let cal_dir = args.out.join("tof_calibration");
     let flight_dir = args.out.join("flight");
-    for d in [&cal_dir, &flight_dir] {
+    for d in [&cam_dir, &cal_dir, &flight_dir] {
         crhf_runs::rundir::prepare_run_dir(d, args.force)?;
     }
+    // The intrinsics: through calibration on the realistic bench, the simulator's own on the
+    // ideal one (run.toml states them).
+    let camera_file = if args.bench.scene.realistic() {
+        Some(calibrate_camera(args, &cam_dir)?)
+    } else {
+        None
+    };
     let calib_path = cal_dir.join("calib.toml");
     if args.live_cal.calibrate_live {
         crhf_calibration::calibrate_tof_live::sim_steps_1_2(
@@ -61,6 +98,7 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
             &args.live_cal,
             &cal_dir,
             &calib_path,
+            camera_file.as_deref(),
         )?;
     } else if args.offline {
         eprintln!(
@@ -90,7 +128,10 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
     }
     if !args.live_cal.calibrate_live {
         eprintln!("[2/4] calibrating ToF → pixel tables");
-        let calib_args = TofCalibArgs::for_run(&cal_dir);
+        let calib_args = TofCalibArgs {
+            camera: camera_file.clone(),
+            ..TofCalibArgs::for_run(&cal_dir)
+        };
         let calib = calibrate(&calib_args)?;
         calib.save(&calib_path)?;
         print_summary(&calib);

@@ -594,6 +594,7 @@ mod tests {
         let sim = Arc::new(SimWorld {
             world,
             track: Default::default(),
+            tof_lag_s: (0.0, 0.0),
         });
         struct Render(Arc<SimWorld>, u64);
         impl FrameSource for Render {

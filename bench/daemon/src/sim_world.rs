@@ -82,6 +82,20 @@ pub struct SimWorld {
     pub world: World,
     /// Platform poses reported by the Stewart mock.
     pub track: Arc<PlatformTrack>,
+    /// ToF latency and jitter (s): a reading sent at t was measured at t − latency ± jitter
+    /// (the realistic bench; (0, 0) = measured when sent).
+    pub tof_lag_s: (f64, f64),
+}
+
+/// A number in [−1, 1] fixed by `sensor` and the µs of `t_s` (the jitter of one reading).
+fn jitter_unit(sensor: u8, t_s: f64) -> f64 {
+    let mut h = (t_s * 1e6).round() as i64 as u64 ^ ((sensor as u64) << 56) ^ 0x9E37_79B9_7F4A_7C15;
+    h ^= h >> 33;
+    h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+    h ^= h >> 33;
+    h = h.wrapping_mul(0xC4CE_B9FE_1A85_EC53);
+    h ^= h >> 33;
+    (h >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
 }
 
 /// A shared handle, usable as the serial mocks' world (through `FkWorld`).
@@ -92,7 +106,13 @@ impl PoseWorld for SimWorldRef {
     fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64> {
         let w = &self.0.world;
         let m = w.rig().get((sensor as usize).checked_sub(1)?)?;
-        m.exact_range(&w.truth(t_s))
+        let (lat, jit) = self.0.tof_lag_s;
+        let measured = if lat > 0.0 {
+            t_s - lat - jit * jitter_unit(sensor, t_s)
+        } else {
+            t_s
+        };
+        m.exact_range(&w.truth(measured))
     }
 
     fn platform_pose(&self, t_s: f64, _commanded: PoseArray, actual: PoseArray) {

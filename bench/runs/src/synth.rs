@@ -74,6 +74,39 @@ pub struct SceneArgs {
     /// whatever their noise `--seed`).
     #[arg(long, default_value_t = 1)]
     pub rig_seed: u64,
+    /// `ideal`: the exact model (rig as drawn, the camera run.toml states, ToF stamped when
+    /// measured) for tests of the math; `realistic`: a lab's bench (docs/fusion.md, "The
+    /// realistic bench"): the rig bent 3 mm / 1.5° (unless `--rig-offset-mm`/`--beam-tilt-deg`
+    /// say otherwise), ToF stamped 20 ± 2 ms late, and a real lens (focal lengths and principal
+    /// point off the drawing, radial distortion) known only through camera calibration, run.toml
+    /// stating the drawing. Default: `crhf sim` realistic, `crhf synth` ideal.
+    #[arg(long, value_parser = ["ideal", "realistic"])]
+    pub bench: Option<String>,
+}
+
+/// The realistic bench's rig: sensors this far off their drawn places (mm) …
+pub const REALISTIC_RIG_OFFSET_MM: f64 = 3.0;
+/// … and beams tilted this far off the optical axis (degrees).
+pub const REALISTIC_BEAM_TILT_DEG: f64 = 1.5;
+/// The realistic bench's ToF latency and jitter (ms).
+pub const REALISTIC_TOF_LATENCY_MS: (f64, f64) = (20.0, 2.0);
+/// The realistic bench's lens distortion k1, k2, p1, p2, k3 (unless `--distortion`).
+pub const REALISTIC_DISTORTION: [f64; 5] = [-0.12, 0.035, 0.0006, -0.0004, 0.0];
+
+/// The camera a realistic bench really has for `drawn`: focal lengths 1.2 % / 0.9 % longer,
+/// principal point (+2.6, −1.9) px off, the given distortion.
+pub fn realistic_camera(
+    drawn: &crhf_estimator::CameraModel,
+    dist: [f64; 5],
+) -> crhf_estimator::CameraModel {
+    crhf_estimator::CameraModel {
+        fx: drawn.fx * 1.012,
+        fy: drawn.fy * 1.009,
+        cx: drawn.cx + 2.6,
+        cy: drawn.cy - 1.9,
+        dist,
+        ..*drawn
+    }
 }
 
 /// The drawn rig bent as `--rig-offset-mm` / `--beam-tilt-deg` say: sensor k moved by
@@ -158,6 +191,7 @@ impl Default for SceneArgs {
             rig_offset_mm: 0.0,
             beam_tilt_deg: 0.0,
             rig_seed: 1,
+            bench: None,
         }
     }
 }
@@ -168,11 +202,53 @@ impl SceneArgs {
         WorldConfig::default().rig
     }
 
+    /// Whether the bench is the realistic one (`--bench realistic`).
+    pub fn realistic(&self) -> bool {
+        self.bench.as_deref() == Some("realistic")
+    }
+
+    /// These options with the bench `kind` unless `--bench` chose one.
+    pub fn with_default_bench(&self, kind: &str) -> Self {
+        let mut s = self.clone();
+        s.bench.get_or_insert_with(|| kind.to_string());
+        s
+    }
+
+    /// The ToF stamping: `given`, or the realistic bench's latency where none was given.
+    pub fn tof_timing(&self, given: &TofTimingArgs) -> TofTimingArgs {
+        if self.realistic() && given.tof_latency_ms == 0.0 {
+            TofTimingArgs {
+                tof_latency_ms: REALISTIC_TOF_LATENCY_MS.0,
+                tof_jitter_ms: REALISTIC_TOF_LATENCY_MS.1,
+            }
+        } else {
+            *given
+        }
+    }
+
+    /// The camera as drawn: what run.toml states — the simulator's own camera on the ideal
+    /// bench; on the realistic one the drawing (no distortion, focal lengths and principal point
+    /// as `--size`/`--intrinsics` say), which the lens really differs from.
+    pub fn nominal_camera(&self) -> anyhow::Result<crhf_estimator::CameraModel> {
+        if !self.realistic() {
+            return Ok(self.world_config()?.camera);
+        }
+        let drawn = SceneArgs {
+            bench: None,
+            distortion: None,
+            ..self.clone()
+        };
+        Ok(drawn.world_config()?.camera)
+    }
+
     /// The world configuration these options describe (the rig bent as they say).
     pub fn world_config(&self) -> anyhow::Result<WorldConfig> {
         let mut cfg = WorldConfig::default();
         cfg.seed = self.seed;
-        let (off, tilt) = (self.rig_offset_mm, self.beam_tilt_deg);
+        let (mut off, mut tilt) = (self.rig_offset_mm, self.beam_tilt_deg);
+        if self.realistic() && off == 0.0 && tilt == 0.0 {
+            (off, tilt) = (REALISTIC_RIG_OFFSET_MM, REALISTIC_BEAM_TILT_DEG);
+        }
         if !(off.is_finite() && (0.0..=50.0).contains(&off)) {
             anyhow::bail!("--rig-offset-mm {off}: need 0 ≤ offset ≤ 50 mm");
         }
@@ -219,6 +295,13 @@ impl SceneArgs {
             for (i, v) in d.iter().enumerate() {
                 cfg.camera.dist[i] = *v;
             }
+        }
+        if self.realistic() {
+            let dist = match &self.distortion {
+                Some(_) => cfg.camera.dist,
+                None => REALISTIC_DISTORTION,
+            };
+            cfg.camera = realistic_camera(&cfg.camera, dist);
         }
         Ok(cfg)
     }
@@ -475,7 +558,7 @@ pub fn write_world_run_timed(
 
 /// The run.toml of a synthetic run.
 fn meta_for(
-    world: &World,
+    nominal: &crhf_estimator::CameraModel,
     drawn: &[crhf_hw_mocks::range_model::SensorMount],
     kind: RunKind,
     tag: Option<&TagConfig>,
@@ -483,7 +566,7 @@ fn meta_for(
     description: String,
 ) -> RunToml {
     RunToml {
-        camera: CameraSection::from_model(world.camera()),
+        camera: CameraSection::from_model(nominal),
         tag: tag.map(|t| t.spec.clone()),
         rig: Some(rig_section(drawn, colours)),
         run: RunSection {
@@ -507,13 +590,14 @@ pub fn tof_calibration_timed(
     timing: &TofTimingArgs,
     rise: RisingCamera,
 ) -> anyhow::Result<usize> {
+    let timing = &scene.tof_timing(timing);
     let cfg = scene.world_config()?;
     let pads = PadConfig::default();
     let world =
         World::tof_calibration(&cfg, &pads, rise).context("building the ToF-calibration scene")?;
     let colours: Vec<&str> = pads.colours.iter().map(String::as_str).collect();
     let meta = meta_for(
-        &world,
+        &scene.nominal_camera()?,
         &scene.drawn_rig(),
         RunKind::TofCalibration,
         Some(&TagConfig::default()),
@@ -580,12 +664,13 @@ pub fn flight_timed(
     duration_s: f64,
     description: String,
 ) -> anyhow::Result<usize> {
+    let timing = &scene.tof_timing(timing);
     let cfg = scene.world_config()?;
     let tag = scene.tag_config();
     let world = World::flight(&cfg, &tag, motion).context("building the flight scene")?;
     let colours: Vec<&str> = crhf_hw_mocks::range_model::PAPER_RIG_COLOURS.to_vec();
     let meta = meta_for(
-        &world,
+        &scene.nominal_camera()?,
         &scene.drawn_rig(),
         RunKind::Flight,
         Some(&tag),

@@ -77,6 +77,7 @@ pub async fn guided_on_mocks(
     live: &SimLiveArgs,
     cal_dir: &Path,
     cfg: &LiveCalibConfig,
+    camera_file: Option<&Path>,
 ) -> anyhow::Result<LiveOutcome> {
     use crhf_clock::MonotonicClock;
     use crhf_daemon::sim_world::{PlatformTrack, SimWorld, SimWorldRef};
@@ -101,9 +102,24 @@ pub async fn guided_on_mocks(
     )
     .context("building the pad floor")?;
     let rig_section = crhf_daemon::mock_bench::pad_rig_section(&args.scene.drawn_rig(), &pads);
-    let camera = *world.camera();
+    // The intrinsics the calibration works with: camera.toml from a camera calibration, else
+    // the drawing (run.toml's nominal camera; the simulator's own on the ideal bench).
+    let (camera, intrinsics_from) = match camera_file {
+        Some(p) => (
+            crhf_runs::calib::load_camera_toml(p)?,
+            p.display().to_string(),
+        ),
+        None => (
+            args.scene.nominal_camera()?,
+            "nominal (simulated camera's drawing)".to_string(),
+        ),
+    };
     let n = rig_section.sensors.len();
-    let sim = Arc::new(SimWorld { world, track });
+    let sim = Arc::new(SimWorld {
+        world,
+        track,
+        tof_lag_s: crhf_daemon::mock_bench::tof_lag_s(args),
+    });
     let stewart = crhf_devices::probe::load_platform(None)?;
     let mock_world: Arc<dyn MockWorld> = Arc::new(crhf_devices::sim::FkWorld::new(
         SimWorldRef(sim.clone()),
@@ -143,7 +159,7 @@ pub async fn guided_on_mocks(
     let frames = crhf_daemon::sources::SyntheticSource::new(sim, clock.clone(), args.scene.rate);
     let setup = LiveSetup {
         camera,
-        intrinsics_from: "nominal (simulated camera)".into(),
+        intrinsics_from,
         rig: rig_section,
         tag: Some(crhf_hw_mocks::world::TagConfig::default().spec),
         pads: PadOverrides::default(),
@@ -184,18 +200,26 @@ pub fn sim_steps_1_2(
     live: &SimLiveArgs,
     cal_dir: &Path,
     calib_path: &Path,
+    camera_file: Option<&Path>,
 ) -> anyhow::Result<()> {
     let cfg = load_live_config(live.calibrate_config.as_deref())?;
     eprintln!(
         "[1/4] guided live ToF calibration through the mocked bench: the simulated rig moves when asked, PTY ToF ×4{}",
         if live.use_platform { ", PTY Stewart heave steps" } else { "" }
     );
-    let outcome = crhf_daemon::runtime()?.block_on(guided_on_mocks(args, live, cal_dir, &cfg))?;
+    let outcome = crhf_daemon::runtime()?.block_on(guided_on_mocks(
+        args,
+        live,
+        cal_dir,
+        &cfg,
+        camera_file,
+    ))?;
     finish(&outcome, calib_path, cfg.max_rmse_px)?;
     eprintln!("[2/4] offline check: crhf calibrate tof of the recorded run");
     let offline = crate::calibrate_tof::calibrate(&crate::calibrate_tof::TofCalibArgs {
         range_window_s: cfg.range_window_s,
         min_area_px: cfg.min_area_px,
+        camera: camera_file.map(Path::to_path_buf),
         ..crate::calibrate_tof::TofCalibArgs::for_run(cal_dir)
     })?;
     let off_path = cal_dir.join("calib_offline.toml");

@@ -172,7 +172,7 @@ pub async fn record_tof_calibration_live(
     let pads = crhf_hw_mocks::world::PadConfig::default();
     let world = World::tof_calibration(&wcfg, &pads, rise).context("building the pad floor")?;
     let rig = pad_rig_section(&args.scene.drawn_rig(), &pads);
-    let camera = *world.camera();
+    let camera = args.scene.nominal_camera()?;
     let tag_cfg = TagConfig::default();
     let meta = crhf_runs::rundir::RunToml {
         camera: crhf_runs::rundir::CameraSection::from_model(&camera),
@@ -197,6 +197,7 @@ pub async fn record_tof_calibration_live(
     let sim = Arc::new(SimWorld {
         world,
         track: Arc::new(PlatformTrack::default()),
+        tof_lag_s: tof_lag_s(args),
     });
     let mock_world: Arc<dyn MockWorld> = Arc::new(FkWorld::new(
         SimWorldRef(sim.clone()),
@@ -433,10 +434,22 @@ fn flight_world(
         }),
     )
     .context("building the simulated world")?;
-    let sim = Arc::new(SimWorld { world, track });
+    let sim = Arc::new(SimWorld {
+        world,
+        track,
+        tof_lag_s: tof_lag_s(args),
+    });
     let mock_world: Arc<dyn MockWorld> =
         Arc::new(FkWorld::new(SimWorldRef(sim.clone()), stewart.clone()));
     Ok((sim, mock_world))
+}
+
+/// The ToF mocks' latency and jitter (s): the realistic bench's, else none.
+pub fn tof_lag_s(args: &MockBenchArgs) -> (f64, f64) {
+    let t = args
+        .scene
+        .tof_timing(&crhf_runs::synth::TofTimingArgs::default());
+    (t.tof_latency_ms / 1000.0, t.tof_jitter_ms / 1000.0)
 }
 
 /// The Stewart controller mock on a PTY, with the real driver on the other end.

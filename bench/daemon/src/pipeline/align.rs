@@ -34,6 +34,10 @@ pub(super) struct AlignState {
     pub(super) dead: Vec<bool>,
     /// Look-ahead (wait for the readings around a frame) or causal (take what has arrived).
     pub(super) alignment: Alignment,
+    /// The ToF latency taken off every reading's arrival stamp (s; `super::latency`).
+    pub(super) shift_s: f64,
+    /// Valid readings as they arrived (stamp, distance) per sensor, for the latency estimate.
+    arrived: Vec<std::collections::VecDeque<(f64, f64)>>,
 }
 
 /// The aligner shared by the range task (writer) and the estimator (reader).
@@ -57,7 +61,17 @@ impl AlignState {
             last_any: vec![f64::NEG_INFINITY; nsens],
             dead,
             alignment: Alignment::Lookahead,
+            shift_s: 0.0,
+            arrived: vec![std::collections::VecDeque::new(); nsens],
         }
+    }
+
+    /// Each sensor's valid readings since `since_s`, at their arrival stamps, in time order.
+    pub(super) fn arrivals(&self, since_s: f64) -> Vec<Vec<(f64, f64)>> {
+        self.arrived
+            .iter()
+            .map(|q| q.iter().filter(|r| r.0 >= since_s).copied().collect())
+            .collect()
     }
 
     /// The same with `alignment`; causal alignment looks no reading past a frame's time.
@@ -102,8 +116,23 @@ impl AlignState {
         out
     }
 
-    /// Take one reading (already rounded as ranges.csv holds it).
-    fn push(&mut self, idx: usize, t: f64, d: Option<f64>) {
+    /// Take one reading stamped `t` at arrival (rounded as ranges.csv holds it): kept as it
+    /// arrived for the latency estimate, and aligned at `t` less the latency now applied.
+    fn push(&mut self, idx: usize, t_arrival: f64, d: Option<f64>) {
+        if let (Some(q), Some(v)) = (self.arrived.get_mut(idx), d) {
+            q.push_back((t_arrival, v));
+            while q
+                .front()
+                .is_some_and(|f| f.0 < t_arrival - super::latency::WINDOW_S - 1.0)
+            {
+                q.pop_front();
+            }
+        }
+        let t = if self.shift_s == 0.0 {
+            t_arrival
+        } else {
+            super::q6(t_arrival - self.shift_s)
+        };
         self.aligner.push(idx, t, d);
         self.raw.push((idx, t, d));
         self.last_any[idx] = self.last_any[idx].max(t);

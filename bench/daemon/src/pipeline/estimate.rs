@@ -63,6 +63,7 @@ fn estimator_thread(
     let tag_size_m = tag.size_m;
     let mut est = FrameEstimator::new(calib, tag, opts)?;
     let mut size_check = crate::tag_check::TagSize::new(est.calib.camera, tag_size_m);
+    let mut latency = super::latency::LatencyTracker::new(est.calib.rig.clone());
     // Detection runs on its own thread, overlapping the wait for a frame's ranges and the
     // previous frame's solve; the estimator stays strictly in frame order.
     let (dtx, drx) = mpsc::sync_channel::<Detected>(1);
@@ -88,6 +89,12 @@ fn estimator_thread(
             let solve = t1.elapsed();
             if let Some(w) = size_check.observe(&e) {
                 tracing::warn!("{w}");
+            }
+            if let Some(m) = latency.observe(t, &e, &align) {
+                tracing::info!("{m}");
+            }
+            if let Some(l) = latency.last {
+                *lock(&stats.tof_latency) = Some((l.lag_s, l.std_error_s, latency.applied_s));
             }
             stats
                 .est_ns

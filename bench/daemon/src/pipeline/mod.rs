@@ -20,6 +20,7 @@ mod align;
 mod capture;
 mod detect;
 mod estimate;
+mod latency;
 mod platform;
 mod record;
 mod send;
@@ -159,6 +160,8 @@ pub struct DaemonReport {
     pub health: Vec<HealthEvent>,
     /// Every `$STOP` the Stewart driver sent on a fault, with detection and write times.
     pub platform_stops: Vec<StopTiming>,
+    /// The ToF latency estimated while running: estimate, its standard error, applied (s).
+    pub tof_latency_s: Option<(f64, f64, f64)>,
 }
 
 /// Round to the six decimals the run directory stores, so live and replay see the same numbers.
@@ -385,6 +388,7 @@ fn report(end: Ending<'_>) -> DaemonReport {
         record: end.record,
         health: stats.health.events(),
         platform_stops,
+        tof_latency_s: *lock(&stats.tof_latency),
     }
 }
 
@@ -428,6 +432,15 @@ impl std::fmt::Display for DaemonReport {
         writeln!(f)?;
         if let Some(s) = &self.stream {
             writeln!(f, "{s}")?;
+        }
+        if let Some((e, se, applied)) = self.tof_latency_s {
+            writeln!(
+                f,
+                "ToF latency estimated {:.1} ms (± {:.1} ms), applied {:.1} ms",
+                e * 1e3,
+                se * 1e3,
+                applied * 1e3
+            )?;
         }
         if !self.tof_lost.is_empty() {
             writeln!(f, "ToF sensors lost: {:?}", self.tof_lost)?;

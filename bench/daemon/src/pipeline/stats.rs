@@ -35,6 +35,8 @@ pub(super) struct Stats {
     pub(super) max_sent_age: Mutex<f64>,
     pub(super) platform: Mutex<String>,
     pub(super) health: HealthLog,
+    /// The online ToF latency: last estimate and its standard error, and what is applied (s).
+    pub(super) tof_latency: Mutex<Option<(f64, f64, f64)>>,
     clock_guard: Mutex<Option<ClockStepGuard>>,
 }
 

@@ -1,0 +1,129 @@
+//! The ToF latency, estimated while the daemon runs (docs/daemon.md, "ToF latency"): a ToF
+//! reading is stamped when its bytes arrive, some milliseconds after the sensor measured; on a
+//! heaving deck that shows as a range error of speed × latency. Every few seconds the readings
+//! as they arrived are compared with what the camera alone predicts each sensor reads (its beam
+//! on the ATDA tag plane of each frame) — `crhf_estimator::time_offset`, the same estimate as
+//! `crhf replay` — on a worker thread, and a significant estimate is taken off every later
+//! reading's stamp (`AlignState::shift_s`). No paper equations.
+
+use super::align::SharedAlign;
+use super::stats::lock;
+use crhf_estimator::crhf::RigSensor;
+use crhf_estimator::frame::FrameEstimate;
+use crhf_estimator::time_offset::{beam_range, estimate_lag, LagChannel, LagEstimate, LagOptions};
+use std::collections::VecDeque;
+use std::sync::mpsc;
+
+/// Seconds of history an estimate looks at.
+pub(super) const WINDOW_S: f64 = 12.0;
+/// Seconds between estimates (of frame time).
+pub(super) const EVERY_S: f64 = 3.0;
+/// An estimate is applied when it moves the shift by at least this (s) …
+pub(super) const MIN_CHANGE_S: f64 = 0.001;
+/// … and lies beyond this many of its standard errors from zero (as `crhf replay`).
+pub(super) const SIGMAS: f64 = 3.0;
+
+/// The camera-predicted ranges of recent frames, and the worker estimating the lag.
+pub(super) struct LatencyTracker {
+    rig: Vec<RigSensor>,
+    reference: Vec<VecDeque<(f64, f64)>>,
+    next_s: Option<f64>,
+    busy: bool,
+    jobs: Option<mpsc::Sender<Vec<LagChannel>>>,
+    results: mpsc::Receiver<Option<LagEstimate>>,
+    /// The latency taken off the stamps now (s).
+    pub(super) applied_s: f64,
+    /// The last estimate made.
+    pub(super) last: Option<LagEstimate>,
+}
+
+impl LatencyTracker {
+    /// A tracker for `rig`'s beams (the calibrated rig the estimator uses).
+    pub(super) fn new(rig: Vec<RigSensor>) -> Self {
+        let (jtx, jrx) = mpsc::channel::<Vec<LagChannel>>();
+        let (rtx, rrx) = mpsc::channel();
+        // The search costs milliseconds: off the estimator's thread, which must not stall.
+        let _ = std::thread::Builder::new()
+            .name("tof-latency".into())
+            .spawn(move || {
+                for ch in jrx {
+                    if rtx.send(estimate_lag(&ch, &LagOptions::default())).is_err() {
+                        break;
+                    }
+                }
+            });
+        LatencyTracker {
+            reference: vec![VecDeque::new(); rig.len()],
+            rig,
+            next_s: None,
+            busy: false,
+            jobs: Some(jtx),
+            results: rrx,
+            applied_s: 0.0,
+            last: None,
+        }
+    }
+
+    /// Frame `e` at capture time `t_s`: remember its predicted ranges; collect a finished
+    /// estimate (applying it to `align` when significant) and start the next when due. Returns
+    /// what to log when the applied latency changed.
+    pub(super) fn observe(
+        &mut self,
+        t_s: f64,
+        e: &FrameEstimate,
+        align: &SharedAlign,
+    ) -> Option<String> {
+        if e.atda.valid() {
+            if let Some(p) = e.atda.pose {
+                for (q, s) in self.reference.iter_mut().zip(&self.rig) {
+                    if let Some(r) = beam_range(&p, &s.position, &s.direction) {
+                        q.push_back((t_s, r));
+                    }
+                }
+            }
+        }
+        for q in &mut self.reference {
+            while q.front().is_some_and(|f| f.0 < t_s - WINDOW_S) {
+                q.pop_front();
+            }
+        }
+        let mut said = None;
+        if let Ok(r) = self.results.try_recv() {
+            self.busy = false;
+            if let Some(est) = r {
+                self.last = Some(est);
+                let significant = est.lag_s.abs() >= SIGMAS * est.std_error_s;
+                let target = if significant { est.lag_s } else { 0.0 };
+                if (target - self.applied_s).abs() >= MIN_CHANGE_S {
+                    self.applied_s = target;
+                    lock(align).shift_s = target;
+                    said = Some(format!(
+                        "ToF latency estimated {:.1} ms (± {:.1} ms, {} samples), applied {:.1} ms",
+                        est.lag_s * 1e3,
+                        est.std_error_s * 1e3,
+                        est.samples,
+                        target * 1e3
+                    ));
+                }
+            }
+        }
+        let due = *self.next_s.get_or_insert(t_s + EVERY_S);
+        if t_s >= due && !self.busy {
+            self.next_s = Some(t_s + EVERY_S);
+            let measured = lock(align).arrivals(t_s - WINDOW_S - 0.2);
+            let channels: Vec<LagChannel> = self
+                .reference
+                .iter()
+                .zip(measured)
+                .map(|(r, m)| LagChannel {
+                    reference: r.iter().copied().collect(),
+                    measured: m,
+                })
+                .collect();
+            if let Some(tx) = &self.jobs {
+                self.busy = tx.send(channels).is_ok();
+            }
+        }
+        said
+    }
+}
