@@ -15,9 +15,9 @@ use std::collections::VecDeque;
 use std::sync::mpsc;
 
 /// Seconds of history an estimate looks at.
-pub(super) const WINDOW_S: f64 = 12.0;
+pub(super) const WINDOW_S: f64 = 30.0;
 /// Seconds between estimates (of frame time).
-pub(super) const EVERY_S: f64 = 3.0;
+pub(super) const EVERY_S: f64 = 5.0;
 /// An estimate is applied when it moves the shift by at least this (s) …
 pub(super) const MIN_CHANGE_S: f64 = 0.001;
 /// … and lies beyond this many of its standard errors from zero (as `crhf replay`).
