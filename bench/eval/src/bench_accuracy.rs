@@ -54,6 +54,11 @@ pub struct AccuracyArgs {
     /// Motion profiles for the predictor (default: the shipped sea-state profiles).
     #[arg(long, value_delimiter = ',')]
     pub profiles: Option<Vec<PathBuf>>,
+    /// The bench the scenes are rendered on: `ideal` (the exact model; the targets of
+    /// docs/targets.md) or `realistic` (docs/fusion.md: rig bent 3 mm / 1.5°, ToF 20 ± 2 ms late,
+    /// a lens known only through camera calibration, which is run first).
+    #[arg(long, default_value = "ideal", value_parser = ["ideal", "realistic"])]
+    pub bench: String,
 }
 
 /// What is done to a synthesised scene before replay.
@@ -241,6 +246,8 @@ pub struct SceneResult {
     pub scene: Scene,
     /// Accuracy per method.
     pub acc: Vec<MethodAccuracy>,
+    /// Accuracy per method on the common frame set (frames every method has valid).
+    pub common: Vec<MethodAccuracy>,
     /// Occlusion behaviour, for the occlusion scene.
     pub occlusion: Option<OcclusionCheck>,
 }
@@ -254,23 +261,34 @@ impl SceneResult {
     /// Per axis (x, y, z, roll, pitch, yaw): fused MAE / the better of crhf and atda (methods
     /// without a scored frame do not count).
     pub fn ratios(&self) -> Option<[f64; 6]> {
-        let f = self.method("fused").filter(|a| a.scored > 0)?;
-        let others: Vec<&MethodAccuracy> = ["crhf", "atda"]
-            .iter()
-            .filter_map(|m| self.method(m))
-            .filter(|a| a.scored > 0)
-            .collect();
-        if others.is_empty() {
-            return None;
-        }
-        let mut r = [0.0; 6];
-        for (k, v) in r.iter_mut().enumerate() {
-            let get = |a: &MethodAccuracy| if k < 3 { a.mae_t[k] } else { a.mae_r[k - 3] };
-            let best = others.iter().map(|a| get(a)).fold(f64::INFINITY, f64::min);
-            *v = get(f) / best.max(1e-12);
-        }
-        Some(r)
+        ratios_of(&self.acc)
     }
+
+    /// [`Self::ratios`] on the common frame set.
+    pub fn common_ratios(&self) -> Option<[f64; 6]> {
+        ratios_of(&self.common)
+    }
+}
+
+/// Per axis: fused MAE / the better of crhf and atda among `acc`.
+fn ratios_of(acc: &[MethodAccuracy]) -> Option<[f64; 6]> {
+    let method = |m: &str| acc.iter().find(|a| a.method == m);
+    let f = method("fused").filter(|a| a.scored > 0)?;
+    let others: Vec<&MethodAccuracy> = ["crhf", "atda"]
+        .iter()
+        .filter_map(|m| method(m))
+        .filter(|a| a.scored > 0)
+        .collect();
+    if others.is_empty() {
+        return None;
+    }
+    let mut r = [0.0; 6];
+    for (k, v) in r.iter_mut().enumerate() {
+        let get = |a: &MethodAccuracy| if k < 3 { a.mae_t[k] } else { a.mae_r[k - 3] };
+        let best = others.iter().map(|a| get(a)).fold(f64::INFINITY, f64::min);
+        *v = get(f) / best.max(1e-12);
+    }
+    Some(r)
 }
 
 /// Synthesise, replay and score one scene under `work` with the shared calibration.
@@ -300,6 +318,7 @@ pub fn run_scene(
     let truth = rd.truth.context("synthetic run without truth")?;
     let poses = read_poses(&poses_path)?;
     let acc = accuracy(&poses, &truth);
+    let common = crhf_runs::report::accuracy_common(&poses, &truth);
     let occlusion = match scene.tamper {
         Tamper::Occlusion { from_s, len_s } => Some(occlusion_check(&poses, from_s, len_s)),
         _ => None,
@@ -307,6 +326,7 @@ pub fn run_scene(
     Ok(SceneResult {
         scene: scene.clone(),
         acc,
+        common,
         occlusion,
     })
 }
@@ -364,6 +384,32 @@ pub fn format_results(results: &[SceneResult]) -> String {
                 s,
                 "{:<34} {:<6} | {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} |",
                 r.scene.name, "ratio", q[0], q[1], q[2], q[3], q[4], q[5]
+            );
+        }
+        // The same methods on the frames all of them have valid.
+        let n = r.common.first().map_or(0, |a| a.scored);
+        for m in ["crhf", "atda", "fused"] {
+            let Some(a) = r.common.iter().find(|a| a.method == m && a.scored > 0) else {
+                continue;
+            };
+            let _ = writeln!(
+                s,
+                "{:<34} {:<6} | {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} | common frames: {n}",
+                r.scene.name,
+                format!("{m}="),
+                a.mae_t[0] * 1e3,
+                a.mae_t[1] * 1e3,
+                a.mae_t[2] * 1e3,
+                a.mae_r[0].to_degrees(),
+                a.mae_r[1].to_degrees(),
+                a.mae_r[2].to_degrees(),
+            );
+        }
+        if let Some(q) = r.common_ratios() {
+            let _ = writeln!(
+                s,
+                "{:<34} {:<6} | {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} |",
+                r.scene.name, "ratio=", q[0], q[1], q[2], q[3], q[4], q[5]
             );
         }
         if let Some(o) = &r.occlusion {
@@ -472,14 +518,41 @@ pub fn targets(results: &[SceneResult]) -> Vec<(String, bool)> {
 
 /// Render the ToF calibration run once and calibrate it; returns the calib.toml path.
 pub fn shared_calibration(work: &Path, seed: u64) -> anyhow::Result<PathBuf> {
+    shared_calibration_on(work, seed, None)
+}
+
+/// [`shared_calibration`] on `bench` (`Some("realistic")`: the camera is calibrated first from
+/// 20 synthetic chessboard views through the scenes' lens, and the ToF calibration uses it).
+pub fn shared_calibration_on(
+    work: &Path,
+    seed: u64,
+    bench: Option<&str>,
+) -> anyhow::Result<PathBuf> {
     let dir = work.join("tof-calibration");
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+    for d in [&dir, &work.join("camera-calibration")] {
+        if d.exists() {
+            std::fs::remove_dir_all(d).with_context(|| format!("clearing {}", d.display()))?;
+        }
     }
     let scene = SceneArgs {
         seed,
         tof_quantum_mm: 0.0,
+        bench: bench.map(str::to_string),
         ..SceneArgs::default()
+    };
+    let camera = if scene.realistic() {
+        let cam_dir = work.join("camera-calibration");
+        let opts = crhf_runs::synth_camera::CameraSynthOptions {
+            camera: scene.world_config()?.camera,
+            bad_views: false,
+            ..Default::default()
+        };
+        crhf_runs::synth_camera::write_camera_calibration_run(&cam_dir, seed, &opts)?;
+        let out = cam_dir.join("camera.toml");
+        crhf_calibration::calibrate_camera::calibrate_to_file(&cam_dir, &out)?;
+        Some(out)
+    } else {
+        None
     };
     crhf_runs::synth::tof_calibration(
         &dir,
@@ -490,7 +563,10 @@ pub fn shared_calibration(work: &Path, seed: u64) -> anyhow::Result<PathBuf> {
             duration_s: 4.0,
         },
     )?;
-    let args = crhf_calibration::calibrate_tof::TofCalibArgs::for_run(&dir);
+    let args = crhf_calibration::calibrate_tof::TofCalibArgs {
+        camera,
+        ..crhf_calibration::calibrate_tof::TofCalibArgs::for_run(&dir)
+    };
     let c = crhf_calibration::calibrate_tof::calibrate(&args)?;
     let out = dir.join("calib.toml");
     c.save(&out)?;
@@ -510,10 +586,14 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
             "calibrating the ToF rig (synthetic rise 0.3 → 3.5 m) in {}",
             work.display()
         );
-        let calib = shared_calibration(&work, a.seed)?;
+        let calib = shared_calibration_on(&work, a.seed, Some(a.bench.as_str()))?;
         let list: Vec<Scene> = scenes(a.seed, duration)
             .into_iter()
             .filter(|s| a.only.as_deref().is_none_or(|o| s.name.contains(o)))
+            .map(|mut s| {
+                s.args.bench = Some(a.bench.clone());
+                s
+            })
             .collect();
         let pb = crhf_runs::progress::bar(list.len() as u64, "scenes");
         let mut results = Vec::new();
@@ -529,8 +609,9 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
         }
         pb.finish_and_clear();
         println!(
-            "crhf bench accuracy: {} scenes of {duration} s at 20 Hz, built-in dynamic deck, seed {}",
+            "crhf bench accuracy: {} scenes of {duration} s at 20 Hz, built-in dynamic deck, {} bench, seed {} (rows `method=` and `ratio=`: the frames every method has valid)",
             results.len(),
+            a.bench,
             a.seed
         );
         print!("{}", format_results(&results));

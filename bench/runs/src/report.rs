@@ -87,6 +87,27 @@ pub fn truth_at(truth: &[TruthRow], t: f64) -> Option<Pose> {
 }
 
 /// Score every method of `poses` against `truth`.
+/// [`accuracy`] on the common frame set: only the frames where every method of `poses` has a
+/// valid row claiming all six axes (no `plane_only`), so methods are compared on the same
+/// frames (a method valid only on easy frames cannot look better for it).
+pub fn accuracy_common(poses: &[PoseRow], truth: &[TruthRow]) -> Vec<MethodAccuracy> {
+    let methods: std::collections::BTreeSet<&str> =
+        poses.iter().map(|p| p.method.as_str()).collect();
+    let mut good: BTreeMap<u64, usize> = BTreeMap::new();
+    for p in poses {
+        if p.valid && p.pose.is_some() && p.mode.as_deref() != Some("plane_only") {
+            *good.entry(p.frame).or_default() += 1;
+        }
+    }
+    let keep: Vec<PoseRow> = poses
+        .iter()
+        .filter(|p| good.get(&p.frame) == Some(&methods.len()))
+        .cloned()
+        .collect();
+    accuracy(&keep, truth)
+}
+
+/// Per-method accuracy of `poses` against `truth` (valid rows with a truth sample near them).
 pub fn accuracy(poses: &[PoseRow], truth: &[TruthRow]) -> Vec<MethodAccuracy> {
     let mut by: BTreeMap<String, MethodAccuracy> = BTreeMap::new();
     // Per method: sums of |error| per axis (x, y, z, roll, pitch, yaw), scored rows per axis,
