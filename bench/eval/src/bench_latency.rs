@@ -185,6 +185,14 @@ pub fn run(a: LatencyArgs) -> anyhow::Result<()> {
         );
     }
     let det_p99 = ms(causal.report.detection_s, 1).max(ms(look.report.detection_s, 1));
+    // What the pipeline adds after the camera hands a frame over (the synthetic camera renders
+    // each frame after its capture time, as a real one reads it out after its exposure).
+    println!(
+        "from frame arrival: lookahead p99 {:.1} ms causal p99 {:.1} ms (causal − detection p99 {:+.1} ms; target ≤ +3 ms)",
+        ms(look.report.arrival_latency_s, 1),
+        ms(causal.report.arrival_latency_s, 1),
+        ms(causal.report.arrival_latency_s, 1) - det_p99
+    );
     println!(
         "latency lookahead p99 {:.1} ms causal p99 {:.1} ms detection p99 {:.1} ms",
         ms(look.report.latency_s, 1),

@@ -47,6 +47,7 @@ pub(super) fn spawn(
                         }
                         errors_in_row = 0;
                         stats.captured.fetch_add(1, Ordering::Relaxed);
+                        stats.arrived(n, clock.now_s());
                         latest.put((n, f));
                         n += 1;
                     }

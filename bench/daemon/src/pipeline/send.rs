@@ -125,7 +125,7 @@ impl Sender {
         match self.output.stream.send_estimate(&te, now) {
             SubmitOutcome::Sent { .. } => {
                 let t_sent = self.clock.now_s();
-                stats.count_sent(t_sent - te.capture_t_s);
+                stats.count_sent(m.frame, t_sent, t_sent - te.capture_t_s);
                 if let Some(tx) = &self.rec {
                     let _ = tx.send(record::target(
                         te.capture_t_s,

@@ -28,6 +28,11 @@ pub(super) struct Stats {
     pub(super) tof_lost: [AtomicBool; 4],
     pub(super) feedback: AtomicU64,
     pub(super) latencies: Mutex<LatencyHistogram>,
+    /// Frame arrival (the source handed it over) → on the wire: what the pipeline itself adds
+    /// after the camera (a camera delivers a frame after its exposure and readout).
+    pub(super) arrival_latencies: Mutex<LatencyHistogram>,
+    /// When each recent frame arrived (frame number → run-clock s), for `arrival_latencies`.
+    pub(super) arrivals: Mutex<std::collections::BTreeMap<u64, f64>>,
     /// Detection time per frame (the detect stage, luma extraction included).
     pub(super) detect_times: Mutex<LatencyHistogram>,
     /// Estimator time per frame after detection (the fused solve, CRHF, ATDA, filters).
@@ -64,10 +69,22 @@ impl Stats {
         g.holding()
     }
 
-    /// Count one target on the wire, `age_s` after its capture.
-    pub(super) fn count_sent(&self, age_s: f64) {
+    /// Frame `n` arrived at `t_s` (frames older than 256 before it are forgotten).
+    pub(super) fn arrived(&self, n: u64, t_s: f64) {
+        let mut a = lock(&self.arrivals);
+        a.insert(n, t_s);
+        while a.first_key_value().is_some_and(|(k, _)| *k + 256 < n) {
+            a.pop_first();
+        }
+    }
+
+    /// Count frame `n`'s target on the wire at `t_sent_s`, `age_s` after its capture.
+    pub(super) fn count_sent(&self, n: u64, t_sent_s: f64, age_s: f64) {
         self.sent.fetch_add(1, Ordering::Relaxed);
         lock(&self.latencies).add(age_s);
+        if let Some(a) = lock(&self.arrivals).remove(&n) {
+            lock(&self.arrival_latencies).add((t_sent_s - a).max(0.0));
+        }
         let mut mx = lock(&self.max_sent_age);
         *mx = mx.max(age_s);
     }
