@@ -16,6 +16,7 @@ pub mod ippe;
 pub mod joint;
 pub mod kabsch;
 pub mod kalman;
+pub mod lens_corners;
 pub mod lm;
 pub mod pchip;
 pub mod plane;

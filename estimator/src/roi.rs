@@ -158,6 +158,9 @@ pub struct TagFinder {
     last: SearchReport,
     /// The last search's detections whose id was not asked for.
     others: Vec<TagDetection>,
+    /// The lens the frames come through: with distortion, corners are measured again through it
+    /// (crate::lens_corners).
+    lens: Option<crate::camera::CameraModel>,
 }
 
 impl TagFinder {
@@ -186,7 +189,15 @@ impl TagFinder {
             since_full: 0,
             last: SearchReport::default(),
             others: Vec::new(),
+            lens: None,
         })
+    }
+
+    /// This finder with corners measured through `cam`'s lens distortion (none: as the
+    /// library found them).
+    pub fn with_lens(mut self, cam: crate::camera::CameraModel) -> Self {
+        self.lens = Some(cam);
+        self
     }
 
     /// The mode.
@@ -260,7 +271,7 @@ impl TagFinder {
                 .filter(&mut keep)
                 .collect();
             self.others = others;
-            return found;
+            return self.through_lens(img, found);
         }
         self.tracks
             .retain(|tr| t_s - tr.t_s <= self.roi.max_age_s && t_s >= tr.t_s);
@@ -303,8 +314,21 @@ impl TagFinder {
             self.since_full += 1;
         }
         self.others = others;
+        // The tracks follow the corners the estimator gets.
+        let found = self.through_lens(img, found);
         self.update(t_s, &found);
         found
+    }
+
+    /// `found` with corners measured through the lens (when it distorts).
+    fn through_lens(&self, img: &Image, found: Vec<TagDetection>) -> Vec<TagDetection> {
+        match &self.lens {
+            Some(cam) => found
+                .iter()
+                .map(|d| crate::lens_corners::refine_for_lens(img, cam, d))
+                .collect(),
+            None => found,
+        }
     }
 
     /// Replace the tracks by this frame's detections (velocity from the previous sighting).

@@ -275,6 +275,7 @@ fn detect_in_order(
     run: &RunDir,
     tag: &TagSpec,
     det_opts: &crhf_estimator::apriltag::DetectorOptions,
+    lens: crhf_estimator::CameraModel,
     threads: usize,
     mut sink: impl FnMut(usize, Option<TagDetection>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
@@ -292,7 +293,7 @@ fn detect_in_order(
             scope.spawn(move || {
                 // The detector is created on the thread that uses it (docs/architecture.md).
                 let mut det = match TagFinder::new(&family, det_opts) {
-                    Ok(d) => d,
+                    Ok(d) => d.with_lens(lens),
                     Err(_) => return,
                 };
                 for i in (w..frames.len()).step_by(threads) {
@@ -344,7 +345,8 @@ pub fn replay_frames(
             let mut dets: Vec<Option<TagDetection>> = Vec::with_capacity(frames.len());
             // A frame that cannot be read ends the detection there; the frames before it are
             // still estimated and handed on (nothing already read is lost), then the error.
-            let detected = detect_in_order(run, &tag, &det_opts, threads, |_, d| {
+            let lens = setup.calib.camera;
+            let detected = detect_in_order(run, &tag, &det_opts, lens, threads, |_, d| {
                 dets.push(d);
                 Ok(())
             });
@@ -372,7 +374,8 @@ pub fn replay_frames(
             };
             report.applied_s = shift;
             let mut stage = Stage::new(setup, &run.ranges, shift)?;
-            detect_in_order(run, &tag, &det_opts, threads, |i, d| {
+            let lens = stage.est.calib.camera;
+            detect_in_order(run, &tag, &det_opts, lens, threads, |i, d| {
                 let f = &frames[i];
                 let e = stage.step(f, d);
                 on_frame(f, &e)?;

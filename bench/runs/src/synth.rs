@@ -434,6 +434,9 @@ pub enum SynthKind {
         /// Scale of the dynamic deck's motion amplitudes (1 = as documented).
         #[arg(long, default_value_t = 1.0)]
         motion_scale: f64,
+        /// The dynamic deck's centre off the optical axis, X,Y in the camera frame (m).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        deck_offset_m: Option<Vec<f64>>,
         /// ToF stamping.
         #[command(flatten)]
         timing: TofTimingArgs,
@@ -739,14 +742,28 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
             static_height,
             height,
             motion_scale,
+            deck_offset_m,
             timing,
         } => {
             let (motion, desc): (Box<dyn DeckMotion>, String) = match static_height {
-                Some(h) => (Box::new(StaticDeck::level(h)), format!("static level deck at {h} m")),
-                None => (
-                    Box::new(dynamic_deck(height, motion_scale)),
-                    format!("built-in dynamic deck (SineDeck::builtin) at {height} m, scale {motion_scale}"),
+                Some(h) => (
+                    Box::new(StaticDeck::level(h)),
+                    format!("static level deck at {h} m"),
                 ),
+                None => {
+                    let mut d = dynamic_deck(height, motion_scale);
+                    let (ox, oy) = match deck_offset_m.as_deref() {
+                        Some([x, y]) if x.is_finite() && y.is_finite() => (*x, *y),
+                        Some(v) => anyhow::bail!("--deck-offset-m needs X,Y in metres, got {v:?}"),
+                        None => (0.0, 0.0),
+                    };
+                    d.nominal_m[0] += ox;
+                    d.nominal_m[1] += oy;
+                    (
+                        Box::new(d),
+                        format!("built-in dynamic deck (SineDeck::builtin) at {height} m, scale {motion_scale}, centre ({ox}, {oy}) m"),
+                    )
+                }
             };
             let n = flight_timed(
                 &out,

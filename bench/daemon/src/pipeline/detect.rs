@@ -50,9 +50,10 @@ pub(super) fn run_detector(
     family: &str,
     opts: &DetectorOptions,
     tag_id: u32,
+    lens: crhf_estimator::CameraModel,
     out: mpsc::SyncSender<Detected>,
 ) -> anyhow::Result<()> {
-    let mut finder = TagFinder::new(family, opts)?;
+    let mut finder = TagFinder::new(family, opts)?.with_lens(lens);
     let mut wrong_tag = crate::tag_check::WrongTag::new(family, tag_id);
     while let Some((n, f)) = latest.take() {
         let t0 = Instant::now();

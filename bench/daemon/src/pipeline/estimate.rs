@@ -64,6 +64,7 @@ fn estimator_thread(
     let mut est = FrameEstimator::new(calib, tag, opts)?;
     let mut size_check = crate::tag_check::TagSize::new(est.calib.camera, tag_size_m);
     let mut latency = super::latency::LatencyTracker::new(est.calib.rig.clone());
+    let lens = est.calib.camera;
     // Detection runs on its own thread, overlapping the wait for a frame's ranges and the
     // previous frame's solve; the estimator stays strictly in frame order.
     let (dtx, drx) = mpsc::sync_channel::<Detected>(1);
@@ -72,7 +73,7 @@ fn estimator_thread(
         let detector = std::thread::Builder::new()
             .name("detector".into())
             .spawn_scoped(sc, move || {
-                run_detector(latest, &family, &det_opts, tag_id, dtx)
+                run_detector(latest, &family, &det_opts, tag_id, lens, dtx)
             })?;
         let mut screen = Screen::default();
         for (n, f, det, det_time) in drx.iter() {
