@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod apriltag;
+pub mod beam;
 pub mod camera;
 pub mod chessboard;
 pub mod crhf;

@@ -314,6 +314,11 @@ pub struct PadConfig {
     pub colours: Vec<String>,
     /// Explicit disc centres (floor coordinates, metres); `None` = centred under each beam.
     pub centres_m: Option<Vec<[f64; 2]>>,
+    /// With `centres_m` `None`: each disc is centred where its beam really touches the floor in
+    /// every frame (the spot a lab marks under a beam, wherever a tilted beam moves it as the
+    /// camera rises), not only half-way up the rise. For beams along +z over a level floor the
+    /// two are the same.
+    pub follow_beams: bool,
     /// Floor colour.
     pub floor: Colour,
 }
@@ -324,6 +329,7 @@ impl Default for PadConfig {
             radius_m: 0.03,
             colours: PAPER_RIG_COLOURS.iter().map(|s| s.to_string()).collect(),
             centres_m: None,
+            follow_beams: true,
             floor: FLOOR_GRAY,
         }
     }
@@ -485,6 +491,16 @@ pub struct World {
     tof: TofSim,
     seed: u64,
     pad_colours: Vec<String>,
+    /// Pads re-centred under the beams in every frame ([`PadConfig::follow_beams`]).
+    follow: Option<PadFloorSpec>,
+}
+
+/// The discs and floor of a pad floor whose discs follow the beams.
+#[derive(Debug, Clone)]
+struct PadFloorSpec {
+    radius_m: f64,
+    colours: Vec<crate::scene::Colour>,
+    floor: crate::scene::Colour,
 }
 
 /// Salt separating frame-noise seeds from ToF seeds.
@@ -507,6 +523,7 @@ impl World {
             tof,
             seed: cfg.seed,
             pad_colours: Vec::new(),
+            follow: None,
         })
     }
 
@@ -633,9 +650,15 @@ impl World {
                 colour: named_colour(name)?,
             });
         }
+        let follow = (pads.follow_beams && pads.centres_m.is_none()).then(|| PadFloorSpec {
+            radius_m: pads.radius_m,
+            colours: list.iter().map(|p| p.colour).collect(),
+            floor: pads.floor,
+        });
         let floor = PadFloor::new(list, pads.floor, None)?;
         let mut w = Self::new(cfg, SceneTexture::Pads(floor), motion)?;
         w.pad_colours = pads.colours.clone();
+        w.follow = follow;
         Ok(w)
     }
 
@@ -680,9 +703,29 @@ impl World {
         let seed = mix(self.seed ^ FRAME_SALT ^ mix(index));
         match &self.texture {
             SceneTexture::Tag(b) => self.renderer.render(&pose, b, seed),
-            SceneTexture::Pads(p) => self.renderer.render(&pose, p, seed),
+            SceneTexture::Pads(p) => match self.pads_under_beams(&pose) {
+                Some(moved) => self.renderer.render(&pose, &moved, seed),
+                None => self.renderer.render(&pose, p, seed),
+            },
             SceneTexture::Custom(c) => self.renderer.render(&pose, c.as_ref(), seed),
         }
+    }
+
+    /// The pad floor with each disc centred where its beam touches the floor at `pose`
+    /// (`None` unless the pads follow the beams, or when a beam misses the floor).
+    fn pads_under_beams(&self, pose: &Pose) -> Option<PadFloor> {
+        let spec = self.follow.as_ref()?;
+        let mut list = Vec::with_capacity(spec.colours.len());
+        for (m, colour) in self.tof.mounts().iter().zip(&spec.colours) {
+            let hit = m.exact_range(pose).and_then(|d| m.point_at(d))?;
+            let p = pose.inverse() * Point3::from(hit);
+            list.push(Pad {
+                centre_m: [p.x, p.y],
+                radius_m: spec.radius_m,
+                colour: *colour,
+            });
+        }
+        PadFloor::new(list, spec.floor, None).ok()
     }
 
     /// Frame `index` at `rate_hz` (t = index / rate_hz).

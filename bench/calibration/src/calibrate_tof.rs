@@ -214,7 +214,7 @@ pub fn fit_tables(
     found: &[usize],
 ) -> anyhow::Result<(Vec<TofTableEntry>, Option<TofIntrinsics>)> {
     let mut entries = Vec::new();
-    let mut obs = Vec::new();
+    let mut tables: Vec<Option<TofTable>> = vec![None; rig.len()];
     for (k, (color, _)) in specs.iter().enumerate() {
         let Some(sk) = samples.get(k) else { continue };
         match TofTable::from_samples(k as u8 + 1, sk, 1e-6) {
@@ -228,29 +228,41 @@ pub fn fit_tables(
                         t.reversal_tolerance_px() / 3.0
                     );
                 }
-                for s in sk {
-                    let pix = cam.undistort_pixel(Point2::new(s.u_px, s.v_px));
-                    obs.push(TouchObservation {
-                        point: rig[k].touch_point(s.d_m),
-                        pixel: pix,
-                    });
-                }
                 entries.push(TofTableEntry {
                     sensor: k as u8 + 1,
                     color: Some(color.clone()),
                     fit_u: t.fit_u,
                     fit_v: t.fit_v,
-                    d_m: t.d_m,
-                    u_px: t.u_px,
-                    v_px: t.v_px,
+                    d_m: t.d_m.clone(),
+                    u_px: t.u_px.clone(),
+                    v_px: t.v_px.clone(),
                     frames_used: found.get(k).copied(),
                 });
+                if let Some(slot) = tables.get_mut(k) {
+                    *slot = Some(t);
+                }
             }
             Err(e) => tracing::warn!("sensor {} ({color}): no table: {e}", k + 1),
         }
     }
     if entries.is_empty() {
         anyhow::bail!("no pad found in any frame with a range");
+    }
+    // Touch points on each beam as its table found it (estimator::beam), the drawing where the
+    // table cannot tell the line.
+    let (beams, _) = crhf_estimator::beam::calibrated_rig(cam, rig, &tables);
+    let mut obs = Vec::new();
+    for (k, sk) in samples.iter().enumerate() {
+        if !matches!(tables.get(k), Some(Some(_))) {
+            continue;
+        }
+        for s in sk {
+            let pix = cam.undistort_pixel(Point2::new(s.u_px, s.v_px));
+            obs.push(TouchObservation {
+                point: beams[k].touch_point(s.d_m),
+                pixel: pix,
+            });
+        }
     }
     Ok((entries, fit_intrinsics(&obs)))
 }

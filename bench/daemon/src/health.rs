@@ -48,6 +48,8 @@ pub struct HealthEvent {
 #[derive(Debug, Default)]
 pub struct HealthLog {
     events: Mutex<Vec<HealthEvent>>,
+    /// Where each event is also sent as it happens (the live view's `/log`).
+    tap: Mutex<Option<std::sync::mpsc::Sender<crate::recorder::Record>>>,
 }
 
 impl HealthLog {
@@ -62,16 +64,30 @@ impl HealthLog {
             HealthKind::Recovered => tracing::info!("{source} {}: {detail}", kind.name()),
             _ => tracing::warn!("{source} {}: {detail}", kind.name()),
         }
+        let e = HealthEvent {
+            t_s,
+            source: source.to_string(),
+            kind,
+            detail,
+        };
+        if let Some(tx) = &*self.tap.lock().unwrap_or_else(|p| p.into_inner()) {
+            let _ = tx.send(crate::recorder::Record::Health(e.clone()));
+        }
         let mut v = self.events.lock().unwrap_or_else(|p| p.into_inner());
         // Bounded: a flapping device must not grow memory in a long run.
         if v.len() < 100_000 {
-            v.push(HealthEvent {
-                t_s,
-                source: source.to_string(),
-                kind,
-                detail,
-            });
+            v.push(e);
         }
+    }
+
+    /// Send every event from now on to `tx` as well (the live view), until [`Self::untap`].
+    pub fn tap(&self, tx: std::sync::mpsc::Sender<crate::recorder::Record>) {
+        *self.tap.lock().unwrap_or_else(|p| p.into_inner()) = Some(tx);
+    }
+
+    /// Stop sending events to the tap (dropping its sender, so the channel can close).
+    pub fn untap(&self) {
+        self.tap.lock().unwrap_or_else(|p| p.into_inner()).take();
     }
 
     /// Everything so far, in the order recorded.

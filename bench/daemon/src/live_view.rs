@@ -181,6 +181,19 @@ fn tee_loop(
                 }
             }
             Record::Truth(t, p) => ch.truth(*t, p),
+            Record::Platform(row) => ch.platform(row.t_s, &row.state, &row.legs_m, row.fk.as_ref()),
+            Record::Health(e) => {
+                let level = match e.kind {
+                    crate::health::HealthKind::Recovered => LogLevel::Info,
+                    crate::health::HealthKind::Degraded => LogLevel::Warning,
+                    _ => LogLevel::Error,
+                };
+                ch.log(
+                    e.t_s,
+                    level,
+                    &format!("{} {}: {}", e.source, e.kind.name(), e.detail),
+                );
+            }
             Record::Mavlink(line) => {
                 if let Ok(row) = mavlink_csv::parse_line(line) {
                     ch.landing_target(row.t_capture_s, &row.json());

@@ -39,6 +39,11 @@ pub enum Record {
     Truth(f64, Pose),
     /// One line of mavlink.csv (already formatted).
     Mavlink(String),
+    /// One Stewart feedback (platform.csv, `/platform`).
+    Platform(crhf_runs::mcap_export::platform_csv::PlatformRow),
+    /// A health event as it happens (the live view's `/log`; the recording writes events.csv
+    /// at close).
+    Health(HealthEvent),
 }
 
 /// Header of mavlink.csv: what went on the wire per frame.
@@ -71,6 +76,8 @@ pub struct RecordSummary {
     pub poses: u64,
     /// MAVLink rows.
     pub mavlink: u64,
+    /// platform.csv rows.
+    pub platform: u64,
     /// `run.mcap`, when it was written.
     pub mcap: Option<PathBuf>,
 }
@@ -95,6 +102,8 @@ fn write_loop(
         ..Default::default()
     };
     let mut estimated = 0u64;
+    // platform.csv, created with the first feedback (a run without a platform has none).
+    let mut plat: Option<CsvAppender> = None;
     // Time of the oldest record not yet flushed to the OS (None: all flushed).
     let mut dirty_since: Option<Instant> = None;
     loop {
@@ -113,6 +122,7 @@ fn write_loop(
                 &mut w,
                 &mut poses,
                 &mut mav,
+                &mut plat,
                 frames,
                 &mut estimated,
                 &mut s,
@@ -125,12 +135,18 @@ fn write_loop(
             w.flush()?;
             poses.flush()?;
             mav.flush()?;
+            if let Some(p) = plat.as_mut() {
+                p.flush()?;
+            }
             dirty_since = None;
         }
     }
     w.flush()?;
     poses.flush()?;
     mav.flush()?;
+    if let Some(p) = plat.as_mut() {
+        p.flush()?;
+    }
     Ok(s)
 }
 
@@ -139,6 +155,7 @@ fn write_record(
     w: &mut RunDirWriter,
     poses: &mut PosesWriter,
     mav: &mut CsvAppender,
+    plat: &mut Option<CsvAppender>,
     frames: FrameRecording,
     estimated: &mut u64,
     s: &mut RecordSummary,
@@ -178,6 +195,20 @@ fn write_record(
                 mav.line(&l)?;
                 s.mavlink += 1;
             }
+            Record::Platform(row) => {
+                if plat.is_none() {
+                    *plat = Some(CsvAppender::create(
+                        &s.dir.join("platform.csv"),
+                        crhf_runs::mcap_export::PLATFORM_HEADER,
+                    )?);
+                }
+                if let Some(p) = plat.as_mut() {
+                    p.line(&row.line())?;
+                    s.platform += 1;
+                }
+            }
+            // events.csv is written at close, from the health log.
+            Record::Health(_) => {}
         }
     }
     Ok(())

@@ -223,10 +223,11 @@ impl CalibFile {
             .unwrap_or_else(CameraModel::paper_default)
     }
 
-    /// The estimator's calibration.
+    /// The estimator's calibration: each sensor's beam as its table found it where the table
+    /// tells it (estimator::beam), else as `[rig]` draws it.
     pub fn calibration(&self) -> Calibration {
-        let rig = rig_sensors(&self.rig);
-        let mut tables: Vec<Option<TofTable>> = vec![None; rig.len()];
+        let drawn = rig_sensors(&self.rig);
+        let mut tables: Vec<Option<TofTable>> = vec![None; drawn.len()];
         for t in &self.tof {
             if let (Some(slot), Ok(tab)) = (
                 tables.get_mut(t.sensor as usize - 1),
@@ -235,11 +236,20 @@ impl CalibFile {
                 *slot = Some(tab);
             }
         }
+        let camera = self.camera_model();
+        let (rig, _) = crhf_estimator::beam::calibrated_rig(&camera, &drawn, &tables);
         Calibration {
-            camera: self.camera_model(),
+            camera,
             rig,
             tables,
         }
+    }
+
+    /// Each sensor's beam fitted to its table (`None` without a table or a line to fit).
+    pub fn beam_fits(&self) -> Vec<Option<crhf_estimator::beam::BeamFit>> {
+        let c = self.calibration();
+        let drawn = rig_sensors(&self.rig);
+        crhf_estimator::beam::calibrated_rig(&c.camera, &drawn, &c.tables).1
     }
 }
 
@@ -309,6 +319,34 @@ pub fn print_summary(c: &CalibFile) {
             a_v,
             c_v,
             r_v
+        );
+    }
+    let drawn = rig_sensors(&c.rig);
+    for (i, f) in c.beam_fits().iter().enumerate() {
+        let Some(f) = f else { continue };
+        let p = f.sensor.position;
+        let d = f.sensor.direction;
+        let moved = (p - drawn[i].position).xy();
+        println!(
+            "beam {}: origin ({:+.4}, {:+.4}) m, {:.1} mm off the drawing ({:+.1}, {:+.1}); direction ({:+.4}, {:+.4}, {:.4}), {:.2}° off; ± {:.2} mm ± {:.3}°, residual {:.3} px — {}",
+            i + 1,
+            p.x,
+            p.y,
+            f.shift_m * 1000.0,
+            moved.x * 1000.0,
+            moved.y * 1000.0,
+            d.x,
+            d.y,
+            d.z,
+            f.tilt_rad.to_degrees(),
+            f.std_m * 1000.0,
+            f.std_rad.to_degrees(),
+            f.rms_px,
+            if f.usable() {
+                "used for touch points"
+            } else {
+                "not told well enough: the drawing is used"
+            }
         );
     }
     let cam = c.camera_model();

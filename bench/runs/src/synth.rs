@@ -61,6 +61,49 @@ pub struct SceneArgs {
     /// What lies around the tag board: `plain` (nothing) or `cluttered` (a textured deck).
     #[arg(long, default_value = "plain", value_parser = ["plain", "cluttered"])]
     pub deck: String,
+    /// A bent rig: each ToF sensor sits this far (mm) off its drawn place, in a direction of
+    /// the camera's x–y plane drawn from `--rig-seed`. run.toml keeps the drawn rig: only the
+    /// simulator knows (the ToF calibration has to find it).
+    #[arg(long, default_value_t = 0.0)]
+    pub rig_offset_mm: f64,
+    /// A bent rig: each ToF beam tilted this far (degrees) off the optical axis, towards a
+    /// direction drawn from `--rig-seed`; run.toml still says +z.
+    #[arg(long, default_value_t = 0.0)]
+    pub beam_tilt_deg: f64,
+    /// Seed of the bent rig's directions (the same rig for its calibration and its flights,
+    /// whatever their noise `--seed`).
+    #[arg(long, default_value_t = 1)]
+    pub rig_seed: u64,
+}
+
+/// The drawn rig bent as `--rig-offset-mm` / `--beam-tilt-deg` say: sensor k moved by
+/// `offset_m` towards angle φ_k and its beam tilted by `tilt_rad` towards angle ψ_k (φ, ψ
+/// uniform, from `seed`). What the simulator's ToF sensors really are.
+pub fn bend_rig(
+    drawn: &[crhf_hw_mocks::range_model::SensorMount],
+    offset_m: f64,
+    tilt_rad: f64,
+    seed: u64,
+) -> Vec<crhf_hw_mocks::range_model::SensorMount> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xB3E7_0000_0000_0017);
+    drawn
+        .iter()
+        .map(|m| {
+            let phi: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
+            let psi: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
+            let mut b = *m;
+            b.pos[0] += offset_m * phi.cos();
+            b.pos[1] += offset_m * phi.sin();
+            let (st, ct) = tilt_rad.sin_cos();
+            let d = nalgebra::Vector3::from(m.dir).normalize();
+            // Tilt about the axis perpendicular to the beam and to (cos ψ, sin ψ, 0).
+            let towards = nalgebra::Vector3::new(psi.cos(), psi.sin(), 0.0);
+            let side = (towards - d * d.dot(&towards)).normalize();
+            b.dir = (d * ct + side * st).normalize().into();
+            b
+        })
+        .collect()
 }
 
 /// Parse `WxH` (e.g. `1280x720`).
@@ -112,15 +155,38 @@ impl Default for SceneArgs {
             size: None,
             intrinsics: None,
             deck: "plain".into(),
+            rig_offset_mm: 0.0,
+            beam_tilt_deg: 0.0,
+            rig_seed: 1,
         }
     }
 }
 
 impl SceneArgs {
-    /// The world configuration these options describe.
+    /// The rig as drawn (what run.toml says): the paper's.
+    pub fn drawn_rig(&self) -> Vec<crhf_hw_mocks::range_model::SensorMount> {
+        WorldConfig::default().rig
+    }
+
+    /// The world configuration these options describe (the rig bent as they say).
     pub fn world_config(&self) -> anyhow::Result<WorldConfig> {
         let mut cfg = WorldConfig::default();
         cfg.seed = self.seed;
+        let (off, tilt) = (self.rig_offset_mm, self.beam_tilt_deg);
+        if !(off.is_finite() && (0.0..=50.0).contains(&off)) {
+            anyhow::bail!("--rig-offset-mm {off}: need 0 ≤ offset ≤ 50 mm");
+        }
+        if !(tilt.is_finite() && (0.0..=15.0).contains(&tilt)) {
+            anyhow::bail!("--beam-tilt-deg {tilt}: need 0 ≤ tilt ≤ 15°");
+        }
+        if off > 0.0 || tilt > 0.0 {
+            cfg.rig = bend_rig(
+                &self.drawn_rig(),
+                off / 1000.0,
+                tilt.to_radians(),
+                self.rig_seed,
+            );
+        }
         cfg.tof.sigma_m = self.tof_sigma_mm / 1000.0;
         cfg.tof.quantum_m = self.tof_quantum_mm / 1000.0;
         cfg.tof.dropout_prob = self.tof_dropout;
@@ -291,10 +357,13 @@ pub enum SynthKind {
     },
 }
 
-fn rig_section(world: &World, colours: &[&str]) -> RigSection {
+/// The run.toml `[rig]` of `drawn` (the rig as drawn, not as the simulator bent it).
+pub fn rig_section(
+    drawn: &[crhf_hw_mocks::range_model::SensorMount],
+    colours: &[&str],
+) -> RigSection {
     RigSection {
-        sensors: world
-            .rig()
+        sensors: drawn
             .iter()
             .enumerate()
             .map(|(i, m)| {
@@ -407,6 +476,7 @@ pub fn write_world_run_timed(
 /// The run.toml of a synthetic run.
 fn meta_for(
     world: &World,
+    drawn: &[crhf_hw_mocks::range_model::SensorMount],
     kind: RunKind,
     tag: Option<&TagConfig>,
     colours: &[&str],
@@ -415,7 +485,7 @@ fn meta_for(
     RunToml {
         camera: CameraSection::from_model(world.camera()),
         tag: tag.map(|t| t.spec.clone()),
-        rig: Some(rig_section(world, colours)),
+        rig: Some(rig_section(drawn, colours)),
         run: RunSection {
             kind,
             chessboard: None,
@@ -444,6 +514,7 @@ pub fn tof_calibration_timed(
     let colours: Vec<&str> = pads.colours.iter().map(String::as_str).collect();
     let meta = meta_for(
         &world,
+        &scene.drawn_rig(),
         RunKind::TofCalibration,
         Some(&TagConfig::default()),
         &colours,
@@ -513,7 +584,14 @@ pub fn flight_timed(
     let tag = scene.tag_config();
     let world = World::flight(&cfg, &tag, motion).context("building the flight scene")?;
     let colours: Vec<&str> = crhf_hw_mocks::range_model::PAPER_RIG_COLOURS.to_vec();
-    let meta = meta_for(&world, RunKind::Flight, Some(&tag), &colours, description);
+    let meta = meta_for(
+        &world,
+        &scene.drawn_rig(),
+        RunKind::Flight,
+        Some(&tag),
+        &colours,
+        description,
+    );
     write_world_run_timed(
         out,
         &world,

@@ -100,7 +100,7 @@ pub async fn guided_on_mocks(
         0.5 * (cfg.range_m[0] + cfg.range_m[1]),
     )
     .context("building the pad floor")?;
-    let rig_section = crhf_daemon::mock_bench::pad_rig_section(&world, &pads);
+    let rig_section = crhf_daemon::mock_bench::pad_rig_section(&args.scene.drawn_rig(), &pads);
     let camera = *world.camera();
     let n = rig_section.sensors.len();
     let sim = Arc::new(SimWorld { world, track });

@@ -135,14 +135,14 @@ pub async fn tof_bench(
     Ok((mocks, tof))
 }
 
-/// The run.toml `[rig]` of a pad-floor world: each sensor's mount and its pad's colour.
+/// The run.toml `[rig]` of a pad floor: each sensor's mount as drawn (`drawn`, not as the
+/// simulator may have bent it) and its pad's colour.
 pub fn pad_rig_section(
-    world: &World,
+    drawn: &[crhf_hw_mocks::range_model::SensorMount],
     pads: &crhf_hw_mocks::world::PadConfig,
 ) -> crhf_runs::rundir::RigSection {
     crhf_runs::rundir::RigSection {
-        sensors: world
-            .rig()
+        sensors: drawn
             .iter()
             .zip(&pads.colours)
             .map(|(m, c)| {
@@ -171,7 +171,7 @@ pub async fn record_tof_calibration_live(
     let wcfg = args.scene.world_config()?;
     let pads = crhf_hw_mocks::world::PadConfig::default();
     let world = World::tof_calibration(&wcfg, &pads, rise).context("building the pad floor")?;
-    let rig = pad_rig_section(&world, &pads);
+    let rig = pad_rig_section(&args.scene.drawn_rig(), &pads);
     let camera = *world.camera();
     let tag_cfg = TagConfig::default();
     let meta = crhf_runs::rundir::RunToml {

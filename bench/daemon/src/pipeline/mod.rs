@@ -182,6 +182,10 @@ pub async fn run<P: Platform + 'static>(
     let recorder = record::start(&cfg)?;
     let rec_tx: RecordTx = recorder.as_ref().and_then(|r| r.sender());
     let (rec_tx, live) = record::live_view(&cfg, rec_tx)?;
+    // Health events reach the live view's /log as they happen (events.csv is written at close).
+    if let (Some(_), Some(tx)) = (&live, &rec_tx) {
+        stats.health.tap(tx.clone());
+    }
     let present: Vec<u8> = devices.tof.iter().map(|(s, _)| *s).collect();
     let align = Arc::new(std::sync::Mutex::new(
         align::AlignState::new(
@@ -305,6 +309,7 @@ pub async fn run<P: Platform + 'static>(
     }
     camera_watch.abort();
     // 4. Flush and close the recording.
+    stats.health.untap();
     drop(rec_tx);
     drop(end_tx);
     let record = match recorder {

@@ -201,7 +201,18 @@ fn spawn_truth(
                 continue;
             };
             stats.feedback.fetch_add(1, Ordering::Relaxed);
-            *lock(&stats.platform) = format!("{:?}", f.state).to_uppercase();
+            let state = format!("{:?}", f.state).to_uppercase();
+            *lock(&stats.platform) = state.clone();
+            if let Some(tx) = &rec {
+                let _ = tx.send(Record::Platform(
+                    crhf_runs::mcap_export::platform_csv::PlatformRow {
+                        t_s: q6(f.t_s),
+                        state,
+                        legs_m: f.legs_m,
+                        fk: f.pose.map(|p| p.isometry()),
+                    },
+                ));
+            }
             if let (Some(p), Some(m), Some(tx)) = (f.pose, mount, &rec) {
                 let _ = tx.send(Record::Truth(q6(f.t_s), tag_in_camera(&m, &p)));
             }

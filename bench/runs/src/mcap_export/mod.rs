@@ -11,8 +11,10 @@ pub mod annotate;
 pub mod channels;
 pub mod events;
 pub mod mavlink_csv;
+pub mod platform_csv;
 
 pub use events::EVENTS_HEADER;
+pub use platform_csv::PLATFORM_HEADER;
 
 use crate::calib::{load_camera_toml, CalibFile};
 use crate::rundir::{read_poses, PoseRow, RunDir, RunDirError};
@@ -56,6 +58,7 @@ enum Event {
     Range(usize),
     Truth(usize),
     Target(usize),
+    Platform(usize),
     Log(LogLevel, String),
 }
 
@@ -176,6 +179,18 @@ pub fn export(run_path: &Path, out: &Path) -> anyhow::Result<ExportSummary> {
     if let Some(tr) = &run.truth {
         events.extend(tr.iter().enumerate().map(|(i, r)| (r.t_s, Event::Truth(i))));
     }
+    let pp = run.path.join("platform.csv");
+    let platform = if pp.exists() {
+        platform_csv::read_platform(&pp)?
+    } else {
+        Vec::new()
+    };
+    events.extend(
+        platform
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (r.t_s, Event::Platform(i))),
+    );
     let ep = run.path.join("events.csv");
     if ep.exists() {
         for e in events::read_events(&ep)? {
@@ -285,6 +300,11 @@ pub fn export(run_path: &Path, out: &Path) -> anyhow::Result<ExportSummary> {
                 let r = &targets[*i];
                 ch.landing_target(r.t_capture_s, &r.json());
                 count("/mavlink/landing_target");
+            }
+            Event::Platform(i) => {
+                let r = &platform[*i];
+                ch.platform(r.t_s, &r.state, &r.legs_m, r.fk.as_ref());
+                count("/platform");
             }
             Event::Log(level, msg) => {
                 ch.log(*t, *level, msg);
