@@ -187,7 +187,13 @@ mod tests {
             let dk = 0.4 + 1.6 * k as f64 / 59.0;
             let p = s.position + s.direction * dk;
             let px = cam.project(&p).unwrap();
-            let r = |x: f64| if q_px > 0.0 { (x / q_px).round() * q_px } else { x };
+            let r = |x: f64| {
+                if q_px > 0.0 {
+                    (x / q_px).round() * q_px
+                } else {
+                    x
+                }
+            };
             d.push(dk);
             u.push(r(px.x));
             v.push(r(px.y));

@@ -94,7 +94,10 @@ fn the_tof_calibration_finds_the_bent_beams_and_the_flight_meets_the_bar() {
         assert!(a.coverage() > 0.9, "{m}: {a:?}");
         let t = a.mae_t.map(|v| v * 1e3);
         let tilt = a.mae_r[0].max(a.mae_r[1]).to_degrees();
-        eprintln!("{m}: MAE x {:.3} y {:.3} z {:.3} mm, tilt {tilt:.3}°", t[0], t[1], t[2]);
+        eprintln!(
+            "{m}: MAE x {:.3} y {:.3} z {:.3} mm, tilt {tilt:.3}°",
+            t[0], t[1], t[2]
+        );
         assert!(t.iter().all(|v| *v <= 1.0), "{m}: {t:?} mm");
         assert!(tilt <= 0.2, "{m}: tilt {tilt}°");
     }
@@ -116,6 +119,12 @@ fn the_tof_calibration_finds_the_bent_beams_and_the_flight_meets_the_bar() {
     .unwrap();
     let a = method(&run, "poses-drawn.csv", "crhf");
     let tilt = a.mae_r[0].max(a.mae_r[1]).to_degrees();
-    eprintln!("crhf with the drawn rig: tilt {tilt:.3}°, z {:.3} mm", a.mae_t[2] * 1e3);
-    assert!(tilt > 0.2, "the drawn rig should miss the bar: tilt {tilt}°");
+    eprintln!(
+        "crhf with the drawn rig: tilt {tilt:.3}°, z {:.3} mm",
+        a.mae_t[2] * 1e3
+    );
+    assert!(
+        tilt > 0.2,
+        "the drawn rig should miss the bar: tilt {tilt}°"
+    );
 }

@@ -265,12 +265,18 @@ fn a_daemon_recording_writes_its_mcap_at_close() {
     // The platform's feedback, every $FB: state, legs and FK, as platform.csv holds it.
     assert!(rec.platform > 10, "{} feedback rows", rec.platform);
     assert_eq!(count("/platform"), rec.platform);
-    let fb = crhf_runs::mcap_export::platform_csv::read_platform(&run.join("platform.csv")).unwrap();
+    let fb =
+        crhf_runs::mcap_export::platform_csv::read_platform(&run.join("platform.csv")).unwrap();
     assert_eq!(fb.len() as u64, rec.platform);
-    assert!(fb.iter().all(|r| r.fk.is_some() && r.legs_m.iter().all(|l| *l > 0.1)));
+    assert!(fb
+        .iter()
+        .all(|r| r.fk.is_some() && r.legs_m.iter().all(|l| *l > 0.1)));
     let first = &got["first"]["/platform"];
     assert_eq!(first["legs_m"].as_array().map(Vec::len), Some(6), "{first}");
-    assert!(first["state"].is_string() && first["fk"]["z_m"].is_number(), "{first}");
+    assert!(
+        first["state"].is_string() && first["fk"]["z_m"].is_number(),
+        "{first}"
+    );
     // Health events (if any) and the mode changes of the fused estimate on /log.
     let events = crhf_runs::mcap_export::events::read_events(&run.join("events.csv")).unwrap();
     assert!(count("/log") > events.len() as u64);

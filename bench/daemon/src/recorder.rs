@@ -150,6 +150,8 @@ fn write_loop(
     Ok(s)
 }
 
+// The recorder's writers are separate borrows of one loop's state; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 fn write_record(
     r: Record,
     w: &mut RunDirWriter,

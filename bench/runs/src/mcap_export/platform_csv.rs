@@ -84,12 +84,7 @@ pub fn read_platform(path: &Path) -> Result<Vec<PlatformRow>, RunDirError> {
                 .ok()
                 .filter(|v| v.is_finite())
                 .ok_or_else(|| {
-                    RunDirError::at(
-                        path,
-                        i + 1,
-                        names[k],
-                        format!("{:?} is not a number", f[k]),
-                    )
+                    RunDirError::at(path, i + 1, names[k], format!("{:?} is not a number", f[k]))
                 })
         };
         let mut legs_m = [0.0; 6];
