@@ -2,11 +2,12 @@
 //! touch points' table pixels (eq. 40–45); corners back-projected on the plane (eq. 46–53); Kabsch (eq. 54–62).
 
 use crate::camera::CameraModel;
+use crate::ippe::tag_pose_candidates;
 use crate::kabsch::{kabsch, tag_square};
-use crate::plane::{fit_plane_robust, DeckPlane, PlaneFit};
+use crate::plane::{fit_plane_robust, DeckPlane, PlaneFit, PlaneNoise};
 use crate::pose::Pose;
 use crate::tof::TofTable;
-use nalgebra::{Matrix2, Point2, Vector2, Vector3};
+use nalgebra::{Matrix2, Matrix3, Point2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// One ToF sensor: beam origin and unit direction in the camera frame.
@@ -44,14 +45,42 @@ pub enum IntrinsicsSource {
     Tof,
 }
 
+/// Corner σ of the tag cross-check when nothing better is known (px).
+pub const DEFAULT_TAG_CORNER_SIGMA_PX: f64 = 0.5;
+
+/// Factor on the σ of the tag's normal linearised from its corners: a small tag's planar
+/// normal has heavier tails than that Gaussian (Monte-Carlo, 0.2 m tag at 1–2.5 m, corners
+/// σ 0.3 px: 99th percentile at 4.4 σ where a Gaussian has 3.0 σ), so the bound widens by
+/// 4.4 / 3.0 (test `a_three_sensor_plane_agrees_with_the_tag_within_the_stated_rate`).
+pub const TAG_NORMAL_SIGMA_INFLATION: f64 = 1.5;
+
 /// Options of the CRHF solver.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CrhfOptions {
     /// Intrinsics used to back-project the corners.
     pub intrinsics: IntrinsicsSource,
-    /// Touch points further than this from the fitted plane are outliers (m).
+    /// With five or more sensors, a touch point further than this from the plane of the others
+    /// is an outlier (m); raised to the noise's own bound when `range_sigma_m` is larger.
     pub plane_outlier_m: f64,
+    /// Expected σ of one aligned ToF range (m): the plane's consistency test and the tag
+    /// cross-check are set from it (eq. 36–39 fit; docs/fusion.md, "Plane consistency").
+    pub range_sigma_m: f64,
+    /// Rounding step of the ToF ranges (m); adds q²/12 to the range variance (0 = none).
+    pub range_quantum_m: f64,
+    /// Raise `range_sigma_m` to the σ learned from recent four-point planes (the median of
+    /// their residual norms / 0.674), so a rig noisier than stated is not thrown away (frame
+    /// estimator).
+    pub learn_range_sigma: bool,
+    /// Probability that a plane (or tag cross-check) carrying only the stated noise is
+    /// rejected: the false-reject rate of both tests.
+    pub plane_false_reject: f64,
+    /// Cross-check the ToF plane's normal against the tag's own (its corners' homography):
+    /// a frame where they disagree beyond their noise has no CRHF pose (`plane_mismatch`).
+    pub tag_normal_check: bool,
+    /// σ of one tag corner coordinate for that check (px); `None` = the fused method's
+    /// learned corner σ (the frame estimator), [`DEFAULT_TAG_CORNER_SIGMA_PX`] standalone.
+    pub tag_corner_sigma_px: Option<f64>,
 }
 
 impl Default for CrhfOptions {
@@ -59,7 +88,53 @@ impl Default for CrhfOptions {
         Self {
             intrinsics: IntrinsicsSource::Calibrated,
             plane_outlier_m: 0.03,
+            range_sigma_m: 0.005,
+            range_quantum_m: 0.001,
+            learn_range_sigma: true,
+            plane_false_reject: 0.01,
+            tag_normal_check: true,
+            tag_corner_sigma_px: None,
         }
+    }
+}
+
+impl CrhfOptions {
+    /// The touch points' noise model these options state.
+    pub fn plane_noise(&self) -> PlaneNoise {
+        PlaneNoise::new(
+            self.range_sigma_m,
+            self.range_quantum_m,
+            self.plane_false_reject,
+        )
+    }
+
+    /// Check values serde cannot: `Err((field, why))` names the offending field.
+    pub fn check(&self) -> Result<(), (String, String)> {
+        for (k, v) in [
+            ("plane_outlier_m", self.plane_outlier_m),
+            ("range_sigma_m", self.range_sigma_m),
+            (
+                "tag_corner_sigma_px",
+                self.tag_corner_sigma_px
+                    .unwrap_or(DEFAULT_TAG_CORNER_SIGMA_PX),
+            ),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err((k.into(), format!("{v} must be positive")));
+            }
+        }
+        let q = self.range_quantum_m;
+        if !(q >= 0.0 && q.is_finite()) {
+            return Err(("range_quantum_m".into(), format!("{q} must be >= 0")));
+        }
+        let a = self.plane_false_reject;
+        if !(a > 0.0 && a < 0.5) {
+            return Err((
+                "plane_false_reject".into(),
+                format!("{a} must be within 0..0.5 (a probability)"),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -159,16 +234,18 @@ pub fn touch_points(rig: &[RigSensor], ranges: &[Option<f64>]) -> Vec<(usize, Ve
         .collect()
 }
 
-/// The deck plane from the ranges: all valid sensors, outliers rejected by residual; `None`
-/// when fewer than three sensors remain or the points disagree with no single one to blame.
+/// The deck plane from the ranges (eq. 36–39): all valid sensors, outliers rejected by residual;
+/// `None` when fewer than three sensors remain or the points disagree beyond `noise` with no
+/// single one to blame.
 pub fn deck_plane(
     rig: &[RigSensor],
     ranges: &[Option<f64>],
     outlier_m: f64,
+    noise: &PlaneNoise,
 ) -> Option<(PlaneFit, Vec<usize>)> {
     let tp = touch_points(rig, ranges);
     let pts: Vec<Vector3<f64>> = tp.iter().map(|(_, p)| *p).collect();
-    let fit = fit_plane_robust(&pts, outlier_m).filter(|f| f.consistent)?;
+    let fit = fit_plane_robust(&pts, outlier_m, noise).filter(|f| f.consistent)?;
     let used = tp
         .iter()
         .zip(&fit.inliers)
@@ -176,6 +253,115 @@ pub fn deck_plane(
         .map(|((i, _), _)| *i)
         .collect();
     Some((fit, used))
+}
+
+/// How well the ToF plane's normal agrees with the tag's own normal (from its corners).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormalCheck {
+    /// Angle between the plane normal and the nearer of the tag's two planar normals (rad).
+    pub angle_rad: f64,
+    /// The noise bound on that angle (rad): exceeded with probability `plane_false_reject`
+    /// when both normals carry only their stated noise.
+    pub bound_rad: f64,
+}
+
+impl NormalCheck {
+    /// Whether the normals agree within the bound.
+    pub fn agrees(&self) -> bool {
+        self.angle_rad <= self.bound_rad
+    }
+}
+
+/// Largest eigenvalue of a symmetric 3×3 matrix.
+fn max_eigen(m: &Matrix3<f64>) -> f64 {
+    m.symmetric_eigenvalues().max()
+}
+
+/// Covariance of the normal of the plane through `points` (camera frame) from range noise
+/// `sigma_m` along z: the fit z = a + b·x + c·y has cov(a, b, c) = σ²(AᵀA)⁻¹ with rows
+/// A = [1, x, y], and n ∝ (−b, −c, 1) (eq. 36–39's plane, perturbed).
+fn plane_normal_cov(points: &[Vector3<f64>], sigma_m: f64) -> Option<Matrix3<f64>> {
+    let mut ata = Matrix3::zeros();
+    for p in points {
+        let a = Vector3::new(1.0, p.x, p.y);
+        ata += a * a.transpose();
+    }
+    let inv = ata.try_inverse()?;
+    let mut c = Matrix3::zeros();
+    c.fixed_view_mut::<2, 2>(0, 0)
+        .copy_from(&inv.fixed_view::<2, 2>(1, 1));
+    Some(c * sigma_m.powi(2))
+}
+
+/// Compare the ToF plane (fit through `points`) with the tag's planar poses from `corners`.
+/// Each candidate's normal covariance comes from a central-difference Jacobian over the eight
+/// corner coordinates (σ `corner_sigma_px` each), the plane's from its fit; the bound on the
+/// angle is √(−2 ln α · (λmax(Σ_plane) + λmax(Σ_tag))), a Rayleigh tail made conservative by
+/// the largest eigenvalues, Σ_tag widened by [`TAG_NORMAL_SIGMA_INFLATION`]. `None` when the
+/// tag gives no planar pose.
+pub fn normal_check(
+    cam: &CameraModel,
+    plane: &DeckPlane,
+    points: &[Vector3<f64>],
+    corners: &[Point2<f64>; 4],
+    tag_size_m: f64,
+    opts: &CrhfOptions,
+) -> Option<NormalCheck> {
+    let normals = |c: &[Point2<f64>; 4]| -> Vec<Vector3<f64>> {
+        tag_pose_candidates(cam, c, tag_size_m)
+            .iter()
+            .map(|p| {
+                let n = p.pose.rotation * Vector3::z();
+                if n.z < 0.0 {
+                    -n
+                } else {
+                    n
+                }
+            })
+            .collect()
+    };
+    let cands = normals(corners);
+    if cands.is_empty() {
+        return None;
+    }
+    let plane_cov = plane_normal_cov(points, opts.plane_noise().sigma_m)?;
+    let k2 = -2.0 * opts.plane_false_reject.ln();
+    let sigma_px = opts
+        .tag_corner_sigma_px
+        .unwrap_or(DEFAULT_TAG_CORNER_SIGMA_PX);
+    // Secant over one σ rather than a tangent: a small tag's normal is nonlinear in its corners.
+    let h = sigma_px.max(1e-3);
+    let mut best: Option<NormalCheck> = None;
+    for n0 in &cands {
+        let mut tag_cov = Matrix3::zeros();
+        for k in 0..8 {
+            let mut dn = Vector3::zeros();
+            for sign in [1.0, -1.0] {
+                let mut c = *corners;
+                c[k / 2][k % 2] += sign * h;
+                // The perturbed candidate nearest this one (the two may swap order).
+                let Some(n) = normals(&c)
+                    .into_iter()
+                    .max_by(|a, b| a.dot(n0).total_cmp(&b.dot(n0)))
+                else {
+                    continue;
+                };
+                dn += sign * n / (2.0 * h);
+            }
+            tag_cov += dn * dn.transpose();
+        }
+        tag_cov *= (TAG_NORMAL_SIGMA_INFLATION * sigma_px).powi(2);
+        let angle = n0.dot(&plane.normal).clamp(-1.0, 1.0).acos();
+        let bound = (k2 * (max_eigen(&plane_cov) + max_eigen(&tag_cov))).sqrt();
+        let c = NormalCheck {
+            angle_rad: angle,
+            bound_rad: bound,
+        };
+        if best.is_none_or(|b| c.angle_rad / c.bound_rad < b.angle_rad / b.bound_rad) {
+            best = Some(c);
+        }
+    }
+    best
 }
 
 /// Back-project the four corners on the plane (eq. 46–53): undistort, ray, intersect.
@@ -202,10 +388,20 @@ pub struct CrhfSolution {
     pub sensors_used: Vec<usize>,
     /// Intrinsics from the touch points, when tables are available.
     pub tof_intrinsics: Option<TofIntrinsics>,
+    /// The plane's normal against the tag's (when checked); disagreement leaves no pose.
+    pub normal_check: Option<NormalCheck>,
+}
+
+impl CrhfSolution {
+    /// Whether the ToF plane and the tag disagree on the deck's normal beyond their noise.
+    pub fn plane_mismatch(&self) -> bool {
+        self.normal_check.is_some_and(|c| !c.agrees())
+    }
 }
 
 /// Solve one frame (eq. 36–62): plane from ranges, corners back-projected on it, Kabsch to the
-/// ideal square of edge `tag_size_m`.
+/// ideal square of edge `tag_size_m`. With `tag_normal_check`, a plane whose normal disagrees
+/// with the tag's own (three sensors always fit exactly; four can hide a twist) gives no pose.
 pub fn solve_frame(
     cam: &CameraModel,
     rig: &[RigSensor],
@@ -215,13 +411,26 @@ pub fn solve_frame(
     tag_size_m: f64,
     opts: &CrhfOptions,
 ) -> CrhfSolution {
-    let plane = deck_plane(rig, ranges, opts.plane_outlier_m);
+    let plane = deck_plane(rig, ranges, opts.plane_outlier_m, &opts.plane_noise());
     let tof_k = tof_intrinsics(rig, ranges, tables, Some(cam));
     let (plane, used) = match plane {
         Some((p, u)) => (Some(p), u),
         None => (None, Vec::new()),
     };
+    let tp: Vec<Vector3<f64>> = touch_points(rig, ranges)
+        .into_iter()
+        .filter(|(i, _)| used.contains(i))
+        .map(|(_, p)| p)
+        .collect();
+    let check = match (&plane, corners) {
+        (Some(pf), Some(c)) if opts.tag_normal_check => {
+            normal_check(cam, &pf.plane, &tp, c, tag_size_m, opts)
+        }
+        _ => None,
+    };
+    let mismatch = check.is_some_and(|c| !c.agrees());
     let pose = match (&plane, corners) {
+        _ if mismatch => None,
         (Some(pf), Some(c)) => {
             let bp_cam = match (opts.intrinsics, tof_k) {
                 (IntrinsicsSource::Tof, Some(k)) => Some(CameraModel {
@@ -245,6 +454,7 @@ pub fn solve_frame(
         plane,
         sensors_used: used,
         tof_intrinsics: tof_k,
+        normal_check: check,
     }
 }
 
@@ -381,6 +591,181 @@ mod tests {
         );
         assert_eq!(s.sensors_used, vec![1, 2, 3, 4]);
         assert!(s.pose.unwrap().rotation.angle_to(&truth.rotation) < 1e-9);
+    }
+
+    /// Seeded standard normal draws (Box–Muller).
+    fn gauss(rng: &mut rand::rngs::StdRng) -> f64 {
+        use rand::Rng;
+        let u: f64 = rng.gen::<f64>().max(1e-300);
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * rng.gen::<f64>()).cos()
+    }
+
+    /// A random deck 1–2.5 m away, tilted ≤ 10°, with x, y offsets of ± 0.2 m.
+    fn random_pose(rng: &mut rand::rngs::StdRng) -> Pose {
+        use rand::Rng;
+        Pose::from_parts(
+            Translation3::new(
+                rng.gen_range(-0.2..0.2),
+                rng.gen_range(-0.2..0.2),
+                rng.gen_range(1.0..2.5),
+            ),
+            from_euler_rpy(
+                rng.gen_range(-0.12..0.12),
+                rng.gen_range(-0.12..0.12),
+                rng.gen_range(-3.0..3.0),
+            ),
+        )
+    }
+
+    /// Monte-Carlo over noisy frames (ranges σ, corners 0.3 px): how often CRHF reports a
+    /// plane mismatch, with sensors `drop` missing and `bad` = (sensor, error m) added.
+    fn mismatch_rate(sigma: f64, drop: &[usize], bad: Option<(usize, f64)>, trials: usize) -> f64 {
+        use rand::SeedableRng;
+        let cam = CameraModel::paper_default();
+        let rig = paper_rig();
+        let opts = CrhfOptions {
+            range_sigma_m: sigma,
+            tag_corner_sigma_px: Some(0.3),
+            ..Default::default()
+        };
+        let mut rng = rand::rngs::StdRng::seed_from_u64(23);
+        let mut n = 0;
+        let mut mism = 0;
+        while n < trials {
+            let truth = random_pose(&mut rng);
+            let mut ranges: Vec<Option<f64>> = exact_ranges(&rig, &truth)
+                .into_iter()
+                .map(|d| d.map(|d| ((d + sigma * gauss(&mut rng)) / 0.001).round() * 0.001))
+                .collect();
+            for &k in drop {
+                ranges[k] = None;
+            }
+            if let Some((k, e)) = bad {
+                ranges[k] = ranges[k].map(|d| d + e);
+            }
+            let mut corners = projected_corners(&cam, &truth, 0.2);
+            for c in corners.iter_mut() {
+                c.x += 0.3 * gauss(&mut rng);
+                c.y += 0.3 * gauss(&mut rng);
+            }
+            let s = solve_frame(&cam, &rig, &[], &ranges, Some(&corners), 0.2, &opts);
+            if s.plane.is_none() {
+                continue;
+            }
+            n += 1;
+            mism += usize::from(s.plane_mismatch());
+            assert_eq!(s.pose.is_none(), s.plane_mismatch());
+        }
+        mism as f64 / n as f64
+    }
+
+    #[test]
+    fn a_three_sensor_plane_agrees_with_the_tag_within_the_stated_rate() {
+        // Range-limited (σ 20 mm), balanced (5 mm) and tag-limited (0.1 mm): ≤ 1 % stated.
+        for sigma in [0.0001, 0.005, 0.02] {
+            let rate = mismatch_rate(sigma, &[1], None, 3_000);
+            assert!(rate <= 0.015, "σ {sigma}: {:.2} % mismatched", 100.0 * rate);
+        }
+        // Four sensors, consistent: the cross-check adds (almost) no rejects either.
+        let rate = mismatch_rate(0.005, &[], None, 2_000);
+        assert!(rate <= 0.015, "four sensors: {:.2} %", 100.0 * rate);
+    }
+
+    #[test]
+    fn a_bad_range_among_three_sensors_is_caught_by_the_tag() {
+        // Three sensors always fit a plane exactly: only the tag can tell a bad one. A 0.2 m tag
+        // at 1–2.5 m knows its normal to several degrees, so at σ 5 mm and corners 0.3 px a
+        // reading 20 cm off is caught nearly always, 10 cm most of the time.
+        let r20 = mismatch_rate(0.005, &[1], Some((0, 0.20)), 1_000);
+        let r10 = mismatch_rate(0.005, &[1], Some((2, -0.10)), 1_000);
+        eprintln!("caught: 20 cm {r20}, 10 cm {r10}");
+        assert!(r20 >= 0.95, "20 cm: caught {:.1} %", 100.0 * r20);
+        assert!(r10 >= 0.7, "10 cm: caught {:.1} %", 100.0 * r10);
+    }
+
+    #[test]
+    fn a_plane_tilted_off_the_tag_is_flagged_even_with_four_sensors() {
+        // Every sensor consistent with one plane, 20° off the tag's (a twisted rig, say): the
+        // plane test cannot see it, the tag can when its corners are sharp (σ 0.2 px); with
+        // 0.5 px corners a 0.2 m tag at 1.2 m knows its normal only to ~10° and lets it pass.
+        let cam = CameraModel::paper_default();
+        let rig = paper_rig();
+        let truth = truth_pose();
+        let wrong = Pose::from_parts(
+            truth.translation,
+            from_euler_rpy(0.08 + 20f64.to_radians(), -0.05, 0.4),
+        );
+        let ranges = exact_ranges(&rig, &wrong);
+        let corners = projected_corners(&cam, &truth, 0.2);
+        let sharp = CrhfOptions {
+            tag_corner_sigma_px: Some(0.2),
+            ..Default::default()
+        };
+        let s = solve_frame(&cam, &rig, &[], &ranges, Some(&corners), 0.2, &sharp);
+        let c = s.normal_check.unwrap();
+        assert!(
+            s.plane.is_some() && s.plane_mismatch() && s.pose.is_none(),
+            "{c:?}"
+        );
+        assert!((c.angle_rad.to_degrees() - 20.0).abs() < 0.5, "{c:?}");
+        let blurred = CrhfOptions {
+            tag_corner_sigma_px: Some(0.5),
+            ..sharp
+        };
+        let s = solve_frame(&cam, &rig, &[], &ranges, Some(&corners), 0.2, &blurred);
+        assert!(
+            !s.plane_mismatch() && s.pose.is_some(),
+            "{:?}",
+            s.normal_check
+        );
+        // Without the check the (wrong) pose comes out whatever the corners.
+        let off = CrhfOptions {
+            tag_normal_check: false,
+            ..sharp
+        };
+        let s = solve_frame(&cam, &rig, &[], &ranges, Some(&corners), 0.2, &off);
+        assert!(s.pose.is_some() && s.normal_check.is_none());
+        // The true plane agrees.
+        let ranges = exact_ranges(&rig, &truth);
+        let s = solve_frame(&cam, &rig, &[], &ranges, Some(&corners), 0.2, &sharp);
+        assert!(s.normal_check.unwrap().angle_rad < 1e-3 && s.pose.is_some());
+    }
+
+    #[test]
+    fn options_are_checked_by_name() {
+        assert_eq!(CrhfOptions::default().check(), Ok(()));
+        for (o, k) in [
+            (
+                CrhfOptions {
+                    range_sigma_m: 0.0,
+                    ..Default::default()
+                },
+                "range_sigma_m",
+            ),
+            (
+                CrhfOptions {
+                    range_quantum_m: f64::NAN,
+                    ..Default::default()
+                },
+                "range_quantum_m",
+            ),
+            (
+                CrhfOptions {
+                    plane_false_reject: 0.7,
+                    ..Default::default()
+                },
+                "plane_false_reject",
+            ),
+            (
+                CrhfOptions {
+                    tag_corner_sigma_px: Some(f64::INFINITY),
+                    ..Default::default()
+                },
+                "tag_corner_sigma_px",
+            ),
+        ] {
+            assert_eq!(o.check().unwrap_err().0, k);
+        }
     }
 
     #[test]

@@ -66,6 +66,26 @@ impl Default for EstimatorOptions {
     }
 }
 
+impl EstimatorOptions {
+    /// Check values serde cannot: `Err((key, why))` with the key's path in this table
+    /// (`crhf.range_sigma_m`, `fused.plane_only_max_xy_m`, …).
+    pub fn check(&self) -> Result<(), (String, String)> {
+        self.crhf
+            .check()
+            .map_err(|(k, m)| (format!("crhf.{k}"), m))?;
+        self.fused
+            .check()
+            .map_err(|(k, m)| (format!("fused.{k}"), m))?;
+        if !(self.range_window_s > 0.0 && self.range_window_s.is_finite()) {
+            return Err((
+                "range_window_s".into(),
+                format!("{} must be positive", self.range_window_s),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// How a method's estimate was made (or why there is none).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -86,6 +106,9 @@ pub enum EstimateMode {
     ImageOnly,
     /// Tag lost: z, roll, pitch from the ToF plane, x, y, yaw predicted (fused; flagged).
     PlaneOnly,
+    /// The ToF plane and the tag disagree on the deck's normal beyond their noise (CRHF;
+    /// invalid): a bad range the plane fit cannot see, e.g. one of only three sensors.
+    PlaneMismatch,
 }
 
 impl EstimateMode {
@@ -100,6 +123,7 @@ impl EstimateMode {
             EstimateMode::Failed => "failed",
             EstimateMode::ImageOnly => "image_only",
             EstimateMode::PlaneOnly => "plane_only",
+            EstimateMode::PlaneMismatch => "plane_mismatch",
         }
     }
 }
@@ -148,6 +172,7 @@ pub struct FrameEstimator {
     detector: Detector,
     tracker: CornerTracker,
     fusion: Fusion,
+    plane_noise: crate::plane::PlaneNoiseLearner,
     /// Calibration.
     pub calib: Calibration,
     /// The tag.
@@ -164,6 +189,7 @@ impl FrameEstimator {
             detector,
             tracker: CornerTracker::new(opts.tracker),
             fusion: Fusion::new(calib.rig.len(), opts.fused),
+            plane_noise: crate::plane::PlaneNoiseLearner::default(),
             calib,
             tag,
             opts,
@@ -200,6 +226,26 @@ impl FrameEstimator {
     ) -> FrameEstimate {
         let cam = self.calib.camera;
         let tracked = self.tracker.step(t_s, det.as_ref().map(|d| &d.corners));
+        // The tag cross-check's corner σ: as configured, else what the fused solve has learned
+        // from its reprojection residuals (floored at 0.1 px).
+        let mut crhf_opts = self.opts.crhf;
+        if crhf_opts.tag_corner_sigma_px.is_none() {
+            crhf_opts.tag_corner_sigma_px = Some(self.fusion.corner_sigma_px().max(0.1));
+        }
+        // The plane test's range σ: as configured, raised to what the four-point plane residuals
+        // of recent frames show (robustly: their median).
+        let tp = crate::crhf::touch_points(&self.calib.rig, ranges);
+        if tp.len() == 4 {
+            let pts: Vec<nalgebra::Vector3<f64>> = tp.iter().map(|(_, p)| *p).collect();
+            if let Some(n) = crate::plane::residual_norm(&pts) {
+                self.plane_noise.push(n);
+            }
+        }
+        if crhf_opts.learn_range_sigma {
+            if let Some(s) = self.plane_noise.sigma_m() {
+                crhf_opts.range_sigma_m = crhf_opts.range_sigma_m.max(s);
+            }
+        }
         let sol = solve_frame(
             &cam,
             &self.calib.rig,
@@ -207,11 +253,12 @@ impl FrameEstimator {
             ranges,
             tracked.as_ref().map(|(c, _)| c),
             self.tag.size_m,
-            &self.opts.crhf,
+            &crhf_opts,
         );
         let n_used = sol.sensors_used.len();
         let crhf_mode = match (&sol.plane, &tracked, &sol.pose) {
             (None, _, _) => EstimateMode::NoPlane,
+            _ if sol.plane_mismatch() => EstimateMode::PlaneMismatch,
             (Some(_), None, _) => EstimateMode::NoTag,
             (Some(_), Some(_), None) => EstimateMode::Failed,
             (Some(_), Some((_, CornerSource::Predicted)), Some(_)) => EstimateMode::Predicted,

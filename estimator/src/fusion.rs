@@ -11,7 +11,9 @@
 //!    `image_only` (no ToF: the image alone, the filter guarding against flips);
 //! 3. tag lost → while the last tag is younger than `occlusion_s` and ≥ 3 ranges exist, the
 //!    filter is updated with the ranges alone: z, roll and pitch measured, x, y, yaw predicted,
-//!    mode `plane_only` (flagged); otherwise the output is invalid (`no_tag`), never stale;
+//!    mode `plane_only` (flagged) while the predicted x/y/yaw σ stay within
+//!    `plane_only_max_xy_m` / `plane_only_max_yaw_deg` (× `plane_only_sigmas`); otherwise the
+//!    output is invalid (`no_tag`), never stale;
 //! 4. the pose filter ([`PoseFilter`]) takes the joint pose and covariance; the output is its
 //!    posterior when `smooth` is on and the update was accepted, else the frame's own solve.
 
@@ -48,6 +50,14 @@ pub struct FusionOptions {
     pub aligned_range_sigma_m: f64,
     /// Longest tag loss bridged by plane-only output (s); then invalid.
     pub occlusion_s: f64,
+    /// A `plane_only` row is valid only while `plane_only_sigmas` × its predicted horizontal
+    /// σ (√(σx² + σy²) of the filter's covariance, growing with the time since the tag) stays
+    /// within this (m).
+    pub plane_only_max_xy_m: f64,
+    /// … and `plane_only_sigmas` × its predicted yaw σ within this (degrees).
+    pub plane_only_max_yaw_deg: f64,
+    /// How many predicted σ must fit in the bounds above.
+    pub plane_only_sigmas: f64,
     /// Output the filter's posterior instead of the frame's own solve.
     pub smooth: bool,
 }
@@ -64,8 +74,38 @@ impl Default for FusionOptions {
             corner_learn_rate: 0.05,
             aligned_range_sigma_m: 0.005,
             occlusion_s: 1.0,
+            plane_only_max_xy_m: 0.02,
+            plane_only_max_yaw_deg: 2.0,
+            plane_only_sigmas: 2.0,
             smooth: true,
         }
+    }
+}
+
+impl FusionOptions {
+    /// Check values serde cannot: `Err((field, why))` names the offending field.
+    pub fn check(&self) -> Result<(), (String, String)> {
+        for (k, v) in [
+            ("occlusion_s", self.occlusion_s),
+            ("plane_only_max_xy_m", self.plane_only_max_xy_m),
+            ("plane_only_max_yaw_deg", self.plane_only_max_yaw_deg),
+            ("plane_only_sigmas", self.plane_only_sigmas),
+            ("aligned_range_sigma_m", self.aligned_range_sigma_m),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err((k.into(), format!("{v} must be positive")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether a pose covariance `[δθ, δt]` (rad², m²) is tight enough in x, y and yaw (camera
+    /// frame) for a `plane_only` row to be valid.
+    pub fn plane_only_within_bounds(&self, cov: &Matrix6<f64>) -> bool {
+        let k = self.plane_only_sigmas;
+        let xy = (cov[(3, 3)] + cov[(4, 4)]).max(0.0).sqrt();
+        let yaw = cov[(2, 2)].max(0.0).sqrt();
+        k * xy <= self.plane_only_max_xy_m && k * yaw <= self.plane_only_max_yaw_deg.to_radians()
     }
 }
 
@@ -319,11 +359,196 @@ impl Fusion {
             return out;
         }
         if self.filter.update_ranges(t_s, obs).used() {
-            out.pose = self.filter.pose();
-            out.covariance = self.filter.covariance();
-            out.mode = FusedMode::PlaneOnly;
-            out.sensors_used = obs.len();
+            // x, y and yaw are predictions: valid only while their predicted σ is within the
+            // stated bounds; the filter keeps following the plane either way.
+            let cov = self.filter.covariance();
+            if cov.is_some_and(|c| self.opts.plane_only_within_bounds(&c)) {
+                out.pose = self.filter.pose();
+                out.covariance = cov;
+                out.mode = FusedMode::PlaneOnly;
+                out.sensors_used = obs.len();
+            }
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::apriltag::{homography_from_corners, TagDetection};
+    use crate::kabsch::tag_square;
+    use crate::plane::DeckPlane;
+    use crate::pose::from_euler_rpy;
+    use nalgebra::{Translation3, Vector3};
+    use rand::{Rng, SeedableRng};
+
+    const TAG: f64 = 0.2;
+
+    fn rig() -> Vec<RigSensor> {
+        let a = 0.137 / 2f64.sqrt();
+        vec![
+            RigSensor::at_xy(a, -a),
+            RigSensor::at_xy(a, a),
+            RigSensor::at_xy(-a, a),
+            RigSensor::at_xy(-a, -a),
+        ]
+    }
+
+    /// A deck swaying sideways (0.15 m, 3 s: at its turning point, 0.66 m/s², at t = 3 s),
+    /// heaving and rolling under a camera 1.5 m up.
+    fn truth(t: f64) -> Pose {
+        let w = std::f64::consts::TAU;
+        Pose::from_parts(
+            Translation3::new(
+                0.15 * (w * t / 3.0).cos(),
+                0.05 * (w * t / 5.0).sin(),
+                1.5 + 0.1 * (w * t / 4.0).sin(),
+            ),
+            from_euler_rpy(
+                0.06 * (w * t / 4.5).sin(),
+                0.04 * (w * t / 3.5).cos(),
+                0.3 + 0.1 * (w * t / 6.0).sin(),
+            ),
+        )
+    }
+
+    fn gauss(rng: &mut rand::rngs::StdRng) -> f64 {
+        let u: f64 = rng.gen::<f64>().max(1e-300);
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * rng.gen::<f64>()).cos()
+    }
+
+    /// Run 0–5 s at 20 Hz with the tag hidden in [3, 4) s, ranges (σ 2 mm) throughout; for each
+    /// frame: time, hidden, the output and its translation error against the truth (m).
+    fn occlusion_run(opts: FusionOptions) -> Vec<(f64, bool, FusedEstimate, Option<f64>)> {
+        let cam = CameraModel::paper_default();
+        let rig = rig();
+        let geo = Geometry {
+            camera: &cam,
+            rig: &rig,
+            tag_size_m: TAG,
+        };
+        let mut f = Fusion::new(rig.len(), opts);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let mut out = Vec::new();
+        for k in 0..100 {
+            let t = k as f64 * 0.05;
+            let p = truth(t);
+            let plane =
+                DeckPlane::from_point_normal(p.translation.vector, p.rotation * Vector3::z())
+                    .unwrap();
+            let ranges: Vec<Option<f64>> = rig
+                .iter()
+                .map(|s| {
+                    plane
+                        .beam_range(&s.position, &s.direction)
+                        .map(|d| d + 0.002 * gauss(&mut rng))
+                })
+                .collect();
+            let hidden = (3.0..4.0).contains(&t);
+            let det = (!hidden).then(|| {
+                let corners = tag_square(TAG).map(|q| {
+                    let mut c = cam
+                        .project(&(p.rotation * q + p.translation.vector))
+                        .unwrap();
+                    c.x += 0.1 * gauss(&mut rng);
+                    c.y += 0.1 * gauss(&mut rng);
+                    c
+                });
+                TagDetection {
+                    id: 0,
+                    hamming: 0,
+                    decision_margin: 50.0,
+                    corners,
+                    center: cam.project(&p.translation.vector).unwrap(),
+                    homography: homography_from_corners(&corners).unwrap(),
+                }
+            });
+            let e = f.step(t, &geo, det.as_ref(), None, &ranges);
+            let err = e
+                .pose
+                .map(|q| (q.translation.vector - p.translation.vector).norm());
+            out.push((t, hidden, e, err));
+        }
+        out
+    }
+
+    #[test]
+    fn plane_only_rows_are_valid_only_while_the_prediction_is_within_bounds() {
+        let opts = FusionOptions {
+            aligned_range_sigma_m: 0.002,
+            ..Default::default()
+        };
+        let rows = occlusion_run(opts);
+        let mut bridged = 0;
+        let mut lapsed = false;
+        for (t, hidden, e, err) in &rows {
+            if let Some(err) = err {
+                assert!(*err <= 0.020, "t {t:.2}: valid row {:.1} mm off", err * 1e3);
+            }
+            if *hidden {
+                if e.pose.is_some() {
+                    assert_eq!(e.mode, FusedMode::PlaneOnly, "t {t:.2}");
+                    assert!(!lapsed, "t {t:.2}: valid again after the bound lapsed");
+                    bridged += 1;
+                } else {
+                    assert_eq!(e.mode, FusedMode::NoTag);
+                    lapsed = true;
+                }
+            } else {
+                assert!(e.pose.is_some(), "t {t:.2}: tag seen, no pose");
+            }
+        }
+        assert!(
+            (1..20).contains(&bridged),
+            "{bridged} of 20 hidden frames bridged"
+        );
+        // The same run with the bound off (the old behaviour): the sway carries the predicted
+        // x far off within the second — what the bound is there to stop.
+        let unbounded = FusionOptions {
+            plane_only_max_xy_m: 10.0,
+            plane_only_max_yaw_deg: 360.0,
+            ..opts
+        };
+        let rows = occlusion_run(unbounded);
+        let valid_hidden = rows.iter().filter(|r| r.1 && r.2.pose.is_some()).count();
+        let worst = rows
+            .iter()
+            .filter(|r| r.1)
+            .filter_map(|r| r.3)
+            .fold(0.0, f64::max);
+        eprintln!(
+            "bounded: {bridged} of 20 hidden frames bridged; unbounded: {valid_hidden}, worst {:.1} mm",
+            worst * 1e3
+        );
+        assert!(valid_hidden >= 19, "{valid_hidden}");
+        assert!(worst > 0.05, "unbounded worst {:.1} mm", worst * 1e3);
+    }
+
+    #[test]
+    fn the_bound_follows_the_covariance() {
+        let o = FusionOptions::default();
+        let mut c = Matrix6::zeros();
+        // 2 σ of √(σx² + σy²) = 2 · 9.9 mm ≤ 20 mm; yaw 0.5°.
+        c[(3, 3)] = 0.007f64.powi(2);
+        c[(4, 4)] = 0.007f64.powi(2);
+        c[(2, 2)] = 0.5f64.to_radians().powi(2);
+        assert!(o.plane_only_within_bounds(&c));
+        c[(4, 4)] = 0.0075f64.powi(2);
+        assert!(!o.plane_only_within_bounds(&c));
+        c[(4, 4)] = 0.0;
+        c[(2, 2)] = 1.01f64.to_radians().powi(2);
+        assert!(!o.plane_only_within_bounds(&c));
+        // z and tilt are measured: they do not count.
+        c[(2, 2)] = 0.0;
+        c[(5, 5)] = 1.0;
+        c[(0, 0)] = 1.0;
+        assert!(o.plane_only_within_bounds(&c));
+        assert_eq!(o.check(), Ok(()));
+        let bad = FusionOptions {
+            plane_only_max_xy_m: -1.0,
+            ..o
+        };
+        assert_eq!(bad.check().unwrap_err().0, "plane_only_max_xy_m");
     }
 }

@@ -117,7 +117,8 @@ fn with_exact_tof_fused_is_within_a_fifth_of_a_millimetre_and_a_tenth_of_a_degre
 #[test]
 fn an_occlusion_is_flagged_never_stale_recovers_within_two_frames_then_times_out() {
     let work = tempfile::tempdir().unwrap();
-    // 1 s without the tag: plane-only throughout (the default bridge time is 1 s).
+    // 1 s without the tag: plane-only while the predicted x, y, yaw are within the stated
+    // bounds (`plane_only_max_xy_m`, `plane_only_max_yaw_deg`), invalid after; never stale.
     let short = Scene {
         name: "occl-1s".into(),
         tamper: Tamper::Occlusion {
@@ -134,8 +135,8 @@ fn an_occlusion_is_flagged_never_stale_recovers_within_two_frames_then_times_out
         "a frame without the tag was not flagged"
     );
     assert!(
-        o.plane_only >= 18,
-        "plane-only on {} of 20 frames",
+        (1..=10).contains(&o.plane_only),
+        "plane-only on {} of 20 frames (the prediction bound allows a few tenths of a second)",
         o.plane_only
     );
     assert!(

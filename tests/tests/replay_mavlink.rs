@@ -255,13 +255,20 @@ fn an_occlusion_past_the_coasting_limit_sends_nothing_and_no_stamp_is_late() {
     assert_eq!(summary.frames, 60);
     let poses = read_poses(&poses_path).unwrap();
     // The estimator did see the occlusion: fused is plane-only (a pose with x, y, yaw
-    // predicted) through it — what the old replay path sent as a nominal target.
+    // predicted) at its start, while the prediction is within its bounds, then invalid — what
+    // the old replay path sent as a nominal target.
     let plane_only = poses
         .iter()
         .filter(|r| r.method == "fused" && r.pose.is_some())
         .filter(|r| r.mode.as_deref() == Some("plane_only"))
         .count();
-    assert!(plane_only >= 10, "{plane_only} plane-only fused frames");
+    assert!(plane_only >= 1, "{plane_only} plane-only fused frames");
+    let stale = poses
+        .iter()
+        .filter(|r| r.method == "fused" && r.valid && hidden_for(r.t_s).is_some())
+        .filter(|r| r.mode.as_deref() != Some("plane_only"))
+        .count();
+    assert_eq!(stale, 0, "valid fused rows without the tag, not flagged");
     let mut sent_frames = Vec::new();
     for line in &got {
         let row = frame_of(line, &poses)
