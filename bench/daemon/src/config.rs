@@ -555,9 +555,9 @@ impl DaemonConfig {
                 return Err(bad(file, "duration_s", "must be positive"));
             }
         }
-        if !(self.estimator.range_window_s > 0.0 && self.estimator.range_window_s.is_finite()) {
-            return Err(bad(file, "estimator.range_window_s", "must be positive"));
-        }
+        self.estimator
+            .check()
+            .map_err(|(k, m)| bad(file, &format!("estimator.{k}"), m))?;
         Ok(())
     }
 }
@@ -652,6 +652,28 @@ dir = "runs/x"
         assert_eq!(e.field.as_deref(), Some("camera.address"));
         let e = load(&GOOD.replace("udpout:127.0.0.1:14550", "carrier-pigeon")).unwrap_err();
         assert_eq!(e.field.as_deref(), Some("mavlink.address"));
+        // Estimator options serde cannot check (docs/fusion.md): named with their table path.
+        for (table, kv, key) in [
+            (
+                "estimator.crhf",
+                "range_sigma_m = 0.0",
+                "estimator.crhf.range_sigma_m",
+            ),
+            (
+                "estimator.crhf",
+                "plane_false_reject = 1.5",
+                "estimator.crhf.plane_false_reject",
+            ),
+            (
+                "estimator.fused",
+                "plane_only_max_xy_m = -0.02",
+                "estimator.fused.plane_only_max_xy_m",
+            ),
+        ] {
+            let e = load(&format!("{GOOD}\n[{table}]\n{kv}\n")).unwrap_err();
+            assert_eq!(e.field.as_deref(), Some(key), "{e}");
+        }
+        assert!(load(&format!("{GOOD}\n[estimator.crhf]\nrange_sigma_m = 0.02\n")).is_ok());
     }
 
     /// The 1-based line of `text` that contains `needle`.

@@ -102,7 +102,12 @@ pub fn setup(
     }
     let tag = tag_spec(&run.meta, cf.as_ref(), &run.path.join("run.toml"))?;
     let opts: EstimatorOptions = match options {
-        Some(p) => read_toml(p)?,
+        Some(p) => {
+            let o: EstimatorOptions = read_toml(p)?;
+            o.check()
+                .map_err(|(k, m)| anyhow::anyhow!("{}: {k}: {m}", p.display()))?;
+            o
+        }
         None => EstimatorOptions::default(),
     };
     Ok(ReplaySetup {
