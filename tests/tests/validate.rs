@@ -54,13 +54,15 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
     );
     let good_x_mm = crhf.mae_t[0] * 1000.0;
 
-    // 2. Sensor 1's u table shifted by +3 px: CRHF's touch-point intrinsics (eq. 40–45) fit
-    //    u = fx·x/z + cx over four sensors at ±x, so cx moves by 3/4 px and the tag's x by
-    //    (3/4)/fx·z. Independent of the estimator: predicted from the geometry alone.
+    // 2. Sensor 1's u table shifted by +20 px. The tables fix where each beam runs
+    //    (estimator::beam), so this table says sensor 1's beam is tilted by 20/fx rad (2.5°) in
+    //    x: its touch point lies 20/fx·z ≈ 52 mm off the real one at 1.2 m, which a deck tilting
+    //    ±5° turns into millimetres of range on one corner of the plane — the deck's tilt
+    //    (roll, pitch) fails, its position does not.
     let mut bad = CalibFile::load(&good_path).unwrap();
     let t = bad.tof.iter_mut().find(|t| t.sensor == 1).unwrap();
     for u in &mut t.u_px {
-        *u += 3.0;
+        *u += 20.0;
     }
     let bad_path = tmp.path().join("calib-shifted.toml");
     bad.save(&bad_path).unwrap();
@@ -74,28 +76,19 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
         .into_iter()
         .filter(|f| f != "coverage")
         .collect();
-    assert_eq!(
-        axes,
-        vec!["x".to_string()],
-        "{}",
-        std::fs::read_to_string(o.run_dir.join(VALIDATE_TXT)).unwrap()
-    );
-    let x = o
-        .accuracy
-        .iter()
-        .find(|a| a.method == "crhf")
-        .unwrap()
-        .mae_t[0]
-        * 1000.0;
-    let fx = good.camera_model().fx;
-    let height_m = 1.2;
-    let predicted = 0.75 / fx * height_m * 1000.0;
-    assert!(
-        (x - predicted).abs() < 0.4 + good_x_mm,
-        "x MAE {x:.3} mm, predicted {predicted:.3} mm from the shift"
-    );
     let text = std::fs::read_to_string(o.run_dir.join(VALIDATE_TXT)).unwrap();
-    assert!(text.contains("FAIL: x"), "{text}");
+    assert!(
+        !axes.is_empty() && axes.iter().all(|a| a == "roll" || a == "pitch"),
+        "{axes:?}\n{text}"
+    );
+    let crhf = o.accuracy.iter().find(|a| a.method == "crhf").unwrap();
+    assert!(
+        crhf.mae_t[0] * 1000.0 < 0.5 + good_x_mm,
+        "x MAE {:.3} mm",
+        crhf.mae_t[0] * 1000.0
+    );
+    assert!(text.contains(&format!("FAIL: {}", axes[0])), "{text}");
+    let first_axis = axes[0].clone();
 
     // 3. `crhf validate` itself: FAIL is an error naming the axis, with exit code 3.
     let e = validate::run(ValidateArgs {
@@ -107,7 +100,10 @@ fn validate_passes_a_good_calibration_and_names_the_axis_of_a_shifted_table() {
         crhf_cli::exit_code_for(&e),
         crhf_platform::error::VALIDATION_FAILED
     );
-    assert!(format!("{e:#}").contains("on x"), "{e:#}");
+    assert!(
+        format!("{e:#}").contains(&format!("on {first_axis}")),
+        "{e:#}"
+    );
 
     // 4. The run directory must be new: nothing recorded over an old run.
     let e = validate::validate(&args(&good_path, &tmp.path().join("good"))).unwrap_err();

@@ -35,7 +35,7 @@ fn run_notifies_ready_and_pings_the_watchdog_only_while_the_camera_delivers() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    // The flight fixture with its third frame 1.4 s late.
+    // The flight fixture with its third frame 1.4 s late (and four more after it).
     let run = d.path().join("flight");
     std::fs::create_dir_all(run.join("frames")).unwrap();
     for f in ["run.toml", "ranges.csv", "truth.csv"] {
@@ -47,11 +47,13 @@ fn run_notifies_ready_and_pings_the_watchdog_only_while_the_camera_delivers() {
     }
     let frames = std::fs::read_to_string(fixtures.join("flight/frames.csv")).unwrap();
     assert!(frames.contains("\n2,0.100000,"), "{frames}");
-    std::fs::write(
-        run.join("frames.csv"),
-        frames.replace("\n2,0.100000,", "\n2,1.500000,"),
-    )
-    .unwrap();
+    // Frames keep coming for 0.2 s after the hole, so the watchdog has a period to ping in
+    // before the recording ends (it ended on the late frame: a race with the ping).
+    let mut late = frames.replace("\n2,0.100000,", "\n2,1.500000,");
+    for (k, t) in [(3, 1.55), (4, 1.60), (5, 1.65), (6, 1.70)] {
+        late.push_str(&format!("{k},{t:.6},frames/000002.png\n"));
+    }
+    std::fs::write(run.join("frames.csv"), late).unwrap();
     std::fs::write(
         d.path().join("bench.toml"),
         "calib = \"calib.toml\"\n[camera]\naddress = \"replay:flight\"\nwidth = 512\nheight = 512\n\

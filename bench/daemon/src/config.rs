@@ -54,6 +54,10 @@ pub struct DaemonConfig {
     /// `[foxglove]`: the live view (`crate::live_view`).
     #[serde(default)]
     pub foxglove: Option<FoxgloveConfig>,
+    /// The ToF latency (docs/daemon.md, "ToF latency"): `"log"` (estimate and report, the
+    /// default), `"apply"` (take a significant estimate off the stamps) or milliseconds (fixed).
+    #[serde(default)]
+    pub tof_latency: crate::pipeline::TofLatencyMode,
 }
 
 /// `[foxglove]`: serve the live view over the Foxglove WebSocket protocol.
@@ -80,6 +84,7 @@ pub const DAEMON_KEYS: &[&str] = &[
     "sim",
     "gate",
     "foxglove",
+    "tof_latency",
 ];
 
 /// `[sim]`: the mocked bench of `crhf sim` (renderer camera, PTY ToF ×4, PTY Stewart controller).

@@ -322,6 +322,7 @@ pub async fn run_config(
         on_status: None,
         gate: cfg.gate,
         live_view: cfg.foxglove.as_ref().map(|f| f.listen.clone()),
+        tof_latency: cfg.tof_latency,
     };
     // Under systemd (Type=notify): READY=1 now, WATCHDOG=1 from the camera watch's health.
     let _notify = notify::NotifySession::from_env(&status);

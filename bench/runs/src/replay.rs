@@ -104,8 +104,13 @@ pub fn setup(
     let opts: EstimatorOptions = match options {
         Some(p) => {
             let o: EstimatorOptions = read_toml(p)?;
-            o.check()
-                .map_err(|(k, m)| anyhow::anyhow!("{}: {k}: {m}", p.display()))?;
+            o.check().map_err(|(k, m)| RunDirError {
+                kind: crhf_platform::ErrorKind::BadInput,
+                file: p.to_path_buf(),
+                line: None,
+                field: Some(k.to_string()),
+                msg: m.to_string(),
+            })?;
             o
         }
         None => EstimatorOptions::default(),

@@ -223,6 +223,8 @@ pub async fn record_tof_calibration_live(
         on_status: None,
         gate: Default::default(),
         live_view: None,
+        // A calibration run has no tag to estimate it from.
+        tof_latency: crate::pipeline::TofLatencyMode::Log,
     };
     pipeline::run(
         Devices {
@@ -369,6 +371,12 @@ pub async fn live_bench(
         on_status: None,
         gate: Default::default(),
         live_view: args.foxglove.clone(),
+        // The realistic bench's ToF mocks answer late: the daemon estimates and applies it.
+        tof_latency: if args.scene.realistic() {
+            crate::pipeline::TofLatencyMode::Apply
+        } else {
+            crate::pipeline::TofLatencyMode::Log
+        },
     };
     Ok(LiveBench {
         devices: Devices {

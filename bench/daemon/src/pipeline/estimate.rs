@@ -30,6 +30,7 @@ pub(super) struct EstimatorSetup {
     pub(super) calib: Calibration,
     pub(super) tag: TagSpec,
     pub(super) opts: EstimatorOptions,
+    pub(super) tof_latency: super::latency::TofLatencyMode,
 }
 
 /// Start the detect and estimate stages: frames from `latest` until it closes, estimates to the
@@ -58,12 +59,18 @@ fn estimator_thread(
     rec: RecordTx,
     out: mpsc::Sender<Estimated>,
 ) -> anyhow::Result<()> {
-    let EstimatorSetup { calib, tag, opts } = setup;
+    let EstimatorSetup {
+        calib,
+        tag,
+        opts,
+        tof_latency,
+    } = setup;
     let (family, det_opts, tag_id) = (tag.family.clone(), opts.detector, tag.id);
     let tag_size_m = tag.size_m;
     let mut est = FrameEstimator::new(calib, tag, opts)?;
     let mut size_check = crate::tag_check::TagSize::new(est.calib.camera, tag_size_m);
-    let mut latency = super::latency::LatencyTracker::new(est.calib.rig.clone());
+    let mut latency =
+        super::latency::LatencyTracker::new(est.calib.rig.clone(), tof_latency, &align);
     let lens = est.calib.camera;
     // Detection runs on its own thread, overlapping the wait for a frame's ranges and the
     // previous frame's solve; the estimator stays strictly in frame order.

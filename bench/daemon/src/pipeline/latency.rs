@@ -14,6 +14,43 @@ use crhf_estimator::time_offset::{beam_range, estimate_lag, LagChannel, LagEstim
 use std::collections::VecDeque;
 use std::sync::mpsc;
 
+/// What the daemon does about the ToF latency (bench.toml `tof_latency`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum TofLatencyMode {
+    /// Estimate it and say so (log, report); take nothing off the stamps. The default: an
+    /// estimate applied wrongly would move every range.
+    #[default]
+    Log,
+    /// Estimate it and take a significant estimate off every later stamp.
+    Apply,
+    /// Take this latency (s) off every stamp; the estimate is still made and logged.
+    Fixed(f64),
+}
+
+impl<'de> serde::Deserialize<'de> for TofLatencyMode {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(serde::Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Word(String),
+            Ms(f64),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Word(w) if w == "log" => Ok(Self::Log),
+            Raw::Word(w) if w == "apply" => Ok(Self::Apply),
+            Raw::Word(w) => Err(serde::de::Error::custom(format!(
+                "{w:?}: expected \"log\", \"apply\" or a latency in milliseconds"
+            ))),
+            Raw::Ms(ms) if ms.is_finite() && (0.0..=500.0).contains(&ms) => {
+                Ok(Self::Fixed(ms / 1000.0))
+            }
+            Raw::Ms(ms) => Err(serde::de::Error::custom(format!(
+                "{ms} ms: a ToF latency is 0 to 500 ms"
+            ))),
+        }
+    }
+}
+
 /// Seconds of history an estimate looks at.
 pub(super) const WINDOW_S: f64 = 30.0;
 /// Seconds between estimates (of frame time).
@@ -33,13 +70,22 @@ pub(super) struct LatencyTracker {
     results: mpsc::Receiver<Option<LagEstimate>>,
     /// The latency taken off the stamps now (s).
     pub(super) applied_s: f64,
+    mode: TofLatencyMode,
     /// The last estimate made.
     pub(super) last: Option<LagEstimate>,
+    /// The estimate last logged without applying it.
+    last_said: Option<f64>,
 }
 
 impl LatencyTracker {
-    /// A tracker for `rig`'s beams (the calibrated rig the estimator uses).
-    pub(super) fn new(rig: Vec<RigSensor>) -> Self {
+    /// A tracker for `rig`'s beams (the calibrated rig the estimator uses), doing what `mode`
+    /// says with its estimates; a fixed latency is applied to `align` at once.
+    pub(super) fn new(rig: Vec<RigSensor>, mode: TofLatencyMode, align: &SharedAlign) -> Self {
+        let applied_s = match mode {
+            TofLatencyMode::Fixed(s) => s,
+            _ => 0.0,
+        };
+        lock(align).shift_s = applied_s;
         let (jtx, jrx) = mpsc::channel::<Vec<LagChannel>>();
         let (rtx, rrx) = mpsc::channel();
         // The search costs milliseconds: off the estimator's thread, which must not stall.
@@ -59,8 +105,10 @@ impl LatencyTracker {
             busy: false,
             jobs: Some(jtx),
             results: rrx,
-            applied_s: 0.0,
+            applied_s,
+            mode,
             last: None,
+            last_said: None,
         }
     }
 
@@ -94,7 +142,25 @@ impl LatencyTracker {
                 self.last = Some(est);
                 let significant = est.lag_s.abs() >= SIGMAS * est.std_error_s;
                 let target = if significant { est.lag_s } else { 0.0 };
-                if (target - self.applied_s).abs() >= MIN_CHANGE_S {
+                if self.mode != TofLatencyMode::Apply {
+                    if self
+                        .last_said
+                        .is_none_or(|l| (l - est.lag_s).abs() >= MIN_CHANGE_S)
+                    {
+                        self.last_said = Some(est.lag_s);
+                        said = Some(format!(
+                            "ToF latency estimated {:.1} ms (± {:.1} ms, {} samples), not applied (tof_latency = {}; applied {:.1} ms)",
+                            est.lag_s * 1e3,
+                            est.std_error_s * 1e3,
+                            est.samples,
+                            match self.mode {
+                                TofLatencyMode::Fixed(_) => "a fixed value",
+                                _ => "\"log\"",
+                            },
+                            self.applied_s * 1e3
+                        ));
+                    }
+                } else if (target - self.applied_s).abs() >= MIN_CHANGE_S {
                     self.applied_s = target;
                     lock(align).shift_s = target;
                     said = Some(format!(
@@ -125,5 +191,32 @@ impl LatencyTracker {
             }
         }
         said
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TofLatencyMode;
+
+    #[derive(serde::Deserialize)]
+    struct Cfg {
+        tof_latency: TofLatencyMode,
+    }
+
+    fn parse(v: &str) -> Result<TofLatencyMode, String> {
+        toml::from_str::<Cfg>(&format!("tof_latency = {v}"))
+            .map(|c| c.tof_latency)
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn tof_latency_is_log_apply_or_milliseconds() {
+        assert_eq!(parse("\"log\""), Ok(TofLatencyMode::Log));
+        assert_eq!(parse("\"apply\""), Ok(TofLatencyMode::Apply));
+        assert_eq!(parse("20"), Ok(TofLatencyMode::Fixed(0.020)));
+        assert_eq!(parse("12.5"), Ok(TofLatencyMode::Fixed(0.0125)));
+        assert!(parse("\"auto\"").unwrap_err().contains("expected"));
+        assert!(parse("-3").unwrap_err().contains("0 to 500 ms"));
+        assert!(parse("nan").is_err());
     }
 }

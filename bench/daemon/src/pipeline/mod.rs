@@ -21,6 +21,7 @@ mod capture;
 mod detect;
 mod estimate;
 mod latency;
+pub use latency::TofLatencyMode;
 mod platform;
 mod record;
 mod send;
@@ -105,6 +106,8 @@ pub struct PipelineConfig {
     pub gate: crate::gate::ResidualLimits,
     /// Serve the live view (Foxglove WebSocket) on this `host:port` (`crate::live_view`).
     pub live_view: Option<String>,
+    /// The ToF latency: estimated and logged, applied, or fixed (bench.toml `tof_latency`).
+    pub tof_latency: TofLatencyMode,
 }
 
 /// What a run did.
@@ -234,6 +237,7 @@ pub async fn run<P: Platform + 'static>(
             calib: cfg.calib.clone(),
             tag: cfg.tag.clone(),
             opts: cfg.opts,
+            tof_latency: cfg.tof_latency,
         },
         latest.clone(),
         align,
