@@ -85,8 +85,7 @@ fn the_realistic_bench_is_calibrated_and_flown_within_the_bar() {
         );
     }
 
-    // The latency, estimated by the daemon while flying (the last estimate over 30 s of a gentle
-    // profile; `crhf replay` of a heaving deck holds it within 3 ms in tests/tof_latency.rs).
+    // The latency, estimated by the daemon while flying (the last estimate, over 30 s).
     let r = o.daemon.as_ref().unwrap();
     let (est, se, applied) = r
         .tof_latency_s

@@ -25,6 +25,9 @@ pub fn tag_in_camera(camera_from_home: &Pose, platform: &Pose6) -> Pose {
     camera_from_home * platform.isometry() * Pose::from_parts(Translation3::identity(), flip)
 }
 
+/// How far past the newest platform report [`PlatformTrack::at`] carries the motion on (s).
+pub const EXTRAPOLATE_S: f64 = 0.02;
+
 /// Recent actual platform poses (mock time, pose), interpolated at any time.
 #[derive(Debug, Default)]
 pub struct PlatformTrack {
@@ -44,14 +47,24 @@ impl PlatformTrack {
         }
     }
 
-    /// The pose at `t_s`: linear between the reports around it, held outside them.
+    /// The pose at `t_s`: linear between the reports around it; past the newest, carried on at
+    /// the last two reports' rate for up to [`EXTRAPOLATE_S`] (the reports come every 10 ms: a
+    /// frame or a reading asked for "now" would otherwise show the platform up to a report
+    /// period ago — a lag the camera and the ToF mocks need not share); held beyond that and
+    /// before the first.
     pub fn at(&self, t_s: f64) -> Pose6 {
         let h = self.hist.lock().unwrap_or_else(|p| p.into_inner());
         let i = h.partition_point(|r| r.0 <= t_s);
+        let n = h.len();
         let a = match (i.checked_sub(1).and_then(|k| h.get(k)), h.get(i)) {
             (Some(a), Some(b)) if b.0 > a.0 => {
                 let f = (t_s - a.0) / (b.0 - a.0);
                 std::array::from_fn(|k| a.1[k] + f * (b.1[k] - a.1[k]))
+            }
+            (Some(b), None) if n >= 2 && b.0 > h[n - 2].0 => {
+                let a = &h[n - 2];
+                let f = (t_s - b.0).min(EXTRAPOLATE_S) / (b.0 - a.0);
+                std::array::from_fn(|k| b.1[k] + f * (b.1[k] - a.1[k]))
             }
             (Some(a), _) => a.1,
             (None, Some(b)) => b.1,
@@ -136,14 +149,16 @@ mod tests {
     }
 
     #[test]
-    fn track_interpolates_and_holds() {
+    fn track_interpolates_extrapolates_briefly_and_holds() {
         let t = PlatformTrack::default();
         assert_eq!(t.at(0.0).to_array(), [0.0; 6]);
         t.push(1.0, [0.0, 0.0, 0.01, 0.0, 0.0, 0.0]);
         t.push(2.0, [0.0, 0.0, 0.03, 0.0, 0.0, 0.0]);
         assert!((t.at(1.5).z - 0.02).abs() < 1e-12);
         assert!((t.at(0.5).z - 0.01).abs() < 1e-12);
-        assert!((t.at(3.0).z - 0.03).abs() < 1e-12);
+        // Past the newest report: carried on at its rate for EXTRAPOLATE_S, then held.
+        assert!((t.at(2.01).z - (0.03 + 0.02 * 0.01)).abs() < 1e-12);
+        assert!((t.at(3.0).z - (0.03 + 0.02 * EXTRAPOLATE_S)).abs() < 1e-12);
         t.push(1.5, [0.0; 6]); // out of order: ignored
         assert!((t.at(1.5).z - 0.02).abs() < 1e-12);
     }

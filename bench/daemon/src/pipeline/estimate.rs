@@ -93,12 +93,18 @@ fn estimator_thread(
             }
             let t1 = Instant::now();
             let t0 = t1.checked_sub(det_time).unwrap_or(t1);
+            // The camera-only plane of this frame, for the latency estimate (as `crhf replay`
+            // makes it: the library's pose of the raw detection, no tracker in between).
+            let atda = det.as_ref().and_then(|d| {
+                crhf_estimator::apriltag::atda_pose(d, &est.calib.camera, tag_size_m)
+                    .map(|p| p.pose)
+            });
             let e = est.process_detection(t, det, &ranges);
             let solve = t1.elapsed();
             if let Some(w) = size_check.observe(&e) {
                 tracing::warn!("{w}");
             }
-            if let Some(m) = latency.observe(t, &e, &align) {
+            if let Some(m) = latency.observe(t, atda.as_ref(), &align) {
                 tracing::info!("{m}");
             }
             if let Some(l) = latency.last {

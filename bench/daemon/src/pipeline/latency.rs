@@ -9,7 +9,6 @@
 use super::align::SharedAlign;
 use super::stats::lock;
 use crhf_estimator::crhf::RigSensor;
-use crhf_estimator::frame::FrameEstimate;
 use crhf_estimator::time_offset::{beam_range, estimate_lag, LagChannel, LagEstimate, LagOptions};
 use std::collections::VecDeque;
 use std::sync::mpsc;
@@ -112,21 +111,19 @@ impl LatencyTracker {
         }
     }
 
-    /// Frame `e` at capture time `t_s`: remember its predicted ranges; collect a finished
-    /// estimate (applying it to `align` when significant) and start the next when due. Returns
-    /// what to log when the applied latency changed.
+    /// The frame captured at `t_s`, with its camera-only tag pose `atda` (the library's pose of
+    /// the raw detection): remember the ranges it predicts; collect a finished estimate (applying
+    /// it to `align` when the mode says so) and start the next when due. Returns what to log.
     pub(super) fn observe(
         &mut self,
         t_s: f64,
-        e: &FrameEstimate,
+        atda: Option<&crhf_estimator::Pose>,
         align: &SharedAlign,
     ) -> Option<String> {
-        if e.atda.valid() {
-            if let Some(p) = e.atda.pose {
-                for (q, s) in self.reference.iter_mut().zip(&self.rig) {
-                    if let Some(r) = beam_range(&p, &s.position, &s.direction) {
-                        q.push_back((t_s, r));
-                    }
+        if let Some(p) = atda {
+            for (q, s) in self.reference.iter_mut().zip(&self.rig) {
+                if let Some(r) = beam_range(p, &s.position, &s.direction) {
+                    q.push_back((t_s, r));
                 }
             }
         }
