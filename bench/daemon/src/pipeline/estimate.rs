@@ -93,13 +93,11 @@ fn estimator_thread(
             }
             let t1 = Instant::now();
             let t0 = t1.checked_sub(det_time).unwrap_or(t1);
-            // The camera-only plane of this frame, for the latency estimate (as `crhf replay`
-            // makes it: the library's pose of the raw detection, no tracker in between).
-            let atda = det.as_ref().and_then(|d| {
-                crhf_estimator::apriltag::atda_pose(d, &est.calib.camera, tag_size_m)
-                    .map(|p| p.pose)
-            });
             let e = est.process_detection(t, det, &ranges);
+            // The camera-only plane of this frame, for the latency estimate, as `crhf replay`
+            // makes it: ATDA is the library's pose of the raw detection with the calibrated
+            // camera (no tracker, no ToF intrinsics in between).
+            let atda = e.atda.pose.filter(|_| e.atda.valid());
             let solve = t1.elapsed();
             if let Some(w) = size_check.observe(&e) {
                 tracing::warn!("{w}");
