@@ -37,20 +37,7 @@ fn a_causal_flight_replays_bit_for_bit() {
         .unwrap()
         .save(&calib)
         .unwrap();
-    let bench = MockBenchArgs {
-        profile: None,
-        duration: Some(4.0),
-        height: 1.2,
-        mavlink: None,
-        autopilot: "ardupilot".into(),
-        realtime: true,
-        frames_every: 1,
-        kill_tof: vec![],
-        kill_stewart: None,
-        status_every: 0.0,
-        scene,
-        foxglove: None,
-    };
+    let bench = MockBenchArgs::flight(scene, 4.0);
     let rt = crhf_daemon::runtime().unwrap();
     for mode in [DetectorMode::Roi, DetectorMode::Full] {
         let mut opts = EstimatorOptions {

@@ -18,25 +18,15 @@ fn args(out: &Path, duration: f64) -> SimArgs {
         offline: false,
         force: false,
         live_cal: Default::default(),
-        bench: MockBenchArgs {
-            profile: None,
-            duration: Some(duration),
-            height: 1.2,
-            mavlink: None,
-            autopilot: "ardupilot".into(),
-            realtime: true,
-            frames_every: 1,
-            kill_tof: vec![],
-            kill_stewart: None,
-            status_every: 0.0,
-            // The exact model: this test holds the daemon's machinery (recording, replay bit for
-            // bit, faults); tests/realistic_bench.rs flies the realistic one.
-            scene: SceneArgs {
+        // The exact model: this test holds the daemon's machinery (recording, replay bit for
+        // bit, faults); tests/realistic_bench.rs flies the realistic one.
+        bench: MockBenchArgs::flight(
+            SceneArgs {
                 bench: Some("ideal".into()),
                 ..SceneArgs::default()
             },
-            foxglove: None,
-        },
+            duration,
+        ),
     }
 }
 

@@ -41,18 +41,8 @@ fn a_websocket_client_gets_the_recorded_poses_and_rate_bounded_images_live() {
         .port();
     let duration = 4.0;
     let bench = MockBenchArgs {
-        profile: None,
-        duration: Some(duration),
-        height: 1.2,
-        mavlink: None,
-        autopilot: "ardupilot".into(),
-        realtime: true,
-        frames_every: 1,
-        kill_tof: vec![],
-        kill_stewart: None,
-        status_every: 0.0,
-        scene,
         foxglove: Some(format!("127.0.0.1:{port}")),
+        ..MockBenchArgs::flight(scene, duration)
     };
     // The client waits for the server and reads until it closes (the run's end).
     let mut peer = PythonPeer::spawn(

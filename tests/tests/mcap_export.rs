@@ -227,20 +227,7 @@ fn a_daemon_recording_writes_its_mcap_at_close() {
         .unwrap()
         .save(&calib)
         .unwrap();
-    let bench = crhf_daemon::mock_bench::MockBenchArgs {
-        profile: None,
-        duration: Some(2.0),
-        height: 1.2,
-        mavlink: None,
-        autopilot: "ardupilot".into(),
-        realtime: true,
-        frames_every: 1,
-        kill_tof: vec![],
-        kill_stewart: None,
-        status_every: 0.0,
-        scene,
-        foxglove: None,
-    };
+    let bench = crhf_daemon::mock_bench::MockBenchArgs::flight(scene, 2.0);
     let run = dir.path().join("flight");
     let rt = crhf_daemon::runtime().unwrap();
     let (r, _) = rt

@@ -21,18 +21,8 @@ fn the_realistic_bench_is_calibrated_and_flown_within_the_bar() {
         force: false,
         live_cal: Default::default(),
         bench: MockBenchArgs {
-            profile: None,
-            duration: Some(40.0),
-            height: 1.2,
-            mavlink: None,
-            autopilot: "ardupilot".into(),
-            realtime: true,
             frames_every: 0,
-            kill_tof: vec![],
-            kill_stewart: None,
-            status_every: 0.0,
-            scene: scene.clone(),
-            foxglove: None,
+            ..MockBenchArgs::flight(scene.clone(), 40.0)
         },
     };
     let o = simulate(&a).unwrap();

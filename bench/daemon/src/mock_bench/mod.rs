@@ -80,6 +80,28 @@ pub struct MockBenchArgs {
     pub foxglove: Option<String>,
 }
 
+impl MockBenchArgs {
+    /// The defaults of `crhf sim` flying `scene` for `duration_s` seconds: the built-in profile,
+    /// camera 1.2 m above home, the loopback MAVLink peer (ArduPilot profile), every frame
+    /// recorded, no fault drill, no status lines, no live view.
+    pub fn flight(scene: SceneArgs, duration_s: f64) -> Self {
+        MockBenchArgs {
+            profile: None,
+            duration: Some(duration_s),
+            height: 1.2,
+            mavlink: None,
+            autopilot: "ardupilot".into(),
+            realtime: true,
+            frames_every: 1,
+            kill_tof: vec![],
+            kill_stewart: None,
+            status_every: 0.0,
+            scene,
+            foxglove: None,
+        }
+    }
+}
+
 fn parse_at(s: &str) -> Result<(u8, f64), String> {
     let (a, b) = s.split_once('@').ok_or("expected S@T, e.g. 2@3.5")?;
     let sensor: u8 = a

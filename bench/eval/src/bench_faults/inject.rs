@@ -47,24 +47,18 @@ pub fn prepare_calibration(dir: &Path, seed: u64) -> anyhow::Result<PathBuf> {
 /// The mocked bench's arguments for a row: its duration and autopilot profile, real time.
 fn sim_args(seed: u64, row: &FaultRow) -> MockBenchArgs {
     MockBenchArgs {
-        profile: None,
-        duration: Some(row.duration_s()),
-        height: 1.2,
-        mavlink: None,
         autopilot: match row.peer {
             Peer::Loopback => "ardupilot".into(),
             Peer::Autopilot(_, profile) => profile.into(),
         },
-        realtime: true,
         frames_every: 0,
-        kill_tof: vec![],
-        kill_stewart: None,
-        status_every: 0.0,
-        scene: SceneArgs {
-            seed,
-            ..SceneArgs::default()
-        },
-        foxglove: None,
+        ..MockBenchArgs::flight(
+            SceneArgs {
+                seed,
+                ..SceneArgs::default()
+            },
+            row.duration_s(),
+        )
     }
 }
 
