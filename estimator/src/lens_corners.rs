@@ -1,12 +1,13 @@
-//! Tag corners under lens distortion (docs/fusion.md, "Corners through a distorting lens"). The
-//! AprilTag library fits straight lines to a tag's border edges in the image as captured; through
-//! a wide-angle lens those edges are curved, so off the optical axis the fitted corners are biased
-//! by tenths of a pixel — and the tag's apparent size, which fixes ATDA's depth, with them. Here
-//! each border edge is measured again at points along it (the steepest luma step across the
-//! edge, to a fraction of a pixel), the points are undistorted, a straight line is fitted to each
-//! edge where straight lines are straight (the pinhole image), and the corners are the
-//! intersections, distorted back to the image. The detection's corners (eq. 46–53 back-project
-//! them) then agree with the lens model the rest of the estimator uses.
+//! Tag corners measured again through the lens (docs/fusion.md, "Corners measured again,
+//! through the lens"). The AprilTag library fits straight lines to a tag's border edges in the
+//! image as captured; through a wide-angle lens those edges are curved, so off the optical axis
+//! the fitted corners are biased by tenths of a pixel — and the tag's apparent size, which fixes
+//! ATDA's depth, with them (a smaller bias remains without distortion). Here each border edge is
+//! measured again at points along it (where the luma profile across it crosses half-way between
+//! its dark and light levels, to a fraction of a pixel), the points are undistorted, a straight
+//! line is fitted to each edge where straight lines are straight (the pinhole image), and the
+//! corners are the intersections, distorted back to the image. The detection's corners
+//! (eq. 46–53 back-project them) then agree with the lens model the rest of the estimator uses.
 
 use crate::apriltag::{homography_from_corners, TagDetection};
 use crate::camera::CameraModel;
@@ -109,9 +110,9 @@ fn distort_pixel(cam: &CameraModel, p: Point2<f64>) -> Point2<f64> {
     cam.normalized_to_pixel(cam.distort_normalized(n))
 }
 
-/// `det` with its corners measured again through `cam`'s distortion (module docs); `det` as it
-/// is when the lens has none, or when an edge cannot be measured well enough (a blurred,
-/// occluded or clipped border).
+/// `det` with its corners measured again through `cam` (module docs; with no distortion the
+/// straight lines are fitted in the image itself); `det` as it is when an edge cannot be
+/// measured well enough (a blurred, occluded or clipped border).
 pub fn refine_for_lens(img: &Image, cam: &CameraModel, det: &TagDetection) -> TagDetection {
     refine(img, cam, det).unwrap_or_else(|| det.clone())
 }

@@ -158,7 +158,7 @@ pub struct TagFinder {
     last: SearchReport,
     /// The last search's detections whose id was not asked for.
     others: Vec<TagDetection>,
-    /// The lens the frames come through: with distortion, corners are measured again through it
+    /// The lens the frames come through: corners are measured again through it
     /// (crate::lens_corners).
     lens: Option<crate::camera::CameraModel>,
 }
@@ -193,8 +193,8 @@ impl TagFinder {
         })
     }
 
-    /// This finder with corners measured through `cam`'s lens distortion (none: as the
-    /// library found them).
+    /// This finder with every detection's corners measured again through `cam`
+    /// (crate::lens_corners); without it, corners are as the library found them.
     pub fn with_lens(mut self, cam: crate::camera::CameraModel) -> Self {
         self.lens = Some(cam);
         self
@@ -320,7 +320,7 @@ impl TagFinder {
         found
     }
 
-    /// `found` with corners measured through the lens (when it distorts).
+    /// `found` with corners measured again through the lens (when the finder has one).
     fn through_lens(&self, img: &Image, found: Vec<TagDetection>) -> Vec<TagDetection> {
         match &self.lens {
             Some(cam) => found

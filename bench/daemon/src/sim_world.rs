@@ -102,12 +102,9 @@ pub struct SimWorld {
 
 /// A number in [−1, 1] fixed by `sensor` and the µs of `t_s` (the jitter of one reading).
 fn jitter_unit(sensor: u8, t_s: f64) -> f64 {
-    let mut h = (t_s * 1e6).round() as i64 as u64 ^ ((sensor as u64) << 56) ^ 0x9E37_79B9_7F4A_7C15;
-    h ^= h >> 33;
-    h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
-    h ^= h >> 33;
-    h = h.wrapping_mul(0xC4CE_B9FE_1A85_EC53);
-    h ^= h >> 33;
+    let h = crhf_hw_mocks::range_model::mix(
+        (t_s * 1e6).round() as i64 as u64 ^ ((sensor as u64) << 56),
+    );
     (h >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
 }
 

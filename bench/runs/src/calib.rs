@@ -226,6 +226,16 @@ impl CalibFile {
     /// The estimator's calibration: each sensor's beam as its table found it where the table
     /// tells it (estimator::beam), else as `[rig]` draws it.
     pub fn calibration(&self) -> Calibration {
+        self.with_beam_fits().0
+    }
+
+    /// Each sensor's beam fitted to its table (`None` without a table or a line to fit).
+    pub fn beam_fits(&self) -> Vec<Option<crhf_estimator::beam::BeamFit>> {
+        self.with_beam_fits().1
+    }
+
+    /// The calibration and the beam fits its rig was made from.
+    fn with_beam_fits(&self) -> (Calibration, Vec<Option<crhf_estimator::beam::BeamFit>>) {
         let drawn = rig_sensors(&self.rig);
         let mut tables: Vec<Option<TofTable>> = vec![None; drawn.len()];
         for t in &self.tof {
@@ -237,19 +247,15 @@ impl CalibFile {
             }
         }
         let camera = self.camera_model();
-        let (rig, _) = crhf_estimator::beam::calibrated_rig(&camera, &drawn, &tables);
-        Calibration {
-            camera,
-            rig,
-            tables,
-        }
-    }
-
-    /// Each sensor's beam fitted to its table (`None` without a table or a line to fit).
-    pub fn beam_fits(&self) -> Vec<Option<crhf_estimator::beam::BeamFit>> {
-        let c = self.calibration();
-        let drawn = rig_sensors(&self.rig);
-        crhf_estimator::beam::calibrated_rig(&c.camera, &drawn, &c.tables).1
+        let (rig, fits) = crhf_estimator::beam::calibrated_rig(&camera, &drawn, &tables);
+        (
+            Calibration {
+                camera,
+                rig,
+                tables,
+            },
+            fits,
+        )
     }
 }
 

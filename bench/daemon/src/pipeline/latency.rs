@@ -65,7 +65,7 @@ pub(super) struct LatencyTracker {
     reference: Vec<VecDeque<(f64, f64)>>,
     next_s: Option<f64>,
     busy: bool,
-    jobs: Option<mpsc::Sender<Vec<LagChannel>>>,
+    jobs: mpsc::Sender<Vec<LagChannel>>,
     results: mpsc::Receiver<Option<LagEstimate>>,
     /// The latency taken off the stamps now (s).
     pub(super) applied_s: f64,
@@ -102,7 +102,7 @@ impl LatencyTracker {
             rig,
             next_s: None,
             busy: false,
-            jobs: Some(jtx),
+            jobs: jtx,
             results: rrx,
             applied_s,
             mode,
@@ -183,9 +183,7 @@ impl LatencyTracker {
                     measured: m,
                 })
                 .collect();
-            if let Some(tx) = &self.jobs {
-                self.busy = tx.send(channels).is_ok();
-            }
+            self.busy = self.jobs.send(channels).is_ok();
         }
         said
     }
