@@ -4,13 +4,13 @@
 //! calibration meets the accuracy bar against the renderer's truth; the same flight with the
 //! rig as drawn does not (so the bar is the calibration's doing).
 
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::synthetic;
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::calib::CalibFile;
 use crhf_runs::replay::{replay_to_file_with, ReplayOverrides, TofLatency};
 use crhf_runs::report::{accuracy, MethodAccuracy};
 use crhf_runs::rundir::{read_poses, read_truth};
-use crhf_runs::synth::{dynamic_deck, flight_timed, tof_calibration, SceneArgs, TofTimingArgs};
+use crhf_runs::synth::{dynamic_deck, flight_timed, SceneArgs, TofTimingArgs};
 use std::path::Path;
 
 fn bent(seed: u64) -> SceneArgs {
@@ -43,11 +43,7 @@ fn as_recorded() -> ReplayOverrides {
 #[test]
 fn the_tof_calibration_finds_the_bent_beams_and_the_flight_meets_the_bar() {
     let dir = tempfile::tempdir().unwrap();
-    let cal = dir.path().join("cal");
-    tof_calibration(&cal, &bent(11), RisingCamera::default()).unwrap();
-    let c = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
-    let calib = cal.join("calib.toml");
-    c.save(&calib).unwrap();
+    let calib = synthetic(&dir.path().join("cal"), &bent(11), RisingCamera::default()).unwrap();
 
     // The beams the calibration found, against the simulator's own (the truth of the mount).
     let truth_rig = bent(11).world_config().unwrap().rig;

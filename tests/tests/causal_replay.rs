@@ -3,7 +3,7 @@
 //! recorded readings by their stamps and reproduces the live poses bit for bit, with the
 //! tracked-window (ROI) detector as with the full-frame one.
 
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::synthetic;
 use crhf_daemon::mock_bench::{fly_live_with, MockBenchArgs};
 use crhf_estimator::align::Alignment;
 use crhf_estimator::frame::EstimatorOptions;
@@ -30,13 +30,7 @@ fn a_causal_flight_replays_bit_for_bit() {
         bench: Some("ideal".into()),
         ..SceneArgs::default()
     };
-    let cal = tmp.path().join("cal");
-    crhf_runs::synth::tof_calibration(&cal, &scene, RisingCamera::default()).unwrap();
-    let calib = cal.join("calib.toml");
-    calibrate(&TofCalibArgs::for_run(&cal))
-        .unwrap()
-        .save(&calib)
-        .unwrap();
+    let calib = synthetic(&tmp.path().join("cal"), &scene, RisingCamera::default()).unwrap();
     let bench = MockBenchArgs::flight(scene, 4.0);
     let rt = crhf_daemon::runtime().unwrap();
     for mode in [DetectorMode::Roi, DetectorMode::Full] {

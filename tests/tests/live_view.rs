@@ -5,12 +5,12 @@
 //! is the one the recording wrote to poses.csv for that capture time; images arrive as PNG at no
 //! more than the live view's image rate.
 
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::synthetic;
 use crhf_daemon::live_view::IMAGE_HZ;
 use crhf_daemon::mock_bench::{fly_live, MockBenchArgs};
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::rundir::read_poses;
-use crhf_runs::synth::{tof_calibration, SceneArgs};
+use crhf_runs::synth::SceneArgs;
 use crhf_tests::{peer_script, require_python, PythonPeer};
 use serde_json::Value;
 use std::time::{Duration, Instant};
@@ -27,13 +27,7 @@ fn a_websocket_client_gets_the_recorded_poses_and_rate_bounded_images_live() {
     );
     let dir = tempfile::tempdir().unwrap();
     let scene = SceneArgs::default();
-    let cal = dir.path().join("cal");
-    tof_calibration(&cal, &scene, RisingCamera::default()).unwrap();
-    let calib = cal.join("calib.toml");
-    calibrate(&TofCalibArgs::for_run(&cal))
-        .unwrap()
-        .save(&calib)
-        .unwrap();
+    let calib = synthetic(&dir.path().join("cal"), &scene, RisingCamera::default()).unwrap();
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()

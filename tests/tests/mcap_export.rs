@@ -3,7 +3,7 @@
 //! decodes every message of every channel. Checked against the run directory's own files: the
 //! channel names and schemas, one message per row, and every fused pose equal to poses.csv.
 
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::{calibrate, synthetic, TofCalibArgs};
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::mcap_export::{channels::TOPICS, export, mavlink_csv};
 use crhf_runs::replay::replay_to_file;
@@ -220,13 +220,7 @@ fn a_daemon_recording_writes_its_mcap_at_close() {
     );
     let dir = tempfile::tempdir().unwrap();
     let scene = SceneArgs::default();
-    let cal = dir.path().join("cal");
-    tof_calibration(&cal, &scene, RisingCamera::default()).unwrap();
-    let calib = cal.join("calib.toml");
-    calibrate(&TofCalibArgs::for_run(&cal))
-        .unwrap()
-        .save(&calib)
-        .unwrap();
+    let calib = synthetic(&dir.path().join("cal"), &scene, RisingCamera::default()).unwrap();
     let bench = crhf_daemon::mock_bench::MockBenchArgs::flight(scene, 2.0);
     let run = dir.path().join("flight");
     let rt = crhf_daemon::runtime().unwrap();

@@ -13,13 +13,13 @@
 //! The two run one at a time (the realtime one is paced; two replays side by side on two cores
 //! would make it late) and share one ToF calibration.
 
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::synthetic;
 use crhf_daemon::replay_stream::{replay_and_stream, ReplayStreamStats, StreamArgs};
 use crhf_estimator::{Image, PixelFormat};
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::replay::ReplaySummary;
 use crhf_runs::rundir::{read_poses, read_truth, save_png, PoseRow, RunDir};
-use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
+use crhf_runs::synth::{dynamic_deck, flight, SceneArgs};
 use crhf_tests::{json_number, python, require_python};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -38,11 +38,12 @@ fn calibration() -> &'static (tempfile::TempDir, PathBuf) {
     static CALIB: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
     CALIB.get_or_init(|| {
         let dir = tempfile::tempdir().expect("temp dir");
-        let cal = dir.path().join("cal");
-        tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default()).unwrap();
-        let c = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
-        let calib = cal.join("calib.toml");
-        c.save(&calib).unwrap();
+        let calib = synthetic(
+            &dir.path().join("cal"),
+            &SceneArgs::default(),
+            RisingCamera::default(),
+        )
+        .unwrap();
         (dir, calib)
     })
 }

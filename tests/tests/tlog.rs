@@ -5,10 +5,10 @@
 //! stream's own counter) and the autopilot's HEARTBEATs, with monotone record stamps inside the
 //! wall-clock span of the replay (docs/mavlink.md, "Telemetry log").
 
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::synthetic;
 use crhf_daemon::replay_stream::{replay_and_stream, StreamArgs};
 use crhf_hw_mocks::world::RisingCamera;
-use crhf_runs::synth::{dynamic_deck, flight, tof_calibration, SceneArgs};
+use crhf_runs::synth::{dynamic_deck, flight, SceneArgs};
 use crhf_tests::{json_number, peer_script, python, require_python};
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
@@ -31,13 +31,12 @@ fn replay_writes_a_tlog_that_pymavlink_reads_back() {
     let name = "replay_writes_a_tlog_that_pymavlink_reads_back";
     require_python(name, "pymavlink");
     let dir = tempfile::tempdir().unwrap();
-    let cal = dir.path().join("cal");
-    tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default()).unwrap();
-    let calib = cal.join("calib.toml");
-    calibrate(&TofCalibArgs::for_run(&cal))
-        .unwrap()
-        .save(&calib)
-        .unwrap();
+    let calib = synthetic(
+        &dir.path().join("cal"),
+        &SceneArgs::default(),
+        RisingCamera::default(),
+    )
+    .unwrap();
     let run = dir.path().join("flight");
     flight(
         &run,
@@ -219,13 +218,12 @@ fn crhf_run_routes_its_configured_links_and_logs_them() {
     let name = "crhf_run_routes_its_configured_links_and_logs_them";
     require_python(name, "pymavlink");
     let dir = tempfile::tempdir().unwrap();
-    let cal = dir.path().join("cal");
-    tof_calibration(&cal, &SceneArgs::default(), RisingCamera::default()).unwrap();
-    let calib = cal.join("calib.toml");
-    calibrate(&TofCalibArgs::for_run(&cal))
-        .unwrap()
-        .save(&calib)
-        .unwrap();
+    let calib = synthetic(
+        &dir.path().join("cal"),
+        &SceneArgs::default(),
+        RisingCamera::default(),
+    )
+    .unwrap();
     let flight_dir = dir.path().join("flight");
     flight(
         &flight_dir,

@@ -2,21 +2,16 @@
 //! saying so. The replay estimates the lag from the run, applies it, and the fused z gets closer
 //! to the renderer's truth than with the stamps as recorded.
 
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::synthetic;
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::replay::{replay_to_file, replay_to_file_with, ReplayOverrides, TofLatency};
 use crhf_runs::report::{accuracy, MethodAccuracy};
 use crhf_runs::rundir::{read_poses, read_truth};
-use crhf_runs::synth::{dynamic_deck, flight_timed, tof_calibration, SceneArgs, TofTimingArgs};
+use crhf_runs::synth::{dynamic_deck, flight_timed, SceneArgs, TofTimingArgs};
 use std::path::{Path, PathBuf};
 
 fn calibrated(dir: &Path, scene: &SceneArgs) -> PathBuf {
-    let cal = dir.join("cal");
-    tof_calibration(&cal, scene, RisingCamera::default()).unwrap();
-    let c = calibrate(&TofCalibArgs::for_run(&cal)).unwrap();
-    let p = cal.join("calib.toml");
-    c.save(&p).unwrap();
-    p
+    synthetic(&dir.join("cal"), scene, RisingCamera::default()).unwrap()
 }
 
 fn method(run: &Path, poses: &str, m: &str) -> MethodAccuracy {

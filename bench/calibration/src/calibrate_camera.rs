@@ -725,6 +725,25 @@ pub fn calibrate_to_file(run: &Path, out: &Path) -> anyhow::Result<CameraCalibOu
     Ok(outcome)
 }
 
+/// The realistic bench's camera step (`crhf sim`, `crhf bench accuracy --bench realistic`):
+/// 20 chessboard views rendered through `lens` into the run directory `dir` (seed `seed`),
+/// calibrated; camera.toml written in `dir`. Returns its path and the outcome.
+pub fn calibrate_synthetic(
+    dir: &Path,
+    lens: CameraModel,
+    seed: u64,
+) -> anyhow::Result<(PathBuf, CameraCalibOutcome)> {
+    let opts = crhf_runs::synth_camera::CameraSynthOptions {
+        camera: lens,
+        bad_views: false,
+        ..Default::default()
+    };
+    crhf_runs::synth_camera::write_camera_calibration_run(dir, seed, &opts)?;
+    let out = dir.join("camera.toml");
+    let outcome = calibrate_to_file(dir, &out)?;
+    Ok((out, outcome))
+}
+
 /// Run `crhf calibrate camera`.
 pub fn run(a: CameraCalibArgs) -> anyhow::Result<()> {
     if let Some(src) = &a.import {

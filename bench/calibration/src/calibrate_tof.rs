@@ -375,6 +375,19 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
     })
 }
 
+/// A synthetic ToF-calibration run of `scene` (the camera rising as `rise`) written to `dir`,
+/// calibrated with the default options, `dir/calib.toml` written; its path.
+pub fn synthetic(
+    dir: &Path,
+    scene: &crhf_runs::synth::SceneArgs,
+    rise: crhf_hw_mocks::world::RisingCamera,
+) -> anyhow::Result<PathBuf> {
+    crhf_runs::synth::tof_calibration(dir, scene, rise)?;
+    let out = dir.join("calib.toml");
+    calibrate(&TofCalibArgs::for_run(dir))?.save(&out)?;
+    Ok(out)
+}
+
 /// Run `crhf calibrate tof`.
 pub fn run(cli: TofCalibCli) -> anyhow::Result<()> {
     if cli.live {

@@ -54,14 +54,8 @@ fn calibrate_camera(args: &SimArgs, dir: &std::path::Path) -> anyhow::Result<Pat
         "[0/4] camera calibration: 20 chessboard views through the simulated lens ({}x{})",
         lens.width, lens.height
     );
-    let opts = crhf_runs::synth_camera::CameraSynthOptions {
-        camera: lens,
-        bad_views: false,
-        ..Default::default()
-    };
-    crhf_runs::synth_camera::write_camera_calibration_run(dir, args.bench.scene.seed, &opts)?;
-    let out = dir.join("camera.toml");
-    let outcome = crhf_calibration::calibrate_camera::calibrate_to_file(dir, &out)?;
+    let (out, outcome) =
+        crhf_calibration::calibrate_camera::calibrate_synthetic(dir, lens, args.bench.scene.seed)?;
     let c = &outcome.calibration;
     let drawn = args.bench.scene.nominal_camera()?;
     eprintln!(

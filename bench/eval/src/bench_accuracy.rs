@@ -541,15 +541,11 @@ pub fn shared_calibration_on(
         ..SceneArgs::default()
     };
     let camera = if scene.realistic() {
-        let cam_dir = work.join("camera-calibration");
-        let opts = crhf_runs::synth_camera::CameraSynthOptions {
-            camera: scene.world_config()?.camera,
-            bad_views: false,
-            ..Default::default()
-        };
-        crhf_runs::synth_camera::write_camera_calibration_run(&cam_dir, seed, &opts)?;
-        let out = cam_dir.join("camera.toml");
-        crhf_calibration::calibrate_camera::calibrate_to_file(&cam_dir, &out)?;
+        let (out, _) = crhf_calibration::calibrate_camera::calibrate_synthetic(
+            &work.join("camera-calibration"),
+            scene.world_config()?.camera,
+            seed,
+        )?;
         Some(out)
     } else {
         None

@@ -6,7 +6,6 @@
 //! `latency lookahead p99 <A> ms causal p99 <B> ms detection p99 <C> ms`. No paper equations.
 
 use anyhow::Context;
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
 use crhf_daemon::mock_bench::{fly_live_with, MockBenchArgs};
 use crhf_daemon::pipeline::DaemonReport;
 use crhf_estimator::align::Alignment;
@@ -114,10 +113,8 @@ pub fn measure(a: &LatencyArgs, out: &Path) -> anyhow::Result<[Flight; 2]> {
         std::fs::remove_dir_all(&cal_dir)?;
     }
     eprintln!("latency [1/3]: ToF calibration (synthetic rise over the four pads)");
-    crhf_runs::synth::tof_calibration(&cal_dir, &sim.scene, RisingCamera::default())?;
-    let calib = calibrate(&TofCalibArgs::for_run(&cal_dir))?;
-    let calib_path = cal_dir.join("calib.toml");
-    calib.save(&calib_path)?;
+    let calib_path =
+        crhf_calibration::calibrate_tof::synthetic(&cal_dir, &sim.scene, RisingCamera::default())?;
     eprintln!(
         "latency [2/3]: {} s at {} Hz in real time, look-ahead alignment",
         a.duration, a.rate

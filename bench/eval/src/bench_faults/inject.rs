@@ -4,7 +4,6 @@
 use super::judge::{check_legs, detection, output_summary};
 use super::{FaultRow, Injection, Peer, RowResult, INJECT_AT_S};
 use anyhow::Context;
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
 use crhf_clock::MockClock;
 use crhf_daemon::fault_sources::CameraFaults;
 use crhf_daemon::mock_bench::{live_bench, LiveBench, LiveFaults, MockBenchArgs, PeerTarget};
@@ -38,10 +37,7 @@ pub fn prepare_calibration(dir: &Path, seed: u64) -> anyhow::Result<PathBuf> {
         seed,
         ..SceneArgs::default()
     };
-    crhf_runs::synth::tof_calibration(&run, &scene, RisingCamera::default())?;
-    let c = calibrate(&TofCalibArgs::for_run(&run))?;
-    c.save(&calib)?;
-    Ok(calib)
+    crhf_calibration::calibrate_tof::synthetic(&run, &scene, RisingCamera::default())
 }
 
 /// The mocked bench's arguments for a row: its duration and autopilot profile, real time.
