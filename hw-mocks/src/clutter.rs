@@ -129,19 +129,76 @@ impl PlanarTexture for ClutterTexture {
         }
         let ((i0, fx0), (i1, fx1)) = (self.split(x0), self.split(x1));
         let ((j0, fy0), (j1, fy1)) = (self.split(y0), self.split(y1));
-        if i0 != i1 || j0 != j1 {
-            return Coverage::Mixed;
-        }
-        let c = self.cell(i0, j0);
-        match c.patch {
-            None => Coverage::Uniform(Some(c.base)),
-            Some(([a, b, cc, d], p)) => {
-                if fx0 >= a && fx1 < b && fy0 >= cc && fy1 < d {
+        let cell_m = 1.0 / self.inv_cell;
+        let edge = |vertical, at: f64, below: Colour, above: Colour| {
+            if below == above {
+                Coverage::Uniform(Some(below))
+            } else {
+                Coverage::Edge {
+                    vertical,
+                    at,
+                    below: Some(below),
+                    above: Some(above),
+                }
+            }
+        };
+        match (i1 - i0, j1 - j0) {
+            (0, 0) => {
+                let c = self.cell(i0, j0);
+                let Some(([a, b, cc, d], p)) = c.patch else {
+                    return Coverage::Uniform(Some(c.base));
+                };
+                let (inside_x, inside_y) = (fx0 >= a && fx1 < b, fy0 >= cc && fy1 < d);
+                if inside_x && inside_y {
                     Coverage::Uniform(Some(p))
                 } else if fx1 < a || fx0 >= b || fy1 < cc || fy0 >= d {
                     Coverage::Uniform(Some(c.base))
+                } else if inside_y && fx0 < a && fx1 < b {
+                    edge(true, (i0 as f64 + a) * cell_m, c.base, p)
+                } else if inside_y && fx0 >= a && fx1 >= b {
+                    edge(true, (i0 as f64 + b) * cell_m, p, c.base)
+                } else if inside_x && fy0 < cc && fy1 < d {
+                    edge(false, (j0 as f64 + cc) * cell_m, c.base, p)
+                } else if inside_x && fy0 >= cc && fy1 >= d {
+                    edge(false, (j0 as f64 + d) * cell_m, p, c.base)
                 } else {
                     Coverage::Mixed
+                }
+            }
+            (1, 0) => {
+                let lo = self.cell(i0, j0).uniform_over([fx0, 1.0], [fy0, fy1]);
+                let hi = self.cell(i1, j0).uniform_over([0.0, fx1], [fy0, fy1]);
+                match (lo, hi) {
+                    (Some(lo), Some(hi)) => edge(true, i1 as f64 * cell_m, lo, hi),
+                    _ => Coverage::Mixed,
+                }
+            }
+            (0, 1) => {
+                let lo = self.cell(i0, j0).uniform_over([fx0, fx1], [fy0, 1.0]);
+                let hi = self.cell(i0, j1).uniform_over([fx0, fx1], [0.0, fy1]);
+                match (lo, hi) {
+                    (Some(lo), Some(hi)) => edge(false, j1 as f64 * cell_m, lo, hi),
+                    _ => Coverage::Mixed,
+                }
+            }
+            _ => Coverage::Mixed,
+        }
+    }
+}
+
+impl Cell {
+    /// The cell's colour over the closed box `[fx] × [fy]` of cell fractions, if uniform.
+    #[inline]
+    fn uniform_over(&self, [fx0, fx1]: [f64; 2], [fy0, fy1]: [f64; 2]) -> Option<Colour> {
+        match self.patch {
+            None => Some(self.base),
+            Some(([a, b, cc, d], p)) => {
+                if fx0 >= a && fx1 < b && fy0 >= cc && fy1 < d {
+                    Some(p)
+                } else if fx1 < a || fx0 >= b || fy1 < cc || fy0 >= d {
+                    Some(self.base)
+                } else {
+                    None
                 }
             }
         }
@@ -168,28 +225,20 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let t = DeckClutter::default().texture();
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        let (mut uniform, mut mixed) = (0, 0);
+        let (mut uniform, mut edge, mut mixed) = (0, 0, 0);
         for _ in 0..20000 {
             let (x0, y0) = (rng.gen_range(-3.2..3.2), rng.gen_range(-3.2..3.2));
             let size = 0.06 * rng.gen_range(0.0..1.0f64).powi(3);
             let (x1, y1) = (x0 + size, y0 + size * rng.gen_range(0.0..1.0));
-            match t.coverage(x0, y0, x1, y1) {
-                Coverage::Uniform(c) => {
-                    uniform += 1;
-                    for k in 0..=6 {
-                        for l in 0..=6 {
-                            let x = x0 + (x1 - x0) * k as f64 / 6.0;
-                            let y = y0 + (y1 - y0) * l as f64 / 6.0;
-                            assert_eq!(t.colour(x, y), c, "[{x0}, {x1}]×[{y0}, {y1}]");
-                        }
-                    }
-                }
+            match crate::scene::assert_coverage_agrees(&t, x0, y0, x1, y1) {
+                Coverage::Uniform(_) => uniform += 1,
+                Coverage::Edge { .. } => edge += 1,
                 Coverage::Mixed => mixed += 1,
             }
         }
         assert!(
-            uniform > 5000 && mixed > 1000,
-            "{uniform} uniform, {mixed} mixed"
+            uniform > 5000 && edge > 1000 && mixed > 300,
+            "{uniform} uniform, {edge} edge, {mixed} mixed"
         );
     }
 

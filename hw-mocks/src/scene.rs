@@ -17,6 +17,20 @@ pub type Colour = [f32; 3];
 pub enum Coverage {
     /// Every point of the box has this colour (`None`: every point is off the texture).
     Uniform(Option<Colour>),
+    /// One axis-aligned line crosses the box and the colour is uniform on each side of it:
+    /// `below` where the coordinate (x if `vertical`, else y) is `< at`, `above` where `≥ at`
+    /// (`None`: off the texture). The renderer then takes the pixel's exact area fraction on
+    /// each side instead of sampling it.
+    Edge {
+        /// The line is x = `at` (else y = `at`).
+        vertical: bool,
+        /// The line's coordinate, metres.
+        at: f64,
+        /// Colour where the coordinate is below `at`.
+        below: Option<Colour>,
+        /// Colour where the coordinate is at or above `at`.
+        above: Option<Colour>,
+    },
     /// No promise: the renderer samples the box point by point.
     Mixed,
 }
@@ -31,9 +45,10 @@ pub trait PlanarTexture {
     fn colour(&self, x: f64, y: f64) -> Option<Colour>;
 
     /// Optional speed-up: if `colour` is the same over the whole closed box
-    /// [x0, x1] × [y0, y1], say so, and the renderer skips supersampling a pixel whose
-    /// footprint lies in it. The default (`Mixed`) is always correct, only slower
-    /// (~10× for a 4×4-supersampled frame). Must agree exactly with `colour`.
+    /// [x0, x1] × [y0, y1] (or on each side of one axis-aligned line across it), say so, and
+    /// the renderer skips supersampling a pixel whose footprint lies in it. The default
+    /// (`Mixed`) is always correct, only slower (~10× for a 4×4-supersampled frame). Must
+    /// agree exactly with `colour`.
     fn coverage(&self, _x0: f64, _y0: f64, _x1: f64, _y1: f64) -> Coverage {
         Coverage::Mixed
     }
@@ -263,11 +278,32 @@ impl PlanarTexture for TagBoard {
             return Coverage::Mixed;
         }
         // Inside the code image: one cell? (The index is monotonic in x, so equal indices at
-        // both ends mean one index over the whole interval.)
+        // both ends mean one index over the whole interval.) Two neighbouring cells: one edge.
         let (c0, c1) = (self.cell_index(x0), self.cell_index(x1));
         let (r0, r1) = (self.cell_index(y0), self.cell_index(y1));
-        if c0 == c1 && r0 == r1 {
+        let edge = |vertical, k: usize, below: Colour, above: Colour| {
+            if below == above {
+                Coverage::Uniform(Some(below))
+            } else {
+                Coverage::Edge {
+                    vertical,
+                    at: k as f64 * self.cell_m - hi,
+                    below: Some(below),
+                    above: Some(above),
+                }
+            }
+        };
+        if r0 == r1 && c0 == c1 {
             Coverage::Uniform(Some(self.cell_colour(c0, r0)))
+        } else if r0 == r1 && c1 == c0 + 1 {
+            edge(true, c1, self.cell_colour(c0, r0), self.cell_colour(c1, r0))
+        } else if c0 == c1 && r1 == r0 + 1 {
+            edge(
+                false,
+                r1,
+                self.cell_colour(c0, r0),
+                self.cell_colour(c0, r1),
+            )
         } else {
             Coverage::Mixed
         }
@@ -289,6 +325,51 @@ impl TagBoard {
             self.colours.black
         }
     }
+}
+
+/// Test support: check what `t.coverage` says of a box against `t.colour` on a 13 × 13 grid of
+/// its points (an edge's own line excepted), and return it.
+#[cfg(test)]
+pub(crate) fn assert_coverage_agrees<T: PlanarTexture>(
+    t: &T,
+    x0: f64,
+    y0: f64,
+    x1: f64,
+    y1: f64,
+) -> Coverage {
+    let c = t.coverage(x0, y0, x1, y1);
+    for k in 0..=12 {
+        for l in 0..=12 {
+            let x = x0 + (x1 - x0) * k as f64 / 12.0;
+            let y = y0 + (y1 - y0) * l as f64 / 12.0;
+            let want = match c {
+                Coverage::Uniform(c) => c,
+                Coverage::Edge {
+                    vertical,
+                    at,
+                    below,
+                    above,
+                } => {
+                    let q = if vertical { x } else { y };
+                    if (q - at).abs() < 1e-9 {
+                        continue;
+                    }
+                    if q < at {
+                        below
+                    } else {
+                        above
+                    }
+                }
+                Coverage::Mixed => return c,
+            };
+            assert_eq!(
+                t.colour(x, y),
+                want,
+                "{c:?} at ({x}, {y}) in [{x0}, {x1}]×[{y0}, {y1}]"
+            );
+        }
+    }
+    c
 }
 
 /// One coloured calibration disc on the floor.
@@ -489,11 +570,12 @@ mod tests {
         assert!(named_colour("mauve").is_err());
     }
 
-    /// Every `Uniform` answer must agree with point samples over its box.
-    fn check_coverage<T: PlanarTexture>(t: &T, seed: u64, scale: f64) {
+    /// Every `Uniform` or `Edge` answer must agree with point samples over its box; returns
+    /// how many boxes were edges.
+    fn check_coverage<T: PlanarTexture>(t: &T, seed: u64, scale: f64) -> usize {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        let mut uniform = 0;
+        let (mut uniform, mut edges) = (0, 0);
         for _ in 0..4000 {
             let (x0, y0) = (rng.gen_range(-0.4..0.4), rng.gen_range(-0.4..0.4));
             let size = scale * rng.gen_range(0.0..1.0f64).powi(3);
@@ -501,33 +583,23 @@ mod tests {
                 x0 + size * rng.gen_range(0.0..1.0),
                 y0 + size * rng.gen_range(0.0..1.0),
             );
-            if let Coverage::Uniform(c) = t.coverage(x0, y0, x1, y1) {
-                uniform += 1;
-                for k in 0..=4 {
-                    for l in 0..=4 {
-                        let (x, y) = (
-                            x0 + (x1 - x0) * k as f64 / 4.0,
-                            y0 + (y1 - y0) * l as f64 / 4.0,
-                        );
-                        assert_eq!(
-                            t.colour(x, y),
-                            c,
-                            "box [{x0}, {x1}]×[{y0}, {y1}] at ({x}, {y})"
-                        );
-                    }
-                }
+            match assert_coverage_agrees(t, x0, y0, x1, y1) {
+                Coverage::Uniform(_) => uniform += 1,
+                Coverage::Edge { .. } => edges += 1,
+                Coverage::Mixed => {}
             }
         }
         assert!(uniform > 1000, "coverage almost never uniform ({uniform})");
+        edges
     }
 
     #[test]
     fn coverage_agrees_with_point_samples() {
-        check_coverage(&board(), 1, 0.05);
+        assert!(check_coverage(&board(), 1, 0.05) > 20);
         let on_deck = board()
             .with_deck(Some(crate::clutter::DeckClutter::default()))
             .unwrap();
-        check_coverage(&on_deck, 3, 0.05);
+        assert!(check_coverage(&on_deck, 3, 0.05) > 100);
         assert!(on_deck.colour(0.31, 0.0).is_some());
         let pads = PadFloor::new(
             crate::range_model::paper_rig()
@@ -544,9 +616,30 @@ mod tests {
         )
         .unwrap();
         check_coverage(&pads, 2, 0.05);
-        // A box across a cell boundary is not one cell.
+        // A box across one cell boundary is an edge there (cells 0.025 m, the code image
+        // ±0.125 m: boundaries at k·0.025); across two boundaries it is mixed.
         let b = board();
-        assert_eq!(b.coverage(0.02, 0.0, 0.03, 0.001), Coverage::Mixed);
+        let (x, y) = (0..9)
+            .flat_map(|k| (0..10).map(move |r| (k as f64 * 0.025 - 0.1, r as f64 * 0.025 - 0.1125)))
+            .find(|&(x, y)| b.colour(x - 0.004, y) != b.colour(x + 0.004, y))
+            .expect("two neighbouring cells of different colour");
+        assert_eq!(
+            b.coverage(x - 0.004, y, x + 0.004, y + 0.001),
+            Coverage::Edge {
+                vertical: true,
+                at: x,
+                below: b.colour(x - 0.004, y),
+                above: b.colour(x + 0.004, y),
+            }
+        );
+        assert_eq!(
+            b.coverage(x - 0.004, y - 0.02, x + 0.004, y + 0.02),
+            Coverage::Mixed
+        );
+        assert_eq!(
+            b.coverage(x - 0.03, y, x + 0.004, y + 0.001),
+            Coverage::Mixed
+        );
         assert_eq!(b.coverage(0.4, 0.0, 0.5, 0.1), Coverage::Uniform(None));
         assert_eq!(
             b.coverage(0.2, 0.0, 0.25, 0.1),

@@ -6,7 +6,10 @@
 //! (correlated multi-jittered: one per stratum, one per sub-row and sub-column, pattern hashed per
 //! pixel, see `sampling::sample_offset`), so edges at any angle are area-averaged without the
 //! lattice bias of a fixed grid. Pixels whose footprint the texture reports uniform skip sampling
-//! (same value, ~10× faster; see [`crate::scene::PlanarTexture::coverage`]). Each sample's ray is
+//! (same value, ~10× faster; see [`crate::scene::PlanarTexture::coverage`]); a pixel one
+//! axis-aligned texture edge crosses (a tag cell's or the deck's) takes the exact area on each
+//! side of it from its four corners' plane points ([`below_fraction`]), the limit the samples
+//! approach; only pixels where edges meet or curves pass are sampled. Each sample's ray is
 //! the undistortion of that point by the renderer's own lens ([`lens::Lens`], not the
 //! estimator's `CameraModel`), so a point `p` of the plane lands exactly where
 //! `Lens::project(p)` (and OpenCV's `projectPoints`) says. Rays are computed once per camera and cached (exact affine rays
@@ -424,19 +427,25 @@ impl Renderer {
         let n = self.opts.supersampling as usize;
         let inv = 1.0 / (n * n) as f32;
         let bg = self.opts.background;
-        let uniform = |pts: &mut dyn Iterator<Item = Option<(f64, f64)>>| -> Option<Colour> {
+        // What the texture promises over the bounding box of these plane points (all must hit).
+        let cover = |pts: &mut dyn Iterator<Item = Option<(f64, f64)>>| -> Coverage {
             let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
             for p in pts {
-                let (x, y) = p?;
+                let Some((x, y)) = p else {
+                    return Coverage::Mixed;
+                };
                 x0 = if x < x0 { x } else { x0 };
                 x1 = if x > x1 { x } else { x1 };
                 y0 = if y < y0 { y } else { y0 };
                 y1 = if y > y1 { y } else { y1 };
             }
             let m = 0.01 * (x1 - x0).max(y1 - y0) + 1e-9;
-            match texture.coverage(x0 - m, y0 - m, x1 + m, y1 + m) {
+            texture.coverage(x0 - m, y0 - m, x1 + m, y1 + m)
+        };
+        let uniform = |pts: &mut dyn Iterator<Item = Option<(f64, f64)>>| -> Option<Colour> {
+            match cover(pts) {
                 Coverage::Uniform(c) => Some(c.unwrap_or(bg)),
-                Coverage::Mixed => None,
+                _ => None,
             }
         };
         let put = |out: &mut [f32], u: usize, r: usize, c: Colour| {
@@ -492,9 +501,23 @@ impl Renderer {
                             grid[(l + 1) * G + k],
                             grid[(l + 1) * G + k + 1],
                         ];
-                        let c = match uniform(&mut q.into_iter()) {
-                            Some(c) => c,
-                            None => {
+                        let c = match (cover(&mut q.into_iter()), q) {
+                            (Coverage::Uniform(c), _) => c.unwrap_or(bg),
+                            (
+                                Coverage::Edge {
+                                    vertical,
+                                    at,
+                                    below,
+                                    above,
+                                },
+                                [Some(p00), Some(p10), Some(p01), Some(p11)],
+                            ) => {
+                                let g = |p: (f64, f64)| (if vertical { p.0 } else { p.1 }) - at;
+                                let f = below_fraction(g(p00), g(p10), g(p01), g(p11)) as f32;
+                                let (lo, hi) = (below.unwrap_or(bg), above.unwrap_or(bg));
+                                [0, 1, 2].map(|k| lo[k] * f + hi[k] * (1.0 - f))
+                            }
+                            _ => {
                                 let mut acc = [0f32; 3];
                                 let buf = &mut samples[..n * n];
                                 rays(u, row0 + r, buf);
@@ -536,6 +559,31 @@ impl Renderer {
             None => {}
         }
     }
+}
+
+/// The fraction of a pixel where a function of the plane point is negative, from its values at
+/// the pixel's corners (top-left, top-right, bottom-left, bottom-right): the exact area of a
+/// half-plane in the unit square, the function taken linear across the pixel (its least-squares
+/// plane through the four corners). That is the area a straight edge cuts from the pixel, which
+/// n × n supersampling approximates: the distribution function of a·U + b·V, U, V uniform on
+/// [−½, ½] (a trapezoid: quadratic ramps of width |a| + |b| − ||a| − |b||, flat between).
+fn below_fraction(g00: f64, g10: f64, g01: f64, g11: f64) -> f64 {
+    let g0 = 0.25 * (g00 + g10 + g01 + g11);
+    let (a, b) = (
+        0.5 * ((g10 + g11) - (g00 + g01)),
+        0.5 * ((g01 + g11) - (g00 + g10)),
+    );
+    let (a, b) = (a.abs().max(b.abs()), a.abs().min(b.abs()));
+    let z = -g0;
+    if !(a > 0.0) {
+        return if z > 0.0 { 1.0 } else { 0.0 };
+    }
+    if b < 1e-6 * a {
+        return (z / a + 0.5).clamp(0.0, 1.0);
+    }
+    let (p, m) = (0.5 * (a + b), 0.5 * (a - b));
+    let ramp = |x: f64| if x > 0.0 { 0.5 * x * x } else { 0.0 };
+    ((ramp(z + p) - ramp(z + m) - ramp(z - m) + ramp(z - p)) / (a * b)).clamp(0.0, 1.0)
 }
 
 /// Pixels per side of the blocks the ray-caster tests for uniform texture.
@@ -739,6 +787,20 @@ mod tests {
         }
     }
 
+    /// A texture telling only its uniform boxes (edges sampled, as before they were named).
+    struct NoEdges<T>(T);
+    impl<T: PlanarTexture> PlanarTexture for NoEdges<T> {
+        fn colour(&self, x: f64, y: f64) -> Option<Colour> {
+            self.0.colour(x, y)
+        }
+        fn coverage(&self, x0: f64, y0: f64, x1: f64, y1: f64) -> Coverage {
+            match self.0.coverage(x0, y0, x1, y1) {
+                Coverage::Edge { .. } => Coverage::Mixed,
+                c => c,
+            }
+        }
+    }
+
     #[test]
     fn uniform_pixel_shortcut_matches_full_sampling() {
         use crate::scene::{named_colour, Pad, PadFloor, TagBoard, TagBoardColours, FLOOR_GRAY};
@@ -783,7 +845,7 @@ mod tests {
                 let r = Renderer::new(cam, opts).unwrap();
                 for (fast, slow) in [
                     (
-                        r.render_linear(&pose, &board, 0),
+                        r.render_linear(&pose, &NoEdges(&board), 0),
                         r.render_linear(&pose, &Sampled(&board), 0),
                     ),
                     (
@@ -1080,5 +1142,82 @@ mod tests {
         let e =
             Renderer::new(CameraModel { width: 0, ..cam }, RenderOptions::default()).unwrap_err();
         assert!(matches!(e, RenderError::BadCamera { field: "width", .. }));
+    }
+
+    #[test]
+    fn below_fraction_is_the_area_under_a_straight_edge() {
+        // Against a 400 × 400 grid of the unit pixel: any slope, any offset.
+        use rand::{Rng, SeedableRng};
+        let mut rng = StdRng::seed_from_u64(5);
+        for _ in 0..200 {
+            let (g0, a, b) = (
+                rng.gen_range(-1.5..1.5),
+                rng.gen_range(-2.0..2.0),
+                rng.gen_range(-2.0..2.0) * rng.gen_range(0.0..1.0f64).powi(4),
+            );
+            let g = |s: f64, t: f64| g0 + a * (s - 0.5) + b * (t - 0.5);
+            let n = 400;
+            let below = (0..n * n)
+                .filter(|k| {
+                    let (s, t) = ((k % n) as f64 + 0.5, (k / n) as f64 + 0.5);
+                    g(s / n as f64, t / n as f64) < 0.0
+                })
+                .count() as f64
+                / (n * n) as f64;
+            let f = below_fraction(g(0.0, 0.0), g(1.0, 0.0), g(0.0, 1.0), g(1.0, 1.0));
+            assert!(
+                (f - below).abs() < 4e-3,
+                "g0 {g0} a {a} b {b}: {f} vs {below}"
+            );
+        }
+        assert_eq!(below_fraction(1.0, 1.0, 1.0, 1.0), 0.0);
+        assert_eq!(below_fraction(-1.0, -1.0, -1.0, -1.0), 1.0);
+        assert_eq!(below_fraction(-0.5, 0.5, -0.5, 0.5), 0.5);
+    }
+
+    #[test]
+    fn edges_the_texture_names_render_as_their_sampled_area() {
+        // A tilted tag board on a cluttered deck: the pixels whose footprint one texture edge
+        // crosses take the exact area; sampled with 16 × 16 samples instead (the same texture
+        // hiding its coverage), they agree to the sampling's own error.
+        let board =
+            crate::scene::TagBoard::from_family_name("tag36h11", 0, 0.16, 0.3, Default::default())
+                .unwrap()
+                .with_deck(Some(crate::clutter::DeckClutter::default()))
+                .unwrap();
+        let cam = CameraModel {
+            width: 160,
+            height: 120,
+            fx: 150.0,
+            fy: 150.0,
+            cx: 79.5,
+            cy: 59.5,
+            dist: [0.0; 5],
+        };
+        let pose = Pose::from_parts(
+            Translation3::new(0.03, -0.02, 0.9),
+            UnitQuaternion::from_euler_angles(0.2, -0.15, 0.35),
+        );
+        let opts = |n| RenderOptions {
+            supersampling: n,
+            format: OutputFormat::Gray,
+            ..Default::default()
+        };
+        // The same n: pixels no single edge crosses are sampled alike in both.
+        let r = Renderer::new(cam, opts(16)).unwrap();
+        let exact = r.render_linear(&pose, &board, 0);
+        let sampled = r.render_linear(&pose, &Sampled(&board), 0);
+        let (mut worst, mut sum, mut edge_px) = (0f32, 0f64, 0);
+        for (a, b) in exact.data.iter().zip(&sampled.data) {
+            let d = (a - b).abs();
+            worst = worst.max(d);
+            sum += d as f64;
+            edge_px += (d > 0.01) as usize;
+        }
+        let mean = sum / exact.data.len() as f64;
+        assert!(edge_px > 500, "{edge_px} pixels differ: no edges rendered?");
+        // 256 stratified samples place an edge to within a few grey levels in the worst pixel
+        // (measured: 3.5 worst, 0.08 mean); a swapped side or a wrong edge is off by ~100.
+        assert!(worst < 6.0 && mean < 0.15, "worst {worst}, mean {mean}");
     }
 }
