@@ -3,13 +3,16 @@
 
 Usage: opencv_chessboard_real.py RUN                 corners of every frame OpenCV finds
        opencv_chessboard_real.py RUN --calibrate F,… calibrateCamera on those frames' SB corners
+       opencv_chessboard_real.py RUN --calibrate-given  calibrateCamera on corners read from stdin
 
 Corners: one line per frame and finder, "classic FRAME x0 y0 x1 y1 …" for findChessboardCorners
 (adaptive threshold, normalised image) + cornerSubPix (5x5), and "sb FRAME x0 y0 …" for
 findChessboardCornersSB with CALIB_CB_ACCURACY | CALIB_CB_EXHAUSTIVE | CALIB_CB_NORMALIZE_IMAGE,
 OpenCV's most accurate corners. Calibration: one line "calib VIEWS RMS FX FY CX CY" from the SB
 corners of the frames named, and "calib_classic …" likewise from the classic corners; default
-5-coefficient model (k1 k2 p1 p2 k3, skew 0).
+5-coefficient model (k1 k2 p1 p2 k3, skew 0). --calibrate-given reads one line per view,
+"FRAME x0 y0 x1 y1 …" (board order), and prints "calib_given VIEWS RMS FX FY CX CY": OpenCV's
+calibration of someone else's corners (ours), to tell corner differences from calibration ones.
 OpenCV's pixel convention (top-left pixel centre at (0, 0)) is ours (docs/conventions.md).
 """
 import csv
@@ -56,10 +59,28 @@ def fmt(kind, frame, corners):
 def main():
     run = sys.argv[1]
     cols, rows, s, frames = load(run)
+    obj = np.zeros((cols * rows, 3), np.float32)
+    obj[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * s
+    if len(sys.argv) > 2 and sys.argv[2] == "--calibrate-given":
+        views = []
+        for n, line in enumerate(sys.stdin, 1):
+            v = line.split()
+            if not v:
+                continue
+            pts = np.array([float(x) for x in v[1:]], np.float32).reshape(-1, 1, 2)
+            if pts.shape[0] != cols * rows:
+                print("error: stdin line %d: %d corners, the board has %d" % (n, pts.shape[0], cols * rows))
+                return 1
+            views.append(pts)
+        if len(views) < 3:
+            print("error: %d views" % len(views))
+            return 1
+        size = cv2.imread(frames[0][1], cv2.IMREAD_GRAYSCALE).shape[::-1]
+        rms, k, _, _, _ = cv2.calibrateCamera([obj] * len(views), views, size, None, None)
+        print("calib_given %d %.6f %.6f %.6f %.6f %.6f" % (len(views), rms, k[0, 0], k[1, 1], k[0, 2], k[1, 2]))
+        return 0
     if len(sys.argv) > 3 and sys.argv[2] == "--calibrate":
         want = {int(v) for v in sys.argv[3].split(",") if v}
-        obj = np.zeros((cols * rows, 3), np.float32)
-        obj[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * s
         objs, sb, classic, size = [], [], [], None
         for frame, path in frames:
             if frame not in want:
