@@ -346,6 +346,7 @@ pub fn validate(args: &ValidateArgs) -> anyhow::Result<ValidateOutcome> {
             status_every: cfg.status.interval_s,
             scene: sim.scene(),
             foxglove: None,
+            detector: cfg.estimator.detector.mode,
         };
         eprintln!(
             "validate: flying {} on the mocked bench (camera {} m above home), recording {}",

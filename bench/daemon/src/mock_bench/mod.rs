@@ -78,6 +78,11 @@ pub struct MockBenchArgs {
     /// Serve the flight live over the Foxglove WebSocket protocol on HOST:PORT.
     #[arg(long, value_name = "HOST:PORT")]
     pub foxglove: Option<String>,
+    /// How the flight's frames are searched: `roi` (a window around the tracked tag at full
+    /// resolution, the whole frame to acquire; the live default, the same corners as a
+    /// decimation-1 full search) or `full` (every frame whole).
+    #[arg(long, default_value = "roi")]
+    pub detector: crhf_estimator::roi::DetectorMode,
 }
 
 impl MockBenchArgs {
@@ -98,7 +103,15 @@ impl MockBenchArgs {
             status_every: 0.0,
             scene,
             foxglove: None,
+            detector: crhf_estimator::roi::DetectorMode::Roi,
         }
+    }
+
+    /// The estimator options the live flight runs with by default (the detector mode set).
+    pub fn estimator_options(&self) -> crhf_estimator::frame::EstimatorOptions {
+        let mut opts = crhf_estimator::frame::EstimatorOptions::default();
+        opts.detector.mode = self.detector;
+        opts
     }
 }
 
@@ -190,7 +203,7 @@ pub async fn record_tof_calibration_live(
 ) -> anyhow::Result<DaemonReport> {
     let epoch = Instant::now();
     let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
-    let wcfg = args.scene.world_config()?;
+    let wcfg = live_world_config(args)?;
     let pads = crhf_hw_mocks::world::PadConfig::default();
     let world = World::tof_calibration(&wcfg, &pads, rise).context("building the pad floor")?;
     let rig = pad_rig_section(&args.scene.drawn_rig(), &pads);
@@ -379,7 +392,7 @@ pub async fn live_bench(
         calib: calib_file.calibration(),
         calib_file: Some(calib_file),
         tag,
-        opts: crhf_estimator::frame::EstimatorOptions::default(),
+        opts: args.estimator_options(),
         mavlink: Some(mav),
         profile: Some(profile),
         command_rate_hz: 50.0,
@@ -447,6 +460,15 @@ impl BenchClocks {
 
 /// The simulated flight: the deck where the Stewart mock's legs put it, under the camera `mount`
 /// above home; and the same world as the serial mocks see it (forward kinematics of the legs).
+/// The scene's world for the live bench: as `crhf synth` renders it, but each frame on every
+/// core (the live camera renders one frame at a time, against the clock; `crhf synth` renders
+/// whole frames in parallel instead).
+fn live_world_config(args: &MockBenchArgs) -> anyhow::Result<crhf_hw_mocks::world::WorldConfig> {
+    let mut wcfg = args.scene.world_config()?;
+    wcfg.render.threads = crhf_runs::replay::default_threads().clamp(1, 8);
+    Ok(wcfg)
+}
+
 fn flight_world(
     args: &MockBenchArgs,
     tag_cfg: &TagConfig,
@@ -454,7 +476,7 @@ fn flight_world(
     stewart: &crhf_platform::stewart::Stewart,
 ) -> anyhow::Result<(Arc<SimWorld>, Arc<dyn MockWorld>)> {
     let track = Arc::new(PlatformTrack::default());
-    let wcfg = args.scene.world_config()?;
+    let wcfg = live_world_config(args)?;
     let world = World::flight(
         &wcfg,
         tag_cfg,
@@ -611,13 +633,7 @@ pub async fn fly_live(
     calib_path: &Path,
     flight_dir: &Path,
 ) -> anyhow::Result<(DaemonReport, Option<u64>)> {
-    fly_live_with(
-        args,
-        calib_path,
-        flight_dir,
-        crhf_estimator::frame::EstimatorOptions::default(),
-    )
-    .await
+    fly_live_with(args, calib_path, flight_dir, args.estimator_options()).await
 }
 
 /// [`fly_live`] with the estimator options of a bench config (`crhf validate` on a `[sim]` bench).
