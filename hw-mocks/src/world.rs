@@ -697,10 +697,47 @@ impl World {
         self.motion.pose(t_s)
     }
 
-    /// Render the view at `t_s` with frame `index`'s noise.
+    /// Render the view at `t_s` with frame `index`'s noise. With an exposure
+    /// (`RenderOptions::exposure_s` > 0) `t_s` is its middle: the deck's own motion over
+    /// `exposure_samples` equal slices of it is averaged (motion blur), so the blurred frame is
+    /// centred on the truth at `t_s`.
     pub fn render_at(&self, index: u64, t_s: f64) -> Image {
-        let pose = self.truth(t_s);
         let seed = mix(self.seed ^ FRAME_SALT ^ mix(index));
+        let opts = self.renderer.options();
+        let n = if opts.exposure_s > 0.0 && opts.exposure_samples > 1 {
+            let half = 0.5 * opts.exposure_s;
+            let blur = self.image_motion_px(t_s - half, t_s + half);
+            // As many instants as the blur needs (a quarter pixel apart), at most the option's:
+            // a deck at rest costs one render.
+            ((blur / 0.25).ceil() as usize).clamp(1, opts.exposure_samples as usize)
+        } else {
+            1
+        };
+        if n > 1 {
+            let times = (0..n).map(|i| t_s + opts.exposure_s * ((i as f64 + 0.5) / n as f64 - 0.5));
+            let poses: Vec<Pose> = times.map(|t| self.truth(t)).collect();
+            return match &self.texture {
+                SceneTexture::Tag(b) => {
+                    let at: Vec<_> = poses.into_iter().map(|p| (p, b)).collect();
+                    self.renderer.render_exposure(&at, seed)
+                }
+                SceneTexture::Pads(p) => {
+                    let at: Vec<_> = poses
+                        .into_iter()
+                        .map(|pose| {
+                            let floor = self.pads_under_beams(&pose).unwrap_or_else(|| p.clone());
+                            (pose, floor)
+                        })
+                        .collect();
+                    self.renderer.render_exposure(&at, seed)
+                }
+                SceneTexture::Custom(c) => {
+                    let at: Vec<_> = poses.into_iter().map(|p| (p, c.as_ref())).collect();
+                    self.renderer.render_exposure(&at, seed)
+                }
+            };
+        }
+        let pose = self.truth(t_s);
         match &self.texture {
             SceneTexture::Tag(b) => self.renderer.render(&pose, b, seed),
             SceneTexture::Pads(p) => match self.pads_under_beams(&pose) {
@@ -709,6 +746,36 @@ impl World {
             },
             SceneTexture::Custom(c) => self.renderer.render(&pose, c.as_ref(), seed),
         }
+    }
+
+    /// How far (px, pinhole) points of the plane near its origin move in the image between
+    /// `t0` and `t1`: the length of the motion blur an exposure over them shows.
+    fn image_motion_px(&self, t0: f64, t1: f64) -> f64 {
+        let (a, b) = (self.truth(t0), self.truth(t1));
+        let cam = self.renderer.camera();
+        let px = |pose: &Pose, p: Point3<f64>| {
+            let q = pose * p;
+            (cam.fx * q.x / q.z, cam.fy * q.y / q.z)
+        };
+        [
+            (-0.1, -0.1),
+            (0.1, -0.1),
+            (0.1, 0.1),
+            (-0.1, 0.1),
+            (0.0, 0.0),
+        ]
+        .iter()
+        .map(|&(x, y)| {
+            let p = Point3::new(x, y, 0.0);
+            let ((u0, v0), (u1, v1)) = (px(&a, p), px(&b, p));
+            let d = ((u1 - u0).powi(2) + (v1 - v0).powi(2)).sqrt();
+            if d.is_finite() {
+                d
+            } else {
+                0.0
+            }
+        })
+        .fold(0.0, f64::max)
     }
 
     /// The pad floor with each disc centred where its beam touches the floor at `pose`
@@ -987,6 +1054,30 @@ mod tests {
             World::tof_calibration(&cfg, &bad, RisingCamera::default()),
             Err(WorldError::PadCount { .. })
         ));
+    }
+
+    #[test]
+    fn an_exposure_blurs_a_moving_deck_and_not_one_at_rest() {
+        // The deck slides 0.5 m/s in x at 1 m: over 8 ms that is 4 mm, ~1.9 px at the
+        // default camera: several instants, a frame unlike the instant's; at rest, one render.
+        let mut cfg = WorldConfig::default();
+        cfg.render.format = crate::render::OutputFormat::Gray;
+        let sliding = |t: f64| {
+            Pose::from_parts(Translation3::new(0.5 * t, 0.0, 1.0), UnitQuaternion::identity())
+        };
+        let still = |_t: f64| StaticDeck::level(1.0).0;
+        let tag = TagConfig::default();
+        let instant = World::flight(&cfg, &tag, Box::new(sliding)).unwrap();
+        let rest = World::flight(&cfg, &tag, Box::new(still)).unwrap();
+        cfg.render.exposure_s = 0.008;
+        let exposed = World::flight(&cfg, &tag, Box::new(sliding)).unwrap();
+        let rest_exposed = World::flight(&cfg, &tag, Box::new(still)).unwrap();
+        let blur = exposed.image_motion_px(-0.004, 0.004);
+        assert!((1.5..2.5).contains(&blur), "{blur} px");
+        let (a, b) = (instant.render_at(3, 0.1), exposed.render_at(3, 0.1));
+        let differ = a.data.iter().zip(&b.data).filter(|(x, y)| x != y).count();
+        assert!(differ > 500, "{differ} pixels differ");
+        assert_eq!(rest.render_at(3, 0.1), rest_exposed.render_at(3, 0.1));
     }
 
     #[test]

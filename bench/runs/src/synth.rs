@@ -82,6 +82,11 @@ pub struct SceneArgs {
     /// stating the drawing. Default: `crhf sim` realistic, `crhf synth` ideal.
     #[arg(long, value_parser = ["ideal", "realistic"])]
     pub bench: Option<String>,
+    /// Exposure time (ms): each frame integrates the deck's own motion over it (motion blur),
+    /// centred on the frame's time. Default: 8 ms on the realistic bench, 0 (an instant) on the
+    /// ideal one.
+    #[arg(long)]
+    pub exposure_ms: Option<f64>,
 }
 
 /// The realistic bench's rig: sensors this far off their drawn places (mm) …
@@ -90,6 +95,9 @@ pub const REALISTIC_RIG_OFFSET_MM: f64 = 3.0;
 pub const REALISTIC_BEAM_TILT_DEG: f64 = 1.5;
 /// The realistic bench's ToF latency and jitter (ms).
 pub const REALISTIC_TOF_LATENCY_MS: (f64, f64) = (20.0, 2.0);
+/// The realistic bench's exposure (ms, unless `--exposure-ms`): motion blur of the deck's own
+/// motion.
+pub const REALISTIC_EXPOSURE_MS: f64 = 8.0;
 /// The realistic bench's lens distortion k1, k2, p1, p2, k3 (unless `--distortion`).
 pub const REALISTIC_DISTORTION: [f64; 5] = [-0.12, 0.035, 0.0006, -0.0004, 0.0];
 
@@ -192,6 +200,7 @@ impl Default for SceneArgs {
             beam_tilt_deg: 0.0,
             rig_seed: 1,
             bench: None,
+            exposure_ms: None,
         }
     }
 }
@@ -271,6 +280,15 @@ impl SceneArgs {
         cfg.render.noise_sigma = self.noise;
         cfg.render.gain = self.gain;
         cfg.render.threads = 1;
+        let exposure_ms = self.exposure_ms.unwrap_or(if self.realistic() {
+            REALISTIC_EXPOSURE_MS
+        } else {
+            0.0
+        });
+        if !(exposure_ms.is_finite() && (0.0..=200.0).contains(&exposure_ms)) {
+            anyhow::bail!("--exposure-ms {exposure_ms}: need 0 ≤ exposure ≤ 200 ms");
+        }
+        cfg.render.exposure_s = exposure_ms / 1000.0;
         if self.gray {
             cfg.render.format = OutputFormat::Gray;
         }

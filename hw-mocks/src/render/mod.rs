@@ -67,6 +67,12 @@ pub struct RenderOptions {
     pub format: OutputFormat,
     /// Threads for the ray-casting pass (1 or 2 make sense on the bench machine).
     pub threads: usize,
+    /// Exposure time (s) for motion blur: [`Renderer::render_exposure`] averages this many
+    /// instants of it (0 s = the instant itself). The scene's motion over the exposure is the
+    /// caller's (see `World::render_at`).
+    pub exposure_s: f64,
+    /// Instants averaged over the exposure (stratified: the middle of each of n equal slices).
+    pub exposure_samples: u32,
 }
 
 impl Default for RenderOptions {
@@ -82,6 +88,8 @@ impl Default for RenderOptions {
             background: [40.0; 3],
             format: OutputFormat::Rgb,
             threads: 1,
+            exposure_s: 0.0,
+            exposure_samples: 4,
         }
     }
 }
@@ -149,6 +157,12 @@ impl RenderOptions {
         }
         if !(1..=64).contains(&self.threads) {
             return bad("threads", self.threads as f64, "1..=64");
+        }
+        if !(self.exposure_s >= 0.0 && self.exposure_s <= 1.0) {
+            return bad("exposure_s", self.exposure_s, "0..=1");
+        }
+        if !(1..=64).contains(&self.exposure_samples) {
+            return bad("exposure_samples", self.exposure_samples as f64, "1..=64");
         }
         Ok(())
     }
@@ -282,6 +296,54 @@ impl Renderer {
         seed: u64,
     ) -> Image {
         let lin = self.render_linear(plane_to_camera, texture, seed);
+        self.quantise(lin)
+    }
+
+    /// Render an exposure: the scene at each of `instants` (the poses, with each its texture,
+    /// at the middles of equal slices of the exposure) averaged in linear units — motion blur as
+    /// the sensor integrates it — then lit, blurred, given noise and quantised once, as
+    /// [`Self::render`] does for one instant. One instant is exactly [`Self::render`].
+    pub fn render_exposure<T: PlanarTexture + Sync>(
+        &self,
+        instants: &[(Pose, T)],
+        seed: u64,
+    ) -> Image {
+        let Some(((first_pose, first_tex), rest)) = instants.split_first() else {
+            return self.quantise(LinearImage {
+                width: self.camera.width,
+                height: self.camera.height,
+                channels: self.channels(),
+                data: vec![
+                    0.0;
+                    (self.camera.width * self.camera.height) as usize * self.channels()
+                ],
+            });
+        };
+        let mut img = self.cast(first_pose, first_tex);
+        for (pose, tex) in rest {
+            let next = self.cast(pose, tex);
+            for (a, b) in img.data.iter_mut().zip(&next.data) {
+                *a += b;
+            }
+        }
+        let inv = 1.0 / instants.len() as f32;
+        if instants.len() > 1 {
+            img.data.iter_mut().for_each(|v| *v *= inv);
+        }
+        self.finish(&mut img, seed);
+        self.quantise(img)
+    }
+
+    /// Channels of the output format.
+    fn channels(&self) -> usize {
+        match self.opts.format {
+            OutputFormat::Gray => 1,
+            OutputFormat::Rgb => 3,
+        }
+    }
+
+    /// Round a linear image to 8-bit pixels of the output format.
+    fn quantise(&self, lin: LinearImage) -> Image {
         let format = match self.opts.format {
             OutputFormat::Gray => PixelFormat::Gray8,
             OutputFormat::Rgb => PixelFormat::Rgb8,
@@ -304,9 +366,15 @@ impl Renderer {
         seed: u64,
     ) -> LinearImage {
         let mut img = self.cast(plane_to_camera, texture);
-        self.light(&mut img);
+        self.finish(&mut img, seed);
+        img
+    }
+
+    /// Light, optical blur and noise, in this order, on a cast image.
+    fn finish(&self, img: &mut LinearImage, seed: u64) {
+        self.light(img);
         if self.opts.blur_sigma_px > 0.0 {
-            gaussian_blur(&mut img, self.opts.blur_sigma_px);
+            gaussian_blur(img, self.opts.blur_sigma_px);
         }
         if self.opts.noise_sigma > 0.0 {
             let mut rng = StdRng::seed_from_u64(seed);
@@ -316,7 +384,6 @@ impl Renderer {
                 *v += s * z;
             }
         }
-        img
     }
 
     /// The ray-casting pass: supersampled area average of the texture, no light or noise.
@@ -1219,5 +1286,65 @@ mod tests {
         // 256 stratified samples place an edge to within a few grey levels in the worst pixel
         // (measured: 3.5 worst, 0.08 mean); a swapped side or a wrong edge is off by ~100.
         assert!(worst < 6.0 && mean < 0.15, "worst {worst}, mean {mean}");
+    }
+
+    #[test]
+    fn an_exposure_averages_the_instants_of_its_motion() {
+        // White for x ≥ 0 on a level plane: the edge's column is known at each instant. Over
+        // the exposure the plane slides 6 px in x; the blurred row holds the white area of the
+        // average edge position (area is conserved exactly), and one instant is `render`.
+        struct Step;
+        impl PlanarTexture for Step {
+            fn colour(&self, x: f64, _y: f64) -> Option<Colour> {
+                Some(if x >= 0.0 { [255.0; 3] } else { [0.0; 3] })
+            }
+            fn coverage(&self, x0: f64, _y0: f64, x1: f64, _y1: f64) -> Coverage {
+                if x0 >= 0.0 {
+                    Coverage::Uniform(Some([255.0; 3]))
+                } else if x1 < 0.0 {
+                    Coverage::Uniform(Some([0.0; 3]))
+                } else {
+                    Coverage::Edge {
+                        vertical: true,
+                        at: 0.0,
+                        below: Some([0.0; 3]),
+                        above: Some([255.0; 3]),
+                    }
+                }
+            }
+        }
+        let cam = small_cam();
+        let h = 2.0;
+        let opts = RenderOptions {
+            format: OutputFormat::Gray,
+            ..Default::default()
+        };
+        let r = Renderer::new(cam, opts).unwrap();
+        // The plane origin at column u: x_cam = (u − cx)/fx · h.
+        let at_col = |u: f64| {
+            Pose::from_parts(
+                Translation3::new((u - cam.cx) / cam.fx * h, 0.0, h),
+                UnitQuaternion::identity(),
+            )
+        };
+        let cols = [27.1, 29.1, 31.1, 33.1];
+        let instants: Vec<_> = cols.iter().map(|&u| (at_col(u), Step)).collect();
+        let img = r.render_exposure(&instants, 0);
+        let row = &img.data[20 * 64..21 * 64];
+        let white: f64 = row.iter().map(|&v| v as f64 / 255.0).sum();
+        let mean_col = cols.iter().sum::<f64>() / 4.0;
+        // Pixel u covers [u − ½, u + ½]: white from the edge to the right end (63.5).
+        assert!(
+            (white - (63.5 - mean_col)).abs() < 4.0 / 255.0 * 64.0 / 16.0,
+            "white {white} vs {}",
+            63.5 - mean_col
+        );
+        // Blurred over ~6 px: intermediate levels there, none far from it.
+        let grey = row.iter().filter(|&&v| v > 0 && v < 255).count();
+        assert!((5..=8).contains(&grey), "{grey} grey pixels: {row:?}");
+        assert_eq!(
+            r.render_exposure(&[(at_col(30.0), Step)], 3),
+            r.render(&at_col(30.0), &Step, 3)
+        );
     }
 }
