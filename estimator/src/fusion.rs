@@ -70,7 +70,7 @@ impl Default for FusionOptions {
             filter: PoseFilterOptions::default(),
             corner_sigma_px: None,
             initial_corner_sigma_px: 0.3,
-            min_corner_sigma_px: 0.02,
+            min_corner_sigma_px: 0.01,
             corner_learn_rate: 0.05,
             aligned_range_sigma_m: 0.005,
             occlusion_s: 1.0,
@@ -163,6 +163,8 @@ pub struct Fusion {
     ranges: RangeFilter,
     filter: PoseFilter,
     corner_var: Option<f64>,
+    /// Frames the corner variance has learned from.
+    corner_frames: u64,
     last_tag_s: f64,
 }
 
@@ -174,6 +176,7 @@ impl Fusion {
             ranges: RangeFilter::new(nsensors, opts.range),
             filter: PoseFilter::new(opts.filter),
             corner_var: None,
+            corner_frames: 0,
             last_tag_s: f64::NEG_INFINITY,
         }
     }
@@ -301,19 +304,38 @@ impl Fusion {
             corner_sigma_px: sigma_px,
             ranges: obs,
         };
-        let Some(sol) = solve_joint(&problem, &starts, &self.opts.joint) else {
+        let Some(mut sol) = solve_joint(&problem, &starts, &self.opts.joint) else {
             return invalid(FusedMode::Failed);
         };
         self.last_tag_s = t_s;
-        // Learn the corner σ from this frame's residuals (their degrees of freedom unbias it).
+        // Learn the corner σ from this frame's residuals (their degrees of freedom unbias it):
+        // the plain mean of the first frames' estimates (1/n), then an exponential average
+        // (`corner_learn_rate`), so a start far from the camera's real noise is forgotten in a
+        // few frames, not a few hundred.
+        let mut sigma_px = sigma_px;
         if self.opts.corner_sigma_px.is_none() && sol.corner_dof > 0.5 {
             let v = sol.corner_ssr_px2 / sol.corner_dof;
             if v.is_finite() {
-                let a = self.opts.corner_learn_rate.clamp(0.0, 1.0);
+                let n = self.corner_frames as f64;
+                let a = (1.0 / (n + 1.0)).max(self.opts.corner_learn_rate.clamp(0.0, 1.0));
                 self.corner_var = Some(match self.corner_var {
                     Some(old) => old + a * (v.min(25.0 * old.max(1e-4)) - old),
                     None => v,
                 });
+                self.corner_frames += 1;
+                // The very first frame was solved with the initial guess: solve it again with
+                // what it taught (once per estimator).
+                if self.corner_frames == 1 {
+                    let learned = self.corner_sigma_px();
+                    let again = JointProblem {
+                        corner_sigma_px: learned,
+                        ..problem.clone()
+                    };
+                    if let Some(s) = solve_joint(&again, &starts, &self.opts.joint) {
+                        sol = s;
+                        sigma_px = learned;
+                    }
+                }
             }
         }
         let used = problem.ranges.len() - sol.rejected_sensors.len();

@@ -1063,7 +1063,10 @@ mod tests {
         let mut cfg = WorldConfig::default();
         cfg.render.format = crate::render::OutputFormat::Gray;
         let sliding = |t: f64| {
-            Pose::from_parts(Translation3::new(0.5 * t, 0.0, 1.0), UnitQuaternion::identity())
+            Pose::from_parts(
+                Translation3::new(0.5 * t, 0.0, 1.0),
+                UnitQuaternion::identity(),
+            )
         };
         let still = |_t: f64| StaticDeck::level(1.0).0;
         let tag = TagConfig::default();
