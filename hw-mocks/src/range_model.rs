@@ -7,6 +7,17 @@
 //! exact + N(0, σ²). Then quantisation to `quantum_m` (rounding). Every reading draws from its
 //! own RNG seeded by (seed, sensor, sample index), so readings do not depend on query order.
 //! The plane is unbounded (a beam off the painted board still hits the deck plane).
+//!
+//! **Beam footprint** (`footprint_deg` > 0, [`TofSim::measure_scene`]): a real sensor's beam is a
+//! cone (TFmini ≈ 2.3° full angle, TF-Luna 2°, TFmini-S 3.6°) and a single-return sensor reports
+//! the strength-weighted range of everything the cone lights. The cone is a fixed set of
+//! [`FOOTPRINT_RINGS`] × [`FOOTPRINT_RAYS_PER_RING`] rays on equal-area rings (each ray stands
+//! for the same solid angle of a uniform beam); ray i returns w_i = ρ_i·cos γ_i / d_i² (a
+//! Lambertian target of reflectance ρ — the texture's brightness — at incidence γ, range d), and
+//! the reading is Σ w_i d_i / Σ w_i before the noise above. Rays off the textured area go on to
+//! a level background floor `background_m` along the optical axis (or return nothing), so a
+//! footprint straddling the deck's edge reads a mix of deck and floor — the "flying pixel" — and
+//! a weaker strength. The strength is `strength_at_1m` · mean_i(ρ_i cos γ_i d_i^−exponent).
 
 use crhf_estimator::Pose;
 use nalgebra::{Unit, Vector3};
@@ -103,6 +114,13 @@ pub struct TofNoise {
     pub strength_at_1m: f64,
     /// Strength falls as d^−exponent (0 = constant, 2 = inverse square).
     pub strength_exponent: f64,
+    /// Full angle of the beam's cone, degrees (0 = one ray along the axis; TFmini ≈ 2.3).
+    pub footprint_deg: f64,
+    /// With a footprint: a level floor this far along the camera's optical axis (m) that rays
+    /// off the textured area return from; `None` = they return nothing.
+    pub background_m: Option<f64>,
+    /// Reflectance (0..=1) of that floor.
+    pub background_reflectance: f64,
 }
 
 impl Default for TofNoise {
@@ -117,8 +135,48 @@ impl Default for TofNoise {
             min_range_m: 0.0,
             strength_at_1m: 1000.0,
             strength_exponent: 0.0,
+            footprint_deg: 0.0,
+            background_m: None,
+            background_reflectance: 0.16,
         }
     }
+}
+
+/// Rings of the footprint's ray set.
+pub const FOOTPRINT_RINGS: usize = 4;
+/// Rays on each ring of the footprint (a multiple of 2: the set is symmetric through its axis).
+pub const FOOTPRINT_RAYS_PER_RING: usize = 12;
+
+/// The footprint's rays as (off-axis angle, azimuth) pairs (rad) for a cone of full angle
+/// `full_rad`: ring k at θ_half·√((k + ½)/K) (equal-area rings, equal rays per ring, so each ray
+/// stands for the same solid angle), azimuths (j + (k + ½)/K)·2π/M — no ray lies on a line
+/// through the axis at a multiple of 2π/M (the x and y axes among them), and the set is
+/// symmetric through the axis, so a straight edge through the axis splits it half and half.
+pub fn footprint_rays(full_rad: f64) -> Vec<(f64, f64)> {
+    let (k_n, m_n) = (FOOTPRINT_RINGS, FOOTPRINT_RAYS_PER_RING);
+    let half = full_rad / 2.0;
+    let mut v = Vec::with_capacity(k_n * m_n);
+    for k in 0..k_n {
+        let theta = half * ((k as f64 + 0.5) / k_n as f64).sqrt();
+        for j in 0..m_n {
+            let phi =
+                (j as f64 + (k as f64 + 0.5) / k_n as f64) * std::f64::consts::TAU / m_n as f64;
+            v.push((theta, phi));
+        }
+    }
+    v
+}
+
+/// What a footprint returned before the sensor noise: the strength-weighted range and the
+/// relative strength (1 = a white target filling the beam at 1 m, normal incidence).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FootprintReturn {
+    /// Σ w_i d_i / Σ w_i, metres.
+    pub range_m: f64,
+    /// mean_i(ρ_i cos γ_i d_i^−exponent).
+    pub relative_strength: f64,
+    /// Share of the return weight Σ w_i that came from the deck plane (0..=1).
+    pub deck_share: f64,
 }
 
 /// Errors in the ToF simulation's configuration.
@@ -191,6 +249,21 @@ impl TofNoise {
         if !(self.strength_exponent >= 0.0 && self.strength_exponent <= 4.0) {
             return bad("strength_exponent", self.strength_exponent, "0..=4");
         }
+        if !(self.footprint_deg >= 0.0 && self.footprint_deg <= 20.0) {
+            return bad("footprint_deg", self.footprint_deg, "0..=20");
+        }
+        if let Some(b) = self.background_m {
+            if !(b > 0.0 && b.is_finite()) {
+                return bad("background_m", b, "finite, > 0");
+            }
+        }
+        if !(0.0..=1.0).contains(&self.background_reflectance) {
+            return bad(
+                "background_reflectance",
+                self.background_reflectance,
+                "0..=1",
+            );
+        }
         Ok(())
     }
 }
@@ -261,14 +334,118 @@ impl TofSim {
 
     /// Reading number `index` of sensor `sensor` (0-based) against the plane `plane_to_camera`.
     /// Deterministic in (seed, sensor, index). `None` if there is no such sensor.
+    /// With a footprint the plane is white (reflectance 1) and unbounded.
     pub fn measure(&self, sensor: usize, index: u64, plane_to_camera: &Pose) -> Option<TofReading> {
+        if self.noise.footprint_deg > 0.0 {
+            return self.measure_scene(sensor, index, plane_to_camera, &|_, _| Some(1.0));
+        }
         let m = self.mounts.get(sensor)?;
         let exact = m.exact_range(plane_to_camera);
         Some(self.apply_noise(exact, sensor, index))
     }
 
-    /// The noise model applied to an exact range (`None` = the beam misses).
+    /// Reading number `index` of sensor `sensor` against the plane `plane_to_camera` painted
+    /// with `reflectance` (plane coordinates, m → 0..=1; `None` off the textured area): with a
+    /// footprint, the strength-weighted return of its rays (module docs); without one, exactly
+    /// [`Self::measure`] (the unbounded plane). `None` if there is no such sensor.
+    pub fn measure_scene(
+        &self,
+        sensor: usize,
+        index: u64,
+        plane_to_camera: &Pose,
+        reflectance: &dyn Fn(f64, f64) -> Option<f64>,
+    ) -> Option<TofReading> {
+        let m = self.mounts.get(sensor)?;
+        let exact = m.exact_range(plane_to_camera);
+        if self.noise.footprint_deg == 0.0 {
+            return Some(self.apply_noise(exact, sensor, index));
+        }
+        let ret = self.footprint_return(m, plane_to_camera, reflectance);
+        Some(self.noisy(exact, ret, false, sensor, index))
+    }
+
+    /// The footprint's return of mount `m` on the plane `plane_to_camera` (module docs);
+    /// `None` when no ray returns anything.
+    pub fn footprint_return(
+        &self,
+        m: &SensorMount,
+        plane_to_camera: &Pose,
+        reflectance: &dyn Fn(f64, f64) -> Option<f64>,
+    ) -> Option<FootprintReturn> {
+        let axis = m.unit_dir()?.into_inner();
+        // Two unit vectors across the beam.
+        let seed = if axis.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let u = (seed - axis * axis.dot(&seed)).normalize();
+        let v = axis.cross(&u);
+        let n = plane_to_camera.rotation * Vector3::z();
+        let t = plane_to_camera.translation.vector;
+        let origin = Vector3::from(m.pos);
+        let inv = plane_to_camera.inverse();
+        let nz = &self.noise;
+        let rays = footprint_rays(nz.footprint_deg.to_radians());
+        let (mut sw, mut swd, mut deck_w, mut strength) = (0.0, 0.0, 0.0, 0.0);
+        for &(theta, phi) in &rays {
+            let (sp, cp) = phi.sin_cos();
+            let d = (axis + (u * cp + v * sp) * theta.tan()).normalize();
+            // The deck plane first (it lies between the sensor and the floor) …
+            let nd = n.dot(&d);
+            let s_deck = n.dot(&(t - origin)) / nd;
+            let on_deck = (s_deck > 0.0 && s_deck.is_finite())
+                .then(|| {
+                    let p = inv * nalgebra::Point3::from(origin + d * s_deck);
+                    reflectance(p.x, p.y).map(|rho| (s_deck, rho, nd.abs(), true))
+                })
+                .flatten();
+            // … then the background floor.
+            let hit = on_deck.or_else(|| {
+                let b = nz.background_m?;
+                let s = (b - origin.z) / d.z;
+                (d.z > 0.0 && s > 0.0).then_some((s, nz.background_reflectance, d.z, false))
+            });
+            let Some((dist, rho, cos_g, deck)) = hit else {
+                continue;
+            };
+            let rho = rho.clamp(0.0, 1.0);
+            let w = rho * cos_g / (dist * dist);
+            sw += w;
+            swd += w * dist;
+            if deck {
+                deck_w += w;
+            }
+            strength += rho * cos_g * dist.powf(-nz.strength_exponent);
+        }
+        (sw > 0.0).then(|| FootprintReturn {
+            range_m: swd / sw,
+            relative_strength: strength / rays.len() as f64,
+            deck_share: deck_w / sw,
+        })
+    }
+
+    /// The noise model applied to an exact range (`None` = the beam misses), one ray: the
+    /// strength follows the distance read.
     pub fn apply_noise(&self, exact: Option<f64>, sensor: usize, index: u64) -> TofReading {
+        let ret = exact.map(|e| FootprintReturn {
+            range_m: e,
+            relative_strength: 1.0,
+            deck_share: 1.0,
+        });
+        self.noisy(exact, ret, true, sensor, index)
+    }
+
+    /// The noise model applied to what the beam returned (`ret`), the axis truth `exact` kept;
+    /// `one_ray`: the strength follows the distance read, else the return's.
+    fn noisy(
+        &self,
+        exact: Option<f64>,
+        ret: Option<FootprintReturn>,
+        one_ray: bool,
+        sensor: usize,
+        index: u64,
+    ) -> TofReading {
         let nz = &self.noise;
         let mut rng = StdRng::seed_from_u64(mix(self.seed ^ mix(((sensor as u64) << 48) ^ index)));
         // Fixed draw order so that every reading consumes the same stream.
@@ -282,7 +459,8 @@ impl TofSim {
             exact_m: exact,
             outlier: false,
         };
-        let Some(e) = exact else { return none };
+        let Some(ret) = ret else { return none };
+        let e = ret.range_m;
         if e > nz.max_range_m || e < nz.min_range_m || u_drop < nz.dropout_prob {
             return none;
         }
@@ -299,10 +477,16 @@ impl TofSim {
             raw
         };
         let d = d.max(0.0);
-        let strength = if d > 0.0 {
-            nz.strength_at_1m * d.powf(-nz.strength_exponent)
-        } else {
+        // One ray: the strength of the distance read (an outlier's too); a footprint: its return's.
+        let strength = if one_ray {
             nz.strength_at_1m
+                * if d > 0.0 {
+                    d.powf(-nz.strength_exponent)
+                } else {
+                    1.0
+                }
+        } else {
+            nz.strength_at_1m * ret.relative_strength
         };
         TofReading {
             d_m: Some(d),
@@ -453,6 +637,135 @@ mod tests {
         assert!(fwd.iter().eq(rev.iter().rev()));
         let other: Vec<_> = (0..50).map(|k| c.measure(k % 4, k as u64, &p)).collect();
         assert_ne!(fwd, other);
+    }
+
+    fn footprint_sim(deg: f64, background_m: Option<f64>, exponent: f64) -> TofSim {
+        let noise = TofNoise {
+            quantum_m: 0.0,
+            footprint_deg: deg,
+            background_m,
+            strength_exponent: exponent,
+            ..Default::default()
+        };
+        TofSim::new(vec![SensorMount::at(0.0, 0.0)], noise, 3).unwrap()
+    }
+
+    #[test]
+    fn footprint_rays_split_half_and_half_about_any_axis_line() {
+        let rays = footprint_rays(2.3f64.to_radians());
+        assert_eq!(rays.len(), FOOTPRINT_RINGS * FOOTPRINT_RAYS_PER_RING);
+        let half = 1.15f64.to_radians();
+        assert!(rays.iter().all(|(t, _)| *t > 0.0 && *t < half));
+        // Lines through the axis at 0°, 30°, …: never a ray on one, equal counts either side.
+        for k in 0..FOOTPRINT_RAYS_PER_RING {
+            let a = k as f64 * std::f64::consts::TAU / FOOTPRINT_RAYS_PER_RING as f64;
+            let side: Vec<f64> = rays.iter().map(|(_, p)| (p - a).sin()).collect();
+            assert!(
+                side.iter().all(|s| s.abs() > 1e-3),
+                "a ray on the line at {a}"
+            );
+            assert_eq!(side.iter().filter(|s| **s > 0.0).count(), rays.len() / 2);
+        }
+    }
+
+    #[test]
+    fn footprint_on_a_flat_plane_reads_the_axis_range_plus_its_path_excess() {
+        // Normal incidence at h: ray θ runs d = h / cos θ and returns w ∝ cos θ · cos² θ / h², so
+        // the mix is h·Σcos²θ / Σcos³θ = h(1 + ⟨θ²⟩/2 + O(θ⁴)), and ⟨θ²⟩ = θ_half²/2 on
+        // equal-area rings: h(1 + θ_half²/4) within h·θ_half⁴. Strength (inverse square):
+        // 1000·⟨cos³θ⟩/h² = 1000/h²·(1 − ¾θ_half²) within 1000/h²·θ_half⁴.
+        for (deg, h) in [(2.3f64, 1.5), (3.6, 0.8), (2.0, 3.0)] {
+            let sim = footprint_sim(deg, None, 2.0);
+            let th = deg.to_radians() / 2.0;
+            let r = sim.measure(0, 0, &level(h)).unwrap();
+            let d = r.d_m.unwrap();
+            assert!(d > h && d < h / th.cos(), "{d} outside [{h}, h/cos θ]");
+            let want = h * (1.0 + th * th / 4.0);
+            assert!(
+                (d - want).abs() < h * th.powi(4),
+                "{deg}° at {h} m: {d} vs {want}"
+            );
+            let s_want = 1000.0 / (h * h) * (1.0 - 0.75 * th * th);
+            assert!((r.strength as f64 - s_want).abs() <= 0.5 + 1000.0 / (h * h) * th.powi(4));
+            assert_eq!(r.exact_m, Some(h));
+        }
+        // The same through measure_scene with a uniform white texture.
+        let sim = footprint_sim(2.3, None, 2.0);
+        assert_eq!(
+            sim.measure_scene(0, 0, &level(1.5), &|_, _| Some(1.0)),
+            sim.measure(0, 0, &level(1.5))
+        );
+    }
+
+    #[test]
+    fn footprint_across_a_step_mixes_deck_and_floor_by_their_returns() {
+        // Deck at h1 (reflectance ρ1) for plane x < 0, nothing beyond; floor at h2 (ρ2). The edge
+        // runs through the beam axis: half the rays on each. Returns ρ/h² per ray (to θ² order),
+        // so the reading is (ρ1/h1 + ρ2/h2) / (ρ1/h1² + ρ2/h2²), the deck's share of the weight
+        // (ρ1/h1²) / (ρ1/h1² + ρ2/h2²), both within the θ_half² path and cosine factors.
+        let (h1, h2, rho1) = (1.0, 2.2, 0.9);
+        let sim = footprint_sim(2.3, Some(h2), 2.0);
+        let rho2 = sim.noise().background_reflectance;
+        let th = 1.15f64.to_radians();
+        let edge = |x: f64, _y: f64| (x < 0.0).then_some(rho1);
+        let ret = sim
+            .footprint_return(&sim.mounts()[0], &level(h1), &edge)
+            .unwrap();
+        let (a, b) = (rho1 / (h1 * h1), rho2 / (h2 * h2));
+        let want = (a * h1 + b * h2) / (a + b);
+        assert!(ret.range_m > h1 && ret.range_m < h2);
+        assert!(
+            (ret.range_m - want).abs() < 2.0 * h2 * th * th,
+            "{} vs {want}",
+            ret.range_m
+        );
+        assert!((ret.deck_share - a / (a + b)).abs() < 3.0 * th * th);
+        // Strength: half the rays on the deck, half on the dark far floor.
+        let full = sim
+            .footprint_return(&sim.mounts()[0], &level(h1), &|_, _| Some(rho1))
+            .unwrap();
+        let s_want = 0.5 * (rho1 / (h1 * h1) + rho2 / (h2 * h2));
+        assert!((ret.relative_strength - s_want).abs() < 3.0 * th * th * s_want);
+        assert!(ret.relative_strength < 0.6 * full.relative_strength);
+        // No floor: the rays off the deck return nothing, the reading is the deck's.
+        let bare = footprint_sim(2.3, None, 2.0);
+        let r = bare
+            .footprint_return(&bare.mounts()[0], &level(h1), &edge)
+            .unwrap();
+        assert!((r.range_m - h1).abs() < h1 * th * th && r.deck_share == 1.0);
+        // Everything off the deck and no floor: no reading at all.
+        let r = bare.measure_scene(0, 0, &level(h1), &|_, _| None).unwrap();
+        assert_eq!((r.d_m, r.strength), (None, 0));
+    }
+
+    #[test]
+    fn black_cells_return_less_and_pull_the_mix_towards_white() {
+        // A plane tilted 20° about y: across the footprint the range changes with plane x. Black
+        // (ρ 0.05) on one side of x = 0, white on the other: the mix leans to the white half's
+        // mean range, ≈ (4/3π)·r·tan 20° ≈ 7 mm off the uniform reading for the footprint radius
+        // r = 1.5 m·tan 1.8° = 47 mm; swapping the colours leans it the other way.
+        let pose = Pose::from_parts(
+            Translation3::new(0.0, 0.0, 1.5),
+            UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.35),
+        );
+        let sim = footprint_sim(3.6, None, 2.0);
+        let m = &sim.mounts()[0];
+        let uni = sim.footprint_return(m, &pose, &|_, _| Some(1.0)).unwrap();
+        let wb = |x: f64, _y: f64| Some(if x > 0.0 { 0.05 } else { 1.0 });
+        let bw = |x: f64, _y: f64| Some(if x > 0.0 { 1.0 } else { 0.05 });
+        let a = sim.footprint_return(m, &pose, &wb).unwrap();
+        let b = sim.footprint_return(m, &pose, &bw).unwrap();
+        let (da, db) = (a.range_m - uni.range_m, b.range_m - uni.range_m);
+        let lean =
+            4.0 / (3.0 * std::f64::consts::PI) * 1.5 * 1.8f64.to_radians().tan() * 0.35f64.tan();
+        assert!(da * db < 0.0, "{da} {db}");
+        for e in [da, db] {
+            assert!(
+                (e.abs() - 0.95 * lean).abs() < 0.25 * lean,
+                "{e} vs ≈{lean}"
+            );
+        }
+        assert!(a.relative_strength < 0.6 * uni.relative_strength);
     }
 
     #[test]

@@ -349,6 +349,8 @@ pub struct WorldConfig {
     pub tof: TofNoise,
     /// Master seed for image noise and ToF noise.
     pub seed: u64,
+    /// The camera's exposure and black level drifting frame by frame (`None`: steady).
+    pub exposure: Option<ExposureDrift>,
 }
 
 impl Default for WorldConfig {
@@ -359,8 +361,78 @@ impl Default for WorldConfig {
             render: RenderOptions::default(),
             tof: TofNoise::default(),
             seed: 0,
+            exposure: None,
         }
     }
+}
+
+/// An auto-exposure hunting: the frame's gain and black level drift slowly, as sums of two
+/// sines of incommensurate periods with phases drawn from the world's seed. Frame k at t has
+/// gain = `RenderOptions::gain` · (1 + `gain_amplitude` · (0.6 sin(2πt/P₁ + φ₁) + 0.4 sin(2πt/P₂ + φ₂)))
+/// and offset = `RenderOptions::offset` + `offset_amplitude` · sin(2πt/P₃ + φ₃); P = `periods_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExposureDrift {
+    /// Largest relative gain excursion (0.15 = ±15 %).
+    pub gain_amplitude: f64,
+    /// Largest black-level excursion, grey levels.
+    pub offset_amplitude: f64,
+    /// Periods P₁, P₂ (gain) and P₃ (black level), seconds.
+    pub periods_s: [f64; 3],
+}
+
+impl Default for ExposureDrift {
+    /// ±15 % gain over 4.7 s and 11.3 s, ±6 grey levels of black level over 7.9 s.
+    fn default() -> Self {
+        Self {
+            gain_amplitude: 0.15,
+            offset_amplitude: 6.0,
+            periods_s: [4.7, 11.3, 7.9],
+        }
+    }
+}
+
+impl ExposureDrift {
+    /// (gain factor, black-level offset in grey levels) at `t_s` for a world of seed `seed`.
+    pub fn at(&self, t_s: f64, seed: u64) -> (f64, f64) {
+        let phase = |k: u64| {
+            (mix(seed ^ 0xE7A0_5000_0000_0000 ^ k) >> 11) as f64 / (1u64 << 53) as f64 * TAU
+        };
+        let w = |k: usize| TAU * t_s / self.periods_s[k] + phase(k as u64);
+        let g = 1.0 + self.gain_amplitude * (0.6 * w(0).sin() + 0.4 * w(1).sin());
+        (g, self.offset_amplitude * w(2).sin())
+    }
+
+    /// Check the amplitudes (gain within ±90 %) and periods (positive, finite).
+    pub fn validate(&self) -> Result<(), WorldError> {
+        if !(self.gain_amplitude >= 0.0 && self.gain_amplitude <= 0.9) {
+            return Err(WorldError::BadRate {
+                field: "exposure.gain_amplitude (0..=0.9)",
+                value: self.gain_amplitude,
+            });
+        }
+        if !(self.offset_amplitude >= 0.0 && self.offset_amplitude <= 100.0) {
+            return Err(WorldError::BadRate {
+                field: "exposure.offset_amplitude (0..=100)",
+                value: self.offset_amplitude,
+            });
+        }
+        for p in self.periods_s {
+            if !(p > 0.0 && p.is_finite()) {
+                return Err(WorldError::BadRate {
+                    field: "exposure.periods_s",
+                    value: p,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A colour's reflectance for the ToF sensors' footprint: its mean channel over 255 (a black tag
+/// cell returns less than a white one).
+pub fn reflectance(c: Colour) -> f64 {
+    ((c[0] + c[1] + c[2]) as f64 / (3.0 * 255.0)).clamp(0.0, 1.0)
 }
 
 /// Errors building a world.
@@ -493,6 +565,8 @@ pub struct World {
     pad_colours: Vec<String>,
     /// Pads re-centred under the beams in every frame ([`PadConfig::follow_beams`]).
     follow: Option<PadFloorSpec>,
+    /// Per-frame exposure drift.
+    exposure: Option<ExposureDrift>,
 }
 
 /// The discs and floor of a pad floor whose discs follow the beams.
@@ -515,6 +589,9 @@ impl World {
     ) -> Result<Self, WorldError> {
         let renderer = Renderer::new(cfg.camera, cfg.render.clone())?;
         let tof = TofSim::new(cfg.rig.clone(), cfg.tof, cfg.seed)?;
+        if let Some(e) = &cfg.exposure {
+            e.validate()?;
+        }
         Ok(Self {
             camera: cfg.camera,
             texture,
@@ -524,6 +601,7 @@ impl World {
             seed: cfg.seed,
             pad_colours: Vec::new(),
             follow: None,
+            exposure: cfg.exposure,
         })
     }
 
@@ -697,18 +775,77 @@ impl World {
         self.motion.pose(t_s)
     }
 
-    /// Render the view at `t_s` with frame `index`'s noise.
+    /// Render the view at `t_s` with frame `index`'s noise (and the exposure at `t_s`, when it
+    /// drifts).
     pub fn render_at(&self, index: u64, t_s: f64) -> Image {
         let pose = self.truth(t_s);
         let seed = mix(self.seed ^ FRAME_SALT ^ mix(index));
+        let drifted = self.exposure.and_then(|e| {
+            let (g, o) = e.at(t_s, self.seed);
+            let base = self.renderer.options();
+            let opts = RenderOptions {
+                gain: base.gain * g,
+                offset: base.offset + o,
+                ..base.clone()
+            };
+            self.renderer.with_options(opts).ok()
+        });
+        let renderer = drifted.as_ref().unwrap_or(&self.renderer);
         match &self.texture {
-            SceneTexture::Tag(b) => self.renderer.render(&pose, b, seed),
+            SceneTexture::Tag(b) => renderer.render(&pose, b, seed),
             SceneTexture::Pads(p) => match self.pads_under_beams(&pose) {
-                Some(moved) => self.renderer.render(&pose, &moved, seed),
-                None => self.renderer.render(&pose, p, seed),
+                Some(moved) => renderer.render(&pose, &moved, seed),
+                None => renderer.render(&pose, p, seed),
             },
-            SceneTexture::Custom(c) => self.renderer.render(&pose, c.as_ref(), seed),
+            SceneTexture::Custom(c) => renderer.render(&pose, c.as_ref(), seed),
         }
+    }
+
+    /// The (gain factor, black-level offset) frames at `t_s` are rendered with on top of the
+    /// configured ones ((1, 0) when the exposure is steady).
+    pub fn exposure_at(&self, t_s: f64) -> (f64, f64) {
+        self.exposure.map_or((1.0, 0.0), |e| e.at(t_s, self.seed))
+    }
+
+    /// `f` given the reflectance of the scene's texture at the plane pose `pose` (the pads where
+    /// they are at `pose`).
+    fn with_reflectance<R>(
+        &self,
+        pose: &Pose,
+        f: impl FnOnce(&dyn Fn(f64, f64) -> Option<f64>) -> R,
+    ) -> R {
+        let refl = |t: &dyn PlanarTexture, x: f64, y: f64| t.colour(x, y).map(reflectance);
+        match &self.texture {
+            SceneTexture::Tag(b) => f(&|x, y| refl(b, x, y)),
+            SceneTexture::Pads(p) => {
+                let moved = self.pads_under_beams(pose);
+                let floor = moved.as_ref().unwrap_or(p);
+                f(&|x, y| refl(floor, x, y))
+            }
+            SceneTexture::Custom(c) => f(&|x, y| refl(c.as_ref(), x, y)),
+        }
+    }
+
+    /// Reading `index` of sensor `sensor` (0-based) at the plane pose `pose`: the footprint over
+    /// the scene's texture, or the single ray on the unbounded plane (range_model docs).
+    fn measure_tof(&self, sensor: usize, index: u64, pose: &Pose) -> Option<TofReading> {
+        if self.tof.noise().footprint_deg == 0.0 {
+            return self.tof.measure(sensor, index, pose);
+        }
+        self.with_reflectance(pose, |r| self.tof.measure_scene(sensor, index, pose, r))
+    }
+
+    /// What sensor `sensor` (1-based) reads at `t_s` before its noise: the footprint's
+    /// strength-weighted range over the scene (range_model docs), or the axis's exact range
+    /// without a footprint; `None` = no return. What the PTY ToF mocks range.
+    pub fn noiseless_range(&self, sensor: u8, t_s: f64) -> Option<f64> {
+        let m = self.rig().get((sensor as usize).checked_sub(1)?)?;
+        let pose = self.truth(t_s);
+        if self.tof.noise().footprint_deg == 0.0 {
+            return m.exact_range(&pose);
+        }
+        self.with_reflectance(&pose, |r| self.tof.footprint_return(m, &pose, r))
+            .map(|r| r.range_m)
     }
 
     /// The pad floor with each disc centred where its beam touches the floor at `pose`
@@ -754,14 +891,14 @@ impl World {
     pub fn ranges_at(&self, t_s: f64, index: u64) -> Vec<TofReading> {
         let pose = self.truth(t_s);
         (0..self.tof.mounts().len())
-            .filter_map(|s| self.tof.measure(s, index, &pose))
+            .filter_map(|s| self.measure_tof(s, index, &pose))
             .collect()
     }
 
     /// One reading of sensor `sensor` (1-based) at `t_s`, noise from reading number `index`.
     pub fn range(&self, sensor: u8, t_s: f64, index: u64) -> Option<TofReading> {
         let s = (sensor as usize).checked_sub(1)?;
-        self.tof.measure(s, index, &self.truth(t_s))
+        self.measure_tof(s, index, &self.truth(t_s))
     }
 
     /// The asynchronous ToF stream of a run of `duration_s`, in time order (sensor order at
@@ -800,7 +937,7 @@ impl World {
                 if t_s >= duration_s {
                     break;
                 }
-                if let Some(r) = self.tof.measure(s, k, &self.truth(t_s)) {
+                if let Some(r) = self.measure_tof(s, k, &self.truth(t_s)) {
                     out.push(TofSample {
                         t_s,
                         sensor: (s + 1) as u8,
@@ -1026,6 +1163,110 @@ mod tests {
                 1.0
             )
             .is_err());
+    }
+
+    fn small_camera() -> CameraModel {
+        CameraModel {
+            width: 64,
+            height: 64,
+            fx: 60.0,
+            fy: 60.0,
+            cx: 31.5,
+            cy: 31.5,
+            dist: [0.0; 5],
+        }
+    }
+
+    #[test]
+    fn exposure_drift_scales_each_frame_by_its_own_gain_and_black_level() {
+        let cfg = WorldConfig {
+            camera: small_camera(),
+            render: RenderOptions {
+                format: crate::render::OutputFormat::Gray,
+                ..Default::default()
+            },
+            exposure: Some(ExposureDrift::default()),
+            seed: 4,
+            ..Default::default()
+        };
+        let grey = Arc::new(crate::scene::Uniform([100.0; 3]));
+        let w = World::new(
+            &cfg,
+            SceneTexture::Custom(grey),
+            Box::new(StaticDeck::level(1.0)),
+        )
+        .unwrap();
+        let (mut lo, mut hi) = (f64::MAX, f64::MIN);
+        for k in 0..40u64 {
+            let t = k as f64 * 0.75;
+            let (g, o) = w.exposure_at(t);
+            lo = lo.min(g);
+            hi = hi.max(g);
+            let img = w.render_at(k, t);
+            let mean = img.data.iter().map(|&v| v as f64).sum::<f64>() / img.data.len() as f64;
+            // Every pixel is 100·g + o, rounded.
+            assert!(
+                (mean - (100.0 * g + o)).abs() <= 0.5,
+                "frame {k}: {mean} vs {}",
+                100.0 * g + o
+            );
+        }
+        assert!(lo >= 0.85 && hi <= 1.15, "gain in [{lo}, {hi}]");
+        assert!(hi - lo > 0.15, "the gain hardly drifts: [{lo}, {hi}]");
+        // Steady without drift; the drift is the seed's.
+        let steady = World::new(
+            &WorldConfig {
+                exposure: None,
+                ..cfg.clone()
+            },
+            SceneTexture::Custom(Arc::new(crate::scene::Uniform([100.0; 3]))),
+            Box::new(StaticDeck::level(1.0)),
+        )
+        .unwrap();
+        assert_eq!(steady.exposure_at(3.0), (1.0, 0.0));
+        assert_ne!(
+            ExposureDrift::default().at(3.0, 4),
+            ExposureDrift::default().at(3.0, 5)
+        );
+        let bad = WorldConfig {
+            exposure: Some(ExposureDrift {
+                gain_amplitude: 2.0,
+                ..Default::default()
+            }),
+            ..cfg
+        };
+        assert!(World::static_deck(&bad, &TagConfig::default(), 1.0).is_err());
+    }
+
+    #[test]
+    fn a_footprint_on_the_board_edge_reads_between_board_and_floor() {
+        // The board (0.6 m) shifted so sensor 3's beam axis (x = −0.0969) meets its edge
+        // (plane x = −0.3); the floor 1.3 m further. Sensors 1 and 2 stay well on the board.
+        let a = 0.137 * std::f64::consts::FRAC_1_SQRT_2;
+        let cfg = WorldConfig {
+            tof: TofNoise {
+                footprint_deg: 2.3,
+                background_m: Some(2.5),
+                quantum_m: 0.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let pose = Pose::from_parts(
+            Translation3::new(0.3 - a, 0.0, 1.2),
+            UnitQuaternion::identity(),
+        );
+        let w = World::flight(&cfg, &TagConfig::default(), Box::new(StaticDeck(pose))).unwrap();
+        let r: Vec<TofReading> = w.ranges_at(0.0, 0);
+        for k in [0, 1] {
+            let d = r[k].d_m.unwrap();
+            assert!((d - 1.2).abs() < 1e-3, "sensor {}: {d}", k + 1);
+        }
+        let d3 = r[2].d_m.unwrap();
+        assert!(d3 > 1.25 && d3 < 2.45, "sensor 3 should fly: {d3}");
+        assert!(r[2].strength < r[0].strength);
+        assert_eq!(r[2].exact_m, Some(1.2));
+        assert_eq!(w.noiseless_range(3, 0.0), Some(d3));
     }
 
     #[test]
