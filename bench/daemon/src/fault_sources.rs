@@ -595,6 +595,7 @@ mod tests {
             world,
             track: Default::default(),
             tof_lag_s: (0.0, 0.0),
+            camera_stamp_error_s: 0.0,
         });
         struct Render(Arc<SimWorld>, u64);
         impl FrameSource for Render {

@@ -98,6 +98,9 @@ pub struct SimWorld {
     /// ToF latency and jitter (s): a reading sent at t was measured at t − latency ± jitter
     /// (the realistic bench; (0, 0) = measured when sent).
     pub tof_lag_s: (f64, f64),
+    /// Frame stamps minus the true capture (mid-exposure) times (s): the synthetic driver's lag
+    /// less the `camera.timestamp_offset_ms` the software takes off (0 = stamped right).
+    pub camera_stamp_error_s: f64,
 }
 
 /// A number in [−1, 1] fixed by `sensor` and the µs of `t_s` (the jitter of one reading).
@@ -115,14 +118,14 @@ pub struct SimWorldRef(pub Arc<SimWorld>);
 impl PoseWorld for SimWorldRef {
     fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64> {
         let w = &self.0.world;
-        let m = w.rig().get((sensor as usize).checked_sub(1)?)?;
         let (lat, jit) = self.0.tof_lag_s;
         let measured = if lat > 0.0 {
             t_s - lat - jit * jitter_unit(sensor, t_s)
         } else {
             t_s
         };
-        m.exact_range(&w.truth(measured))
+        // The footprint's return over the scene (the axis's exact range without one).
+        w.noiseless_range(sensor, measured)
     }
 
     fn platform_pose(&self, t_s: f64, _commanded: PoseArray, actual: PoseArray) {

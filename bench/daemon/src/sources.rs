@@ -64,7 +64,12 @@ impl FrameSource for SyntheticSource {
             let image = tokio::task::spawn_blocking(move || world.world.render_at(k, t_s))
                 .await
                 .map_err(|e| DeviceError::new("synthetic", DeviceErrorKind::Io, e.to_string()))?;
-            Ok(CapturedFrame { t_s, image })
+            // Captured (mid-exposure) at t_s; stamped as the driver and the configured
+            // `camera.timestamp_offset_ms` leave it.
+            Ok(CapturedFrame {
+                t_s: t_s + self.world.camera_stamp_error_s,
+                image,
+            })
         })
     }
 }

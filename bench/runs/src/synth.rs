@@ -79,10 +79,45 @@ pub struct SceneArgs {
     /// realistic bench"): the rig bent 3 mm / 1.5° (unless `--rig-offset-mm`/`--beam-tilt-deg`
     /// say otherwise), ToF stamped 20 ± 2 ms late, and a real lens (focal lengths and principal
     /// point off the drawing, radial distortion) known only through camera calibration, run.toml
-    /// stating the drawing. Default: `crhf sim` realistic, `crhf synth` ideal.
+    /// stating the drawing; each ToF beam a 2.3° cone over the scene (the lab floor 2 m out
+    /// beyond the deck), the frame gain hunting ± 15 %, and the camera driver stamping frames
+    /// 8 ms after mid-exposure (which the software is told, unless
+    /// `--camera-timestamp-offset-ms` says otherwise). Default: `crhf sim` realistic, `crhf
+    /// synth` ideal.
     #[arg(long, value_parser = ["ideal", "realistic"])]
     pub bench: Option<String>,
+    /// Full angle (degrees) of each ToF beam's cone: the reading is the strength-weighted return
+    /// of the footprint (a black tag cell returns less than a white one; across the deck's edge
+    /// the floor below mixes in). 0 = one ray; default 0, the realistic bench 2.3 (a TFmini).
+    #[arg(long)]
+    pub footprint_deg: Option<f64>,
+    /// The lab floor, this far (m) along the optical axis, that beams off the deck return from;
+    /// default: none (no return) on the ideal bench, 2.0 m on the realistic one.
+    #[arg(long)]
+    pub tof_floor_m: Option<f64>,
+    /// Auto-exposure hunting: the frame gain drifts by up to ± this fraction (and the black
+    /// level by up to ± 40× it in grey levels) over seconds; default 0, the realistic bench 0.15.
+    #[arg(long)]
+    pub exposure_drift: Option<f64>,
+    /// The synthetic camera's driver stamps each frame this long (ms) after the middle of its
+    /// exposure (end of readout); default 0, the realistic bench 8.
+    #[arg(long)]
+    pub camera_stamp_lag_ms: Option<f64>,
+    /// What the user told the software about it (bench.toml's `camera.timestamp_offset_ms`):
+    /// taken off every frame stamp. Default: the driver's documented lag (`--camera-stamp-lag-ms`,
+    /// a user who read the docs); 0 shows what happens when they do not.
+    #[arg(long, allow_hyphen_values = true)]
+    pub camera_timestamp_offset_ms: Option<f64>,
 }
+
+/// The realistic bench's ToF beam: a TFmini's 2.3° full angle.
+pub const REALISTIC_FOOTPRINT_DEG: f64 = 2.3;
+/// The realistic bench's lab floor beyond the deck, along the optical axis (m).
+pub const REALISTIC_FLOOR_M: f64 = 2.0;
+/// The realistic bench's auto-exposure hunting: ± 15 % gain.
+pub const REALISTIC_EXPOSURE_DRIFT: f64 = 0.15;
+/// The realistic bench's camera stamps: end of readout, this long after mid-exposure (ms).
+pub const REALISTIC_CAMERA_STAMP_LAG_MS: f64 = 8.0;
 
 /// The realistic bench's rig: sensors this far off their drawn places (mm) …
 pub const REALISTIC_RIG_OFFSET_MM: f64 = 3.0;
@@ -192,6 +227,11 @@ impl Default for SceneArgs {
             beam_tilt_deg: 0.0,
             rig_seed: 1,
             bench: None,
+            footprint_deg: None,
+            tof_floor_m: None,
+            exposure_drift: None,
+            camera_stamp_lag_ms: None,
+            camera_timestamp_offset_ms: None,
         }
     }
 }
@@ -224,6 +264,57 @@ impl SceneArgs {
         } else {
             *given
         }
+    }
+
+    /// The ToF footprint's full angle (degrees): `--footprint-deg`, else the bench's.
+    pub fn footprint_deg(&self) -> f64 {
+        let d = if self.realistic() {
+            REALISTIC_FOOTPRINT_DEG
+        } else {
+            0.0
+        };
+        self.footprint_deg.unwrap_or(d)
+    }
+
+    /// How long after mid-exposure the synthetic camera's driver stamps a frame (s).
+    pub fn camera_stamp_lag_s(&self) -> f64 {
+        let d = if self.realistic() {
+            REALISTIC_CAMERA_STAMP_LAG_MS
+        } else {
+            0.0
+        };
+        self.camera_stamp_lag_ms.unwrap_or(d) / 1000.0
+    }
+
+    /// What the software takes off every frame stamp (s): `--camera-timestamp-offset-ms`, else
+    /// the driver's documented lag.
+    pub fn camera_timestamp_offset_s(&self) -> f64 {
+        self.camera_timestamp_offset_ms
+            .map_or(self.camera_stamp_lag_s(), |v| v / 1000.0)
+    }
+
+    /// Frame stamps minus the true mid-exposure times (s): the driver's lag less what the
+    /// software takes off. 0 when the user knows the lag (or there is none).
+    pub fn camera_stamp_error_s(&self) -> f64 {
+        self.camera_stamp_lag_s() - self.camera_timestamp_offset_s()
+    }
+
+    /// Check the camera stamping options (finite, within ±1 s as bench.toml's).
+    fn check_camera_stamps(&self) -> anyhow::Result<()> {
+        for (flag, v) in [
+            ("--camera-stamp-lag-ms", self.camera_stamp_lag_ms),
+            (
+                "--camera-timestamp-offset-ms",
+                self.camera_timestamp_offset_ms,
+            ),
+        ] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v.abs() <= 1000.0) {
+                    anyhow::bail!("{flag} {v}: must be finite and within ±1000 ms");
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The camera as drawn: what run.toml states — the simulator's own camera on the ideal
@@ -263,6 +354,33 @@ impl SceneArgs {
                 self.rig_seed,
             );
         }
+        let fp = self.footprint_deg();
+        if !(fp.is_finite() && (0.0..=10.0).contains(&fp)) {
+            anyhow::bail!("--footprint-deg {fp}: need 0 ≤ full angle ≤ 10°");
+        }
+        cfg.tof.footprint_deg = fp;
+        cfg.tof.background_m = match self.tof_floor_m {
+            Some(f) if !(f > 0.0 && f.is_finite()) => {
+                anyhow::bail!("--tof-floor-m {f}: need a positive distance")
+            }
+            Some(f) => Some(f),
+            None => self.realistic().then_some(REALISTIC_FLOOR_M),
+        };
+        cfg.tof.background_reflectance = crhf_hw_mocks::world::reflectance(cfg.render.background);
+        let drift = self.exposure_drift.unwrap_or(if self.realistic() {
+            REALISTIC_EXPOSURE_DRIFT
+        } else {
+            0.0
+        });
+        if !(drift.is_finite() && (0.0..=0.5).contains(&drift)) {
+            anyhow::bail!("--exposure-drift {drift}: need 0 ≤ drift ≤ 0.5");
+        }
+        cfg.exposure = (drift > 0.0).then(|| crhf_hw_mocks::world::ExposureDrift {
+            gain_amplitude: drift,
+            offset_amplitude: 40.0 * drift,
+            ..Default::default()
+        });
+        self.check_camera_stamps()?;
         cfg.tof.sigma_m = self.tof_sigma_mm / 1000.0;
         cfg.tof.quantum_m = self.tof_quantum_mm / 1000.0;
         cfg.tof.dropout_prob = self.tof_dropout;
@@ -498,6 +616,27 @@ pub fn write_world_run_timed(
     duration_s: f64,
     timing: &TofTimingArgs,
 ) -> anyhow::Result<usize> {
+    write_world_run_stamped(
+        out,
+        world,
+        meta,
+        (rate_hz, tof_rate_hz, duration_s),
+        timing,
+        0.0,
+    )
+}
+
+/// [`write_world_run_timed`] with every frame stamped `camera_stamp_error_s` after its true
+/// capture time (mid-exposure) in frames.csv — a driver's stamp the software did not correct
+/// ([`SceneArgs::camera_stamp_error_s`]); truth.csv keeps the true times.
+pub fn write_world_run_stamped(
+    out: &Path,
+    world: &World,
+    meta: &RunToml,
+    (rate_hz, tof_rate_hz, duration_s): (f64, f64, f64),
+    timing: &TofTimingArgs,
+    camera_stamp_error_s: f64,
+) -> anyhow::Result<usize> {
     let n = (duration_s * rate_hz).round() as u64;
     if n == 0 {
         anyhow::bail!("duration {duration_s} s at {rate_hz} Hz gives no frames");
@@ -552,7 +691,7 @@ pub fn write_world_run_timed(
     }
     for i in 0..n {
         let t = i as f64 / rate_hz;
-        w.frame_row(i, t)?;
+        w.frame_row(i, t + camera_stamp_error_s)?;
         w.truth(t, &world.truth(t))?;
     }
     w.flush()?;
@@ -610,14 +749,13 @@ pub fn tof_calibration_timed(
             rise.start_m, rise.end_m, rise.duration_s, scene.seed
         ),
     );
-    write_world_run_timed(
+    write_world_run_stamped(
         out,
         &world,
         &meta,
-        scene.rate,
-        scene.tof_rate,
-        rise.duration_s,
+        (scene.rate, scene.tof_rate, rise.duration_s),
         timing,
+        scene.camera_stamp_error_s(),
     )
 }
 
@@ -680,14 +818,13 @@ pub fn flight_timed(
         &colours,
         description,
     );
-    write_world_run_timed(
+    write_world_run_stamped(
         out,
         &world,
         &meta,
-        scene.rate,
-        scene.tof_rate,
-        duration_s,
+        (scene.rate, scene.tof_rate, duration_s),
         timing,
+        scene.camera_stamp_error_s(),
     )
 }
 

@@ -119,6 +119,7 @@ pub async fn guided_on_mocks(
         world,
         track,
         tof_lag_s: crhf_daemon::mock_bench::tof_lag_s(args),
+        camera_stamp_error_s: args.scene.camera_stamp_error_s(),
     });
     let stewart = crhf_devices::probe::load_platform(None)?;
     let mock_world: Arc<dyn MockWorld> = Arc::new(crhf_devices::sim::FkWorld::new(

@@ -220,6 +220,7 @@ pub async fn record_tof_calibration_live(
         world,
         track: Arc::new(PlatformTrack::default()),
         tof_lag_s: tof_lag_s(args),
+        camera_stamp_error_s: args.scene.camera_stamp_error_s(),
     });
     let mock_world: Arc<dyn MockWorld> = Arc::new(FkWorld::new(
         SimWorldRef(sim.clone()),
@@ -468,6 +469,7 @@ fn flight_world(
         world,
         track,
         tof_lag_s: tof_lag_s(args),
+        camera_stamp_error_s: args.scene.camera_stamp_error_s(),
     });
     let mock_world: Arc<dyn MockWorld> =
         Arc::new(FkWorld::new(SimWorldRef(sim.clone()), stewart.clone()));
