@@ -78,6 +78,9 @@ pub struct CrhfOptions {
     /// Cross-check the ToF plane's normal against the tag's own (its corners' homography):
     /// a frame where they disagree beyond their noise has no CRHF pose (`plane_mismatch`).
     pub tag_normal_check: bool,
+    /// Four sensors that disagree: leave out the one the tag blames ([`tag_blamed_sensor`]),
+    /// and keep that frame out of the σ learning (frame estimator).
+    pub tag_blame: bool,
     /// σ of one tag corner coordinate for that check (px); `None` = the fused method's
     /// learned corner σ (the frame estimator), [`DEFAULT_TAG_CORNER_SIGMA_PX`] standalone.
     pub tag_corner_sigma_px: Option<f64>,
@@ -93,6 +96,7 @@ impl Default for CrhfOptions {
             learn_range_sigma: true,
             plane_false_reject: 0.01,
             tag_normal_check: true,
+            tag_blame: true,
             tag_corner_sigma_px: None,
         }
     }
@@ -362,6 +366,49 @@ pub fn normal_check(
         }
     }
     best
+}
+
+/// The one sensor of four that the tag blames for an inconsistent plane, if any.
+///
+/// Four touch points that disagree beyond `opts`' stated noise cannot say which of them is off
+/// (every three make a perfect plane: [`fit_plane_robust`]). The tag can: each three-sensor
+/// plane is held against the tag's normal ([`normal_check`]); when exactly one of them agrees —
+/// the plane without sensor k — sensor k is blamed (a footprint half off the deck's edge, a beam
+/// on the floor beyond it). `None` when the four agree within the noise, when not exactly four
+/// sensors have a range, or when the tag cannot tell (none or several agree: noise larger than
+/// stated looks like that, and is left to the plane test).
+pub fn tag_blamed_sensor(
+    cam: &CameraModel,
+    rig: &[RigSensor],
+    ranges: &[Option<f64>],
+    corners: &[Point2<f64>; 4],
+    tag_size_m: f64,
+    opts: &CrhfOptions,
+) -> Option<usize> {
+    let tp = touch_points(rig, ranges);
+    if tp.len() != 4 {
+        return None;
+    }
+    let pts: Vec<Vector3<f64>> = tp.iter().map(|(_, p)| *p).collect();
+    let noise = opts.plane_noise();
+    if crate::plane::residual_norm(&pts)? <= noise.residual_bound_m(4) {
+        return None;
+    }
+    let mut agreeing = Vec::new();
+    for k in 0..4 {
+        let others: Vec<Vector3<f64>> = (0..4).filter(|j| *j != k).map(|j| pts[j]).collect();
+        let Some(plane) = crate::plane::fit_plane(&others) else {
+            continue;
+        };
+        let c = normal_check(cam, &plane, &others, corners, tag_size_m, opts)?;
+        if c.agrees() {
+            agreeing.push(k);
+        }
+    }
+    match agreeing[..] {
+        [k] => Some(tp[k].0),
+        _ => None,
+    }
 }
 
 /// Back-project the four corners on the plane (eq. 46–53): undistort, ray, intersect.
@@ -657,6 +704,62 @@ mod tests {
             assert_eq!(s.pose.is_none(), s.plane_mismatch());
         }
         mism as f64 / n as f64
+    }
+
+    /// Monte-Carlo as [`mismatch_rate`]: how often [`tag_blamed_sensor`] blames (sensor k, any
+    /// other) with range noise `sigma` and sensor `bad.0` off by `bad.1`.
+    fn blame_rates(sigma: f64, bad: Option<(usize, f64)>, trials: usize) -> (f64, f64) {
+        use rand::SeedableRng;
+        let cam = CameraModel::paper_default();
+        let rig = paper_rig();
+        let opts = CrhfOptions {
+            range_sigma_m: sigma,
+            tag_corner_sigma_px: Some(0.3),
+            ..Default::default()
+        };
+        let mut rng = rand::rngs::StdRng::seed_from_u64(29);
+        let (mut right, mut wrong) = (0, 0);
+        for _ in 0..trials {
+            let truth = random_pose(&mut rng);
+            let mut ranges: Vec<Option<f64>> = exact_ranges(&rig, &truth)
+                .into_iter()
+                .map(|d| d.map(|d| ((d + sigma * gauss(&mut rng)) / 0.001).round() * 0.001))
+                .collect();
+            if let Some((k, e)) = bad {
+                ranges[k] = ranges[k].map(|d| d + e);
+            }
+            let mut corners = projected_corners(&cam, &truth, 0.2);
+            for c in corners.iter_mut() {
+                c.x += 0.3 * gauss(&mut rng);
+                c.y += 0.3 * gauss(&mut rng);
+            }
+            match tag_blamed_sensor(&cam, &rig, &ranges, &corners, 0.2, &opts) {
+                Some(k) if Some(k) == bad.map(|b| b.0) => right += 1,
+                Some(_) => wrong += 1,
+                None => {}
+            }
+        }
+        (right as f64 / trials as f64, wrong as f64 / trials as f64)
+    }
+
+    #[test]
+    fn the_tag_blames_the_one_sensor_off_the_deck() {
+        // A beam on the floor 0.3–0.7 m beyond the deck (a footprint off its edge): the four
+        // points disagree and only the plane of the other three agrees with the tag's normal.
+        for (k, e) in [(2, 0.3), (0, 0.7), (3, 0.15)] {
+            let (right, wrong) = blame_rates(0.005, Some((k, e)), 400);
+            eprintln!("sensor {k} {e} m off: blamed {right}, another {wrong}");
+            assert!(
+                right >= 0.9 && wrong <= 0.01,
+                "sensor {k} {e} m: {right} / {wrong}"
+            );
+        }
+        // Consistent frames (stated noise): blamed only when the plane test itself would reject
+        // the frame, at most its false-reject rate (1 %), and never when it agrees.
+        let (_, wrong) = blame_rates(0.005, None, 2_000);
+        assert!(wrong <= 0.01, "clean frames blamed {:.2} %", 100.0 * wrong);
+        let (_, wrong) = blame_rates(0.0, None, 200);
+        assert_eq!(wrong, 0.0);
     }
 
     #[test]

@@ -234,8 +234,28 @@ impl FrameEstimator {
         }
         // The plane test's range σ: as configured, raised to what the four-point plane residuals
         // of recent frames show (robustly: their median).
+        // A sensor the tag blames (a footprint across the deck's edge) is left out of the plane,
+        // and its frame out of the learning: a sensor off the deck for most of a minute must not
+        // teach the test that such residuals are noise (which would let it through).
+        let blamed = tracked
+            .as_ref()
+            .filter(|_| crhf_opts.tag_blame)
+            .and_then(|(c, _)| {
+                crate::crhf::tag_blamed_sensor(
+                    &cam,
+                    &self.calib.rig,
+                    ranges,
+                    c,
+                    self.tag.size_m,
+                    &crhf_opts,
+                )
+            });
+        let mut kept: Vec<Option<f64>> = ranges.to_vec();
+        if let Some(k) = blamed {
+            kept[k] = None;
+        }
         let tp = crate::crhf::touch_points(&self.calib.rig, ranges);
-        if tp.len() == 4 {
+        if tp.len() == 4 && blamed.is_none() {
             let pts: Vec<nalgebra::Vector3<f64>> = tp.iter().map(|(_, p)| *p).collect();
             if let Some(n) = crate::plane::residual_norm(&pts) {
                 self.plane_noise.push(n);
@@ -250,7 +270,7 @@ impl FrameEstimator {
             &cam,
             &self.calib.rig,
             &self.calib.tables,
-            ranges,
+            &kept,
             tracked.as_ref().map(|(c, _)| c),
             self.tag.size_m,
             &crhf_opts,
