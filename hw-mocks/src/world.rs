@@ -429,10 +429,16 @@ impl ExposureDrift {
     }
 }
 
-/// A colour's reflectance for the ToF sensors' footprint: its mean channel over 255 (a black tag
-/// cell returns less than a white one).
+/// Reflectance of the darkest print in the near infrared the ToF sensors see (matte black ink
+/// or paper still returns a few per cent; 0 would let a footprint inside a black border return
+/// nothing at all).
+pub const BLACK_REFLECTANCE: f64 = 0.05;
+
+/// A colour's reflectance for the ToF sensors' footprint: from [`BLACK_REFLECTANCE`] (black)
+/// to 1 (white), linear in its mean channel (a black tag cell returns less than a white one).
 pub fn reflectance(c: Colour) -> f64 {
-    ((c[0] + c[1] + c[2]) as f64 / (3.0 * 255.0)).clamp(0.0, 1.0)
+    let m = ((c[0] + c[1] + c[2]) as f64 / (3.0 * 255.0)).clamp(0.0, 1.0);
+    BLACK_REFLECTANCE + (1.0 - BLACK_REFLECTANCE) * m
 }
 
 /// Errors building a world.

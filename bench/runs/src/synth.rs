@@ -42,7 +42,7 @@ pub struct SceneArgs {
     /// Additive image noise σ (grey levels).
     #[arg(long, default_value_t = 0.0)]
     pub noise: f64,
-    /// Lighting gain.
+    /// Lighting gain (on the realistic bench, × its nominal exposure 0.8).
     #[arg(long, default_value_t = 1.0)]
     pub gain: f64,
     /// Render gray frames instead of RGB.
@@ -116,6 +116,9 @@ pub const REALISTIC_FOOTPRINT_DEG: f64 = 2.3;
 pub const REALISTIC_FLOOR_M: f64 = 2.0;
 /// The realistic bench's auto-exposure hunting: ± 15 % gain.
 pub const REALISTIC_EXPOSURE_DRIFT: f64 = 0.15;
+/// The realistic bench's nominal exposure (× `--gain`): white paper at 204 of 255, the headroom
+/// an auto exposure keeps for its highlights, so the ± 15 % hunting does not clip them.
+pub const REALISTIC_GAIN: f64 = 0.8;
 /// The realistic bench's camera stamps: end of readout, this long after mid-exposure (ms).
 pub const REALISTIC_CAMERA_STAMP_LAG_MS: f64 = 8.0;
 
@@ -387,7 +390,12 @@ impl SceneArgs {
         cfg.tof.outlier_prob = self.tof_outlier;
         cfg.render.blur_sigma_px = self.blur_px;
         cfg.render.noise_sigma = self.noise;
-        cfg.render.gain = self.gain;
+        cfg.render.gain = self.gain
+            * if self.realistic() {
+                REALISTIC_GAIN
+            } else {
+                1.0
+            };
         cfg.render.threads = 1;
         if self.gray {
             cfg.render.format = OutputFormat::Gray;
