@@ -924,3 +924,92 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     println!("wrote {} frames to {}", n, out.display());
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(extra: impl FnOnce(&mut SceneArgs)) -> SceneArgs {
+        let mut s = SceneArgs {
+            size: Some((64, 64)),
+            bench: Some("realistic".into()),
+            ..SceneArgs::default()
+        };
+        extra(&mut s);
+        s
+    }
+
+    /// frames.csv and truth.csv times of a 0.3 s realistic static flight.
+    fn stamps(scene: &SceneArgs) -> (Vec<f64>, Vec<f64>) {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run");
+        flight(
+            &out,
+            scene,
+            Box::new(StaticDeck::level(1.2)),
+            0.3,
+            "stamps".into(),
+        )
+        .unwrap();
+        let run = crate::rundir::RunDir::open(&out).unwrap();
+        let frames = run.frames.iter().map(|f| f.t_s).collect();
+        let truth = run.truth.unwrap().iter().map(|t| t.t_s).collect();
+        (frames, truth)
+    }
+
+    #[test]
+    fn frame_stamps_carry_the_drivers_lag_less_what_the_user_told() {
+        // Told (the default): stamps at the true mid-exposure times, as truth.csv.
+        let (f, t) = stamps(&tiny(|_| {}));
+        assert_eq!(f.len(), 6);
+        for (k, (a, b)) in f.iter().zip(&t).enumerate() {
+            assert!(
+                (b - k as f64 / 20.0).abs() < 1e-9 && (a - b).abs() < 1e-6,
+                "{a} {b}"
+            );
+        }
+        // Not told: every frame stamp 8 ms late; truth keeps the true times.
+        let (f, t) = stamps(&tiny(|s| s.camera_timestamp_offset_ms = Some(0.0)));
+        for (a, b) in f.iter().zip(&t) {
+            assert!((a - b - 0.008).abs() < 1e-6, "{a} {b}");
+        }
+        // Told a wrong 5 ms: 3 ms late; the ideal bench has no lag at all.
+        let s = tiny(|s| s.camera_timestamp_offset_ms = Some(5.0));
+        assert!((s.camera_stamp_error_s() - 0.003).abs() < 1e-12);
+        assert_eq!(SceneArgs::default().camera_stamp_error_s(), 0.0);
+        let bad = tiny(|s| s.camera_stamp_lag_ms = Some(f64::NAN));
+        let e = bad.world_config().unwrap_err().to_string();
+        assert!(e.contains("--camera-stamp-lag-ms"), "{e}");
+    }
+
+    #[test]
+    fn the_realistic_bench_turns_the_three_on_and_the_flags_off() {
+        let cfg = tiny(|_| {}).world_config().unwrap();
+        assert_eq!(cfg.tof.footprint_deg, REALISTIC_FOOTPRINT_DEG);
+        assert_eq!(cfg.tof.background_m, Some(REALISTIC_FLOOR_M));
+        assert_eq!(
+            cfg.exposure.unwrap().gain_amplitude,
+            REALISTIC_EXPOSURE_DRIFT
+        );
+        assert_eq!(cfg.render.gain, REALISTIC_GAIN);
+        let off = tiny(|s| {
+            s.footprint_deg = Some(0.0);
+            s.exposure_drift = Some(0.0);
+        })
+        .world_config()
+        .unwrap();
+        assert_eq!((off.tof.footprint_deg, off.exposure), (0.0, None));
+        let ideal = SceneArgs::default().world_config().unwrap();
+        assert_eq!(
+            (
+                ideal.tof.footprint_deg,
+                ideal.tof.background_m,
+                ideal.exposure
+            ),
+            (0.0, None, None)
+        );
+        assert!(tiny(|s| s.footprint_deg = Some(45.0))
+            .world_config()
+            .is_err());
+    }
+}
