@@ -284,6 +284,9 @@ fn cases() -> Vec<Case> {
             copy_run(&f.flight, &run);
             strs(&["synth", "flight", &s(&run), "--duration", "0.25"])
         }),
+        case("synth with a beam cone wider than any ToF sensor's", 65, "field `--footprint-deg`", |_, d| {
+            strs(&["synth", "flight", &s(&d.join("wide")), "--duration", "0.25", "--footprint-deg", "30"])
+        }),
         case("--force on a folder that is not a run", 65, "no run.toml", |_, d| {
             let dir = d.join("photos");
             fs::create_dir_all(&dir).unwrap();

@@ -72,6 +72,16 @@ impl RunDirError {
             msg: msg.into(),
         }
     }
+    /// Error about a command-line flag (reported as the field of "command line", bad input).
+    pub fn flag(flag: &str, msg: impl Into<String>) -> Self {
+        Self {
+            kind: ErrorKind::BadInput,
+            file: PathBuf::from("command line"),
+            line: None,
+            field: Some(flag.to_string()),
+            msg: msg.into(),
+        }
+    }
     /// Error about one field of one line.
     pub fn at(file: &Path, line: usize, field: &str, msg: impl Into<String>) -> Self {
         Self {

@@ -177,6 +177,11 @@ pub fn bend_rig(
         .collect()
 }
 
+/// A bad scene flag: bad input (exit 65) naming the flag.
+fn flag_error(flag: &str, msg: String) -> anyhow::Error {
+    crate::rundir::RunDirError::flag(flag, msg).into()
+}
+
 /// Parse `WxH` (e.g. `1280x720`).
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
@@ -313,7 +318,10 @@ impl SceneArgs {
         ] {
             if let Some(v) = v {
                 if !(v.is_finite() && v.abs() <= 1000.0) {
-                    anyhow::bail!("{flag} {v}: must be finite and within ±1000 ms");
+                    return Err(flag_error(
+                        flag,
+                        format!("{flag} {v}: must be finite and within ±1000 ms"),
+                    ));
                 }
             }
         }
@@ -344,10 +352,16 @@ impl SceneArgs {
             (off, tilt) = (REALISTIC_RIG_OFFSET_MM, REALISTIC_BEAM_TILT_DEG);
         }
         if !(off.is_finite() && (0.0..=50.0).contains(&off)) {
-            anyhow::bail!("--rig-offset-mm {off}: need 0 ≤ offset ≤ 50 mm");
+            return Err(flag_error(
+                "--rig-offset-mm",
+                format!("--rig-offset-mm {off}: need 0 ≤ offset ≤ 50 mm"),
+            ));
         }
         if !(tilt.is_finite() && (0.0..=15.0).contains(&tilt)) {
-            anyhow::bail!("--beam-tilt-deg {tilt}: need 0 ≤ tilt ≤ 15°");
+            return Err(flag_error(
+                "--beam-tilt-deg",
+                format!("--beam-tilt-deg {tilt}: need 0 ≤ tilt ≤ 15°"),
+            ));
         }
         if off > 0.0 || tilt > 0.0 {
             cfg.rig = bend_rig(
@@ -359,12 +373,18 @@ impl SceneArgs {
         }
         let fp = self.footprint_deg();
         if !(fp.is_finite() && (0.0..=10.0).contains(&fp)) {
-            anyhow::bail!("--footprint-deg {fp}: need 0 ≤ full angle ≤ 10°");
+            return Err(flag_error(
+                "--footprint-deg",
+                format!("--footprint-deg {fp}: need 0 ≤ full angle ≤ 10°"),
+            ));
         }
         cfg.tof.footprint_deg = fp;
         cfg.tof.background_m = match self.tof_floor_m {
             Some(f) if !(f > 0.0 && f.is_finite()) => {
-                anyhow::bail!("--tof-floor-m {f}: need a positive distance")
+                return Err(flag_error(
+                    "--tof-floor-m",
+                    format!("--tof-floor-m {f}: need a positive distance"),
+                ))
             }
             Some(f) => Some(f),
             None => self.realistic().then_some(REALISTIC_FLOOR_M),
@@ -376,7 +396,10 @@ impl SceneArgs {
             0.0
         });
         if !(drift.is_finite() && (0.0..=0.5).contains(&drift)) {
-            anyhow::bail!("--exposure-drift {drift}: need 0 ≤ drift ≤ 0.5");
+            return Err(flag_error(
+                "--exposure-drift",
+                format!("--exposure-drift {drift}: need 0 ≤ drift ≤ 0.5"),
+            ));
         }
         cfg.exposure = (drift > 0.0).then(|| crhf_hw_mocks::world::ExposureDrift {
             gain_amplitude: drift,
@@ -405,18 +428,24 @@ impl SceneArgs {
         }
         if let Some(k) = &self.intrinsics {
             if k.len() != 4 || k.iter().any(|v| !v.is_finite()) || k[0] <= 0.0 || k[1] <= 0.0 {
-                anyhow::bail!(
-                    "--intrinsics needs 4 finite values fx,fy,cx,cy (fx, fy > 0), got {k:?}"
-                );
+                return Err(flag_error(
+                    "--intrinsics",
+                    format!(
+                        "--intrinsics needs 4 finite values fx,fy,cx,cy (fx, fy > 0), got {k:?}"
+                    ),
+                ));
             }
             (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy) = (k[0], k[1], k[2], k[3]);
         }
         if let Some(d) = &self.distortion {
             if d.len() != 5 {
-                anyhow::bail!(
-                    "--distortion needs 5 values k1,k2,p1,p2,k3, got {}",
-                    d.len()
-                );
+                return Err(flag_error(
+                    "--distortion",
+                    format!(
+                        "--distortion needs 5 values k1,k2,p1,p2,k3, got {}",
+                        d.len()
+                    ),
+                ));
             }
             for (i, v) in d.iter().enumerate() {
                 cfg.camera.dist[i] = *v;
@@ -466,9 +495,12 @@ impl TofTimingArgs {
         use rand::{Rng, SeedableRng};
         let (l, j) = (self.tof_latency_ms, self.tof_jitter_ms);
         if !(l.is_finite() && l >= 0.0 && j.is_finite() && j >= 0.0 && j <= l) {
-            anyhow::bail!(
-                "--tof-latency-ms {l} / --tof-jitter-ms {j}: need 0 ≤ jitter ≤ latency (finite)"
-            );
+            return Err(flag_error(
+                "--tof-jitter-ms",
+                format!(
+                    "--tof-latency-ms {l} / --tof-jitter-ms {j}: need 0 ≤ jitter ≤ latency (finite)"
+                ),
+            ));
         }
         if l == 0.0 {
             return Ok(());
@@ -899,7 +931,12 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
                     let mut d = dynamic_deck(height, motion_scale);
                     let (ox, oy) = match deck_offset_m.as_deref() {
                         Some([x, y]) if x.is_finite() && y.is_finite() => (*x, *y),
-                        Some(v) => anyhow::bail!("--deck-offset-m needs X,Y in metres, got {v:?}"),
+                        Some(v) => {
+                            return Err(flag_error(
+                                "--deck-offset-m",
+                                format!("--deck-offset-m needs X,Y in metres, got {v:?}"),
+                            ))
+                        }
                         None => (0.0, 0.0),
                     };
                     d.nominal_m[0] += ox;
@@ -978,8 +1015,13 @@ mod tests {
         assert!((s.camera_stamp_error_s() - 0.003).abs() < 1e-12);
         assert_eq!(SceneArgs::default().camera_stamp_error_s(), 0.0);
         let bad = tiny(|s| s.camera_stamp_lag_ms = Some(f64::NAN));
-        let e = bad.world_config().unwrap_err().to_string();
-        assert!(e.contains("--camera-stamp-lag-ms"), "{e}");
+        let e = bad.world_config().unwrap_err();
+        let r = e.downcast_ref::<crate::rundir::RunDirError>().unwrap();
+        assert_eq!(r.kind, crhf_platform::ErrorKind::BadInput);
+        assert!(
+            e.to_string().contains("field `--camera-stamp-lag-ms`"),
+            "{e}"
+        );
     }
 
     #[test]
