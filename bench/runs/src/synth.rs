@@ -42,7 +42,7 @@ pub struct SceneArgs {
     /// Additive image noise σ (grey levels).
     #[arg(long, default_value_t = 0.0)]
     pub noise: f64,
-    /// Lighting gain.
+    /// Lighting gain (on the realistic bench, × its nominal exposure 0.8).
     #[arg(long, default_value_t = 1.0)]
     pub gain: f64,
     /// Render gray frames instead of RGB.
@@ -79,7 +79,11 @@ pub struct SceneArgs {
     /// realistic bench"): the rig bent 3 mm / 1.5° (unless `--rig-offset-mm`/`--beam-tilt-deg`
     /// say otherwise), ToF stamped 20 ± 2 ms late, and a real lens (focal lengths and principal
     /// point off the drawing, radial distortion) known only through camera calibration, run.toml
-    /// stating the drawing. Default: `crhf sim` realistic, `crhf synth` ideal.
+    /// stating the drawing; each ToF beam a 2.3° cone over the scene (the lab floor 2 m out
+    /// beyond the deck), the frame gain hunting ± 15 %, and the camera driver stamping frames
+    /// 8 ms after mid-exposure (which the software is told, unless
+    /// `--camera-timestamp-offset-ms` says otherwise). Default: `crhf sim` realistic, `crhf
+    /// synth` ideal.
     #[arg(long, value_parser = ["ideal", "realistic"])]
     pub bench: Option<String>,
     /// Exposure time (ms): each frame integrates the deck's own motion over it (motion blur),
@@ -87,7 +91,41 @@ pub struct SceneArgs {
     /// ideal one.
     #[arg(long)]
     pub exposure_ms: Option<f64>,
+    /// Full angle (degrees) of each ToF beam's cone: the reading is the strength-weighted return
+    /// of the footprint (a black tag cell returns less than a white one; across the deck's edge
+    /// the floor below mixes in). 0 = one ray; default 0, the realistic bench 2.3 (a TFmini).
+    #[arg(long)]
+    pub footprint_deg: Option<f64>,
+    /// The lab floor, this far (m) along the optical axis, that beams off the deck return from;
+    /// default: none (no return) on the ideal bench, 2.0 m on the realistic one.
+    #[arg(long)]
+    pub tof_floor_m: Option<f64>,
+    /// Auto-exposure hunting: the frame gain drifts by up to ± this fraction (and the black
+    /// level by up to ± 40× it in grey levels) over seconds; default 0, the realistic bench 0.15.
+    #[arg(long)]
+    pub exposure_drift: Option<f64>,
+    /// The synthetic camera's driver stamps each frame this long (ms) after the middle of its
+    /// exposure (end of readout); default 0, the realistic bench 8.
+    #[arg(long)]
+    pub camera_stamp_lag_ms: Option<f64>,
+    /// What the user told the software about it (bench.toml's `camera.timestamp_offset_ms`):
+    /// taken off every frame stamp. Default: the driver's documented lag (`--camera-stamp-lag-ms`,
+    /// a user who read the docs); 0 shows what happens when they do not.
+    #[arg(long, allow_hyphen_values = true)]
+    pub camera_timestamp_offset_ms: Option<f64>,
 }
+
+/// The realistic bench's ToF beam: a TFmini's 2.3° full angle.
+pub const REALISTIC_FOOTPRINT_DEG: f64 = 2.3;
+/// The realistic bench's lab floor beyond the deck, along the optical axis (m).
+pub const REALISTIC_FLOOR_M: f64 = 2.0;
+/// The realistic bench's auto-exposure hunting: ± 15 % gain.
+pub const REALISTIC_EXPOSURE_DRIFT: f64 = 0.15;
+/// The realistic bench's nominal exposure (× `--gain`): white paper at 204 of 255, the headroom
+/// an auto exposure keeps for its highlights, so the ± 15 % hunting does not clip them.
+pub const REALISTIC_GAIN: f64 = 0.8;
+/// The realistic bench's camera stamps: end of readout, this long after mid-exposure (ms).
+pub const REALISTIC_CAMERA_STAMP_LAG_MS: f64 = 8.0;
 
 /// The realistic bench's rig: sensors this far off their drawn places (mm) …
 pub const REALISTIC_RIG_OFFSET_MM: f64 = 3.0;
@@ -147,6 +185,11 @@ pub fn bend_rig(
         .collect()
 }
 
+/// A bad scene flag: bad input (exit 65) naming the flag.
+fn flag_error(flag: &str, msg: String) -> anyhow::Error {
+    crate::rundir::RunDirError::flag(flag, msg).into()
+}
+
 /// Parse `WxH` (e.g. `1280x720`).
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
@@ -201,6 +244,11 @@ impl Default for SceneArgs {
             rig_seed: 1,
             bench: None,
             exposure_ms: None,
+            footprint_deg: None,
+            tof_floor_m: None,
+            exposure_drift: None,
+            camera_stamp_lag_ms: None,
+            camera_timestamp_offset_ms: None,
         }
     }
 }
@@ -235,6 +283,60 @@ impl SceneArgs {
         }
     }
 
+    /// The ToF footprint's full angle (degrees): `--footprint-deg`, else the bench's.
+    pub fn footprint_deg(&self) -> f64 {
+        let d = if self.realistic() {
+            REALISTIC_FOOTPRINT_DEG
+        } else {
+            0.0
+        };
+        self.footprint_deg.unwrap_or(d)
+    }
+
+    /// How long after mid-exposure the synthetic camera's driver stamps a frame (s).
+    pub fn camera_stamp_lag_s(&self) -> f64 {
+        let d = if self.realistic() {
+            REALISTIC_CAMERA_STAMP_LAG_MS
+        } else {
+            0.0
+        };
+        self.camera_stamp_lag_ms.unwrap_or(d) / 1000.0
+    }
+
+    /// What the software takes off every frame stamp (s): `--camera-timestamp-offset-ms`, else
+    /// the driver's documented lag.
+    pub fn camera_timestamp_offset_s(&self) -> f64 {
+        self.camera_timestamp_offset_ms
+            .map_or(self.camera_stamp_lag_s(), |v| v / 1000.0)
+    }
+
+    /// Frame stamps minus the true mid-exposure times (s): the driver's lag less what the
+    /// software takes off. 0 when the user knows the lag (or there is none).
+    pub fn camera_stamp_error_s(&self) -> f64 {
+        self.camera_stamp_lag_s() - self.camera_timestamp_offset_s()
+    }
+
+    /// Check the camera stamping options (finite, within ±1 s as bench.toml's).
+    fn check_camera_stamps(&self) -> anyhow::Result<()> {
+        for (flag, v) in [
+            ("--camera-stamp-lag-ms", self.camera_stamp_lag_ms),
+            (
+                "--camera-timestamp-offset-ms",
+                self.camera_timestamp_offset_ms,
+            ),
+        ] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v.abs() <= 1000.0) {
+                    return Err(flag_error(
+                        flag,
+                        format!("{flag} {v}: must be finite and within ±1000 ms"),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The camera as drawn: what run.toml states — the simulator's own camera on the ideal
     /// bench; on the realistic one the drawing (no distortion, focal lengths and principal point
     /// as `--size`/`--intrinsics` say), which the lens really differs from.
@@ -259,10 +361,16 @@ impl SceneArgs {
             (off, tilt) = (REALISTIC_RIG_OFFSET_MM, REALISTIC_BEAM_TILT_DEG);
         }
         if !(off.is_finite() && (0.0..=50.0).contains(&off)) {
-            anyhow::bail!("--rig-offset-mm {off}: need 0 ≤ offset ≤ 50 mm");
+            return Err(flag_error(
+                "--rig-offset-mm",
+                format!("--rig-offset-mm {off}: need 0 ≤ offset ≤ 50 mm"),
+            ));
         }
         if !(tilt.is_finite() && (0.0..=15.0).contains(&tilt)) {
-            anyhow::bail!("--beam-tilt-deg {tilt}: need 0 ≤ tilt ≤ 15°");
+            return Err(flag_error(
+                "--beam-tilt-deg",
+                format!("--beam-tilt-deg {tilt}: need 0 ≤ tilt ≤ 15°"),
+            ));
         }
         if off > 0.0 || tilt > 0.0 {
             cfg.rig = bend_rig(
@@ -272,13 +380,54 @@ impl SceneArgs {
                 self.rig_seed,
             );
         }
+        let fp = self.footprint_deg();
+        if !(fp.is_finite() && (0.0..=10.0).contains(&fp)) {
+            return Err(flag_error(
+                "--footprint-deg",
+                format!("--footprint-deg {fp}: need 0 ≤ full angle ≤ 10°"),
+            ));
+        }
+        cfg.tof.footprint_deg = fp;
+        cfg.tof.background_m = match self.tof_floor_m {
+            Some(f) if !(f > 0.0 && f.is_finite()) => {
+                return Err(flag_error(
+                    "--tof-floor-m",
+                    format!("--tof-floor-m {f}: need a positive distance"),
+                ))
+            }
+            Some(f) => Some(f),
+            None => self.realistic().then_some(REALISTIC_FLOOR_M),
+        };
+        cfg.tof.background_reflectance = crhf_hw_mocks::world::reflectance(cfg.render.background);
+        let drift = self.exposure_drift.unwrap_or(if self.realistic() {
+            REALISTIC_EXPOSURE_DRIFT
+        } else {
+            0.0
+        });
+        if !(drift.is_finite() && (0.0..=0.5).contains(&drift)) {
+            return Err(flag_error(
+                "--exposure-drift",
+                format!("--exposure-drift {drift}: need 0 ≤ drift ≤ 0.5"),
+            ));
+        }
+        cfg.exposure = (drift > 0.0).then(|| crhf_hw_mocks::world::ExposureDrift {
+            gain_amplitude: drift,
+            offset_amplitude: 40.0 * drift,
+            ..Default::default()
+        });
+        self.check_camera_stamps()?;
         cfg.tof.sigma_m = self.tof_sigma_mm / 1000.0;
         cfg.tof.quantum_m = self.tof_quantum_mm / 1000.0;
         cfg.tof.dropout_prob = self.tof_dropout;
         cfg.tof.outlier_prob = self.tof_outlier;
         cfg.render.blur_sigma_px = self.blur_px;
         cfg.render.noise_sigma = self.noise;
-        cfg.render.gain = self.gain;
+        cfg.render.gain = self.gain
+            * if self.realistic() {
+                REALISTIC_GAIN
+            } else {
+                1.0
+            };
         cfg.render.threads = 1;
         let exposure_ms = self.exposure_ms.unwrap_or(if self.realistic() {
             REALISTIC_EXPOSURE_MS
@@ -286,7 +435,10 @@ impl SceneArgs {
             0.0
         });
         if !(exposure_ms.is_finite() && (0.0..=200.0).contains(&exposure_ms)) {
-            anyhow::bail!("--exposure-ms {exposure_ms}: need 0 ≤ exposure ≤ 200 ms");
+            return Err(flag_error(
+                "--exposure-ms",
+                format!("--exposure-ms {exposure_ms}: need 0 ≤ exposure ≤ 200 ms"),
+            ));
         }
         cfg.render.exposure_s = exposure_ms / 1000.0;
         if self.gray {
@@ -297,18 +449,24 @@ impl SceneArgs {
         }
         if let Some(k) = &self.intrinsics {
             if k.len() != 4 || k.iter().any(|v| !v.is_finite()) || k[0] <= 0.0 || k[1] <= 0.0 {
-                anyhow::bail!(
-                    "--intrinsics needs 4 finite values fx,fy,cx,cy (fx, fy > 0), got {k:?}"
-                );
+                return Err(flag_error(
+                    "--intrinsics",
+                    format!(
+                        "--intrinsics needs 4 finite values fx,fy,cx,cy (fx, fy > 0), got {k:?}"
+                    ),
+                ));
             }
             (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy) = (k[0], k[1], k[2], k[3]);
         }
         if let Some(d) = &self.distortion {
             if d.len() != 5 {
-                anyhow::bail!(
-                    "--distortion needs 5 values k1,k2,p1,p2,k3, got {}",
-                    d.len()
-                );
+                return Err(flag_error(
+                    "--distortion",
+                    format!(
+                        "--distortion needs 5 values k1,k2,p1,p2,k3, got {}",
+                        d.len()
+                    ),
+                ));
             }
             for (i, v) in d.iter().enumerate() {
                 cfg.camera.dist[i] = *v;
@@ -358,9 +516,12 @@ impl TofTimingArgs {
         use rand::{Rng, SeedableRng};
         let (l, j) = (self.tof_latency_ms, self.tof_jitter_ms);
         if !(l.is_finite() && l >= 0.0 && j.is_finite() && j >= 0.0 && j <= l) {
-            anyhow::bail!(
-                "--tof-latency-ms {l} / --tof-jitter-ms {j}: need 0 ≤ jitter ≤ latency (finite)"
-            );
+            return Err(flag_error(
+                "--tof-jitter-ms",
+                format!(
+                    "--tof-latency-ms {l} / --tof-jitter-ms {j}: need 0 ≤ jitter ≤ latency (finite)"
+                ),
+            ));
         }
         if l == 0.0 {
             return Ok(());
@@ -516,6 +677,27 @@ pub fn write_world_run_timed(
     duration_s: f64,
     timing: &TofTimingArgs,
 ) -> anyhow::Result<usize> {
+    write_world_run_stamped(
+        out,
+        world,
+        meta,
+        (rate_hz, tof_rate_hz, duration_s),
+        timing,
+        0.0,
+    )
+}
+
+/// [`write_world_run_timed`] with every frame stamped `camera_stamp_error_s` after its true
+/// capture time (mid-exposure) in frames.csv — a driver's stamp the software did not correct
+/// ([`SceneArgs::camera_stamp_error_s`]); truth.csv keeps the true times.
+pub fn write_world_run_stamped(
+    out: &Path,
+    world: &World,
+    meta: &RunToml,
+    (rate_hz, tof_rate_hz, duration_s): (f64, f64, f64),
+    timing: &TofTimingArgs,
+    camera_stamp_error_s: f64,
+) -> anyhow::Result<usize> {
     let n = (duration_s * rate_hz).round() as u64;
     if n == 0 {
         anyhow::bail!("duration {duration_s} s at {rate_hz} Hz gives no frames");
@@ -570,7 +752,7 @@ pub fn write_world_run_timed(
     }
     for i in 0..n {
         let t = i as f64 / rate_hz;
-        w.frame_row(i, t)?;
+        w.frame_row(i, t + camera_stamp_error_s)?;
         w.truth(t, &world.truth(t))?;
     }
     w.flush()?;
@@ -628,14 +810,13 @@ pub fn tof_calibration_timed(
             rise.start_m, rise.end_m, rise.duration_s, scene.seed
         ),
     );
-    write_world_run_timed(
+    write_world_run_stamped(
         out,
         &world,
         &meta,
-        scene.rate,
-        scene.tof_rate,
-        rise.duration_s,
+        (scene.rate, scene.tof_rate, rise.duration_s),
         timing,
+        scene.camera_stamp_error_s(),
     )
 }
 
@@ -698,14 +879,13 @@ pub fn flight_timed(
         &colours,
         description,
     );
-    write_world_run_timed(
+    write_world_run_stamped(
         out,
         &world,
         &meta,
-        scene.rate,
-        scene.tof_rate,
-        duration_s,
+        (scene.rate, scene.tof_rate, duration_s),
         timing,
+        scene.camera_stamp_error_s(),
     )
 }
 
@@ -772,7 +952,12 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
                     let mut d = dynamic_deck(height, motion_scale);
                     let (ox, oy) = match deck_offset_m.as_deref() {
                         Some([x, y]) if x.is_finite() && y.is_finite() => (*x, *y),
-                        Some(v) => anyhow::bail!("--deck-offset-m needs X,Y in metres, got {v:?}"),
+                        Some(v) => {
+                            return Err(flag_error(
+                                "--deck-offset-m",
+                                format!("--deck-offset-m needs X,Y in metres, got {v:?}"),
+                            ))
+                        }
                         None => (0.0, 0.0),
                     };
                     d.nominal_m[0] += ox;
@@ -796,4 +981,98 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     };
     println!("wrote {} frames to {}", n, out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(extra: impl FnOnce(&mut SceneArgs)) -> SceneArgs {
+        let mut s = SceneArgs {
+            size: Some((64, 64)),
+            bench: Some("realistic".into()),
+            ..SceneArgs::default()
+        };
+        extra(&mut s);
+        s
+    }
+
+    /// frames.csv and truth.csv times of a 0.3 s realistic static flight.
+    fn stamps(scene: &SceneArgs) -> (Vec<f64>, Vec<f64>) {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run");
+        flight(
+            &out,
+            scene,
+            Box::new(StaticDeck::level(1.2)),
+            0.3,
+            "stamps".into(),
+        )
+        .unwrap();
+        let run = crate::rundir::RunDir::open(&out).unwrap();
+        let frames = run.frames.iter().map(|f| f.t_s).collect();
+        let truth = run.truth.unwrap().iter().map(|t| t.t_s).collect();
+        (frames, truth)
+    }
+
+    #[test]
+    fn frame_stamps_carry_the_drivers_lag_less_what_the_user_told() {
+        // Told (the default): stamps at the true mid-exposure times, as truth.csv.
+        let (f, t) = stamps(&tiny(|_| {}));
+        assert_eq!(f.len(), 6);
+        for (k, (a, b)) in f.iter().zip(&t).enumerate() {
+            assert!(
+                (b - k as f64 / 20.0).abs() < 1e-9 && (a - b).abs() < 1e-6,
+                "{a} {b}"
+            );
+        }
+        // Not told: every frame stamp 8 ms late; truth keeps the true times.
+        let (f, t) = stamps(&tiny(|s| s.camera_timestamp_offset_ms = Some(0.0)));
+        for (a, b) in f.iter().zip(&t) {
+            assert!((a - b - 0.008).abs() < 1e-6, "{a} {b}");
+        }
+        // Told a wrong 5 ms: 3 ms late; the ideal bench has no lag at all.
+        let s = tiny(|s| s.camera_timestamp_offset_ms = Some(5.0));
+        assert!((s.camera_stamp_error_s() - 0.003).abs() < 1e-12);
+        assert_eq!(SceneArgs::default().camera_stamp_error_s(), 0.0);
+        let bad = tiny(|s| s.camera_stamp_lag_ms = Some(f64::NAN));
+        let e = bad.world_config().unwrap_err();
+        let r = e.downcast_ref::<crate::rundir::RunDirError>().unwrap();
+        assert_eq!(r.kind, crhf_platform::ErrorKind::BadInput);
+        assert!(
+            e.to_string().contains("field `--camera-stamp-lag-ms`"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_realistic_bench_turns_the_three_on_and_the_flags_off() {
+        let cfg = tiny(|_| {}).world_config().unwrap();
+        assert_eq!(cfg.tof.footprint_deg, REALISTIC_FOOTPRINT_DEG);
+        assert_eq!(cfg.tof.background_m, Some(REALISTIC_FLOOR_M));
+        assert_eq!(
+            cfg.exposure.unwrap().gain_amplitude,
+            REALISTIC_EXPOSURE_DRIFT
+        );
+        assert_eq!(cfg.render.gain, REALISTIC_GAIN);
+        let off = tiny(|s| {
+            s.footprint_deg = Some(0.0);
+            s.exposure_drift = Some(0.0);
+        })
+        .world_config()
+        .unwrap();
+        assert_eq!((off.tof.footprint_deg, off.exposure), (0.0, None));
+        let ideal = SceneArgs::default().world_config().unwrap();
+        assert_eq!(
+            (
+                ideal.tof.footprint_deg,
+                ideal.tof.background_m,
+                ideal.exposure
+            ),
+            (0.0, None, None)
+        );
+        assert!(tiny(|s| s.footprint_deg = Some(45.0))
+            .world_config()
+            .is_err());
+    }
 }
