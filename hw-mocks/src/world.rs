@@ -740,7 +740,16 @@ impl World {
             floor: pads.floor,
         });
         let floor = PadFloor::new(list, pads.floor, None)?;
-        let mut w = Self::new(cfg, SceneTexture::Pads(floor), motion)?;
+        // The pads are told apart by colour (the paper's Table 1): the calibration scene is
+        // rendered in RGB whatever the flight's format.
+        let rgb = WorldConfig {
+            render: crate::render::RenderOptions {
+                format: crate::render::OutputFormat::Rgb,
+                ..cfg.render.clone()
+            },
+            ..cfg.clone()
+        };
+        let mut w = Self::new(&rgb, SceneTexture::Pads(floor), motion)?;
         w.pad_colours = pads.colours.clone();
         w.follow = follow;
         Ok(w)
