@@ -60,6 +60,16 @@ pub struct Image {
     pub data: Vec<u8>,
 }
 
+/// The BT.601 luma of an RGB pixel rounded to a byte: exactly `rgb_to_ycbcr(..).0.round()`
+/// (the value is in 0..=255), without the libm call `round` is on baseline x86-64.
+#[inline]
+pub fn rgb_luma_u8(r: u8, g: u8, b: u8) -> u8 {
+    let l = rgb_to_ycbcr(r, g, b).0.clamp(0.0, 255.0);
+    let t = l as u32;
+    // l − t is exact (l < 2²³): half-way rounds up, as `round` does for positive values.
+    (t + (l - t as f32 >= 0.5) as u32).min(255) as u8
+}
+
 /// BT.601 full-range Y'CbCr of one pixel (the paper's eq. 11).
 #[inline]
 pub fn rgb_to_ycbcr(r: u8, g: u8, b: u8) -> (f32, f32, f32) {
@@ -128,8 +138,7 @@ impl Image {
             PixelFormat::Gray8 => self.data[i + x as usize],
             PixelFormat::Rgb8 => {
                 let p = i + 3 * x as usize;
-                let (l, _, _) = rgb_to_ycbcr(self.data[p], self.data[p + 1], self.data[p + 2]);
-                l.round().clamp(0.0, 255.0) as u8
+                rgb_luma_u8(self.data[p], self.data[p + 1], self.data[p + 2])
             }
             PixelFormat::Yuyv => self.data[i + 2 * x as usize],
         }
@@ -192,10 +201,7 @@ impl Image {
                 PixelFormat::Rgb8 => out.extend(
                     r[3 * x0 as usize..3 * (x0 + w) as usize]
                         .chunks_exact(3)
-                        .map(|p| {
-                            let (l, _, _) = rgb_to_ycbcr(p[0], p[1], p[2]);
-                            l.round().clamp(0.0, 255.0) as u8
-                        }),
+                        .map(|p| rgb_luma_u8(p[0], p[1], p[2])),
                 ),
             }
         }
@@ -247,6 +253,18 @@ impl Image {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn rgb_luma_u8_rounds_as_round_does() {
+        for r in (0..=255u8).step_by(3) {
+            for g in (0..=255u8).step_by(3) {
+                for b in 0..=255u8 {
+                    let want = rgb_to_ycbcr(r, g, b).0.round().clamp(0.0, 255.0) as u8;
+                    assert_eq!(rgb_luma_u8(r, g, b), want, "({r}, {g}, {b})");
+                }
+            }
+        }
+    }
+
     use super::*;
 
     #[test]
