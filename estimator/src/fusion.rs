@@ -308,16 +308,15 @@ impl Fusion {
             return invalid(FusedMode::Failed);
         };
         self.last_tag_s = t_s;
-        // Learn the corner σ from this frame's residuals (their degrees of freedom unbias it):
-        // the plain mean of the first frames' estimates (1/n), then an exponential average
-        // (`corner_learn_rate`), so a start far from the camera's real noise is forgotten in a
-        // few frames, not a few hundred.
+        // Learn the corner σ from this frame's residuals (their degrees of freedom unbias it),
+        // an exponential average (`corner_learn_rate`). (A plain 1/n mean over the first frames
+        // learned faster but trusted small tags' correlated corner errors too early: fused pitch
+        // 1.055 × CRHF's at 3 m with exact ranges, `crhf bench accuracy --quick`.)
         let mut sigma_px = sigma_px;
         if self.opts.corner_sigma_px.is_none() && sol.corner_dof > 0.5 {
             let v = sol.corner_ssr_px2 / sol.corner_dof;
             if v.is_finite() {
-                let n = self.corner_frames as f64;
-                let a = (1.0 / (n + 1.0)).max(self.opts.corner_learn_rate.clamp(0.0, 1.0));
+                let a = self.opts.corner_learn_rate.clamp(0.0, 1.0);
                 self.corner_var = Some(match self.corner_var {
                     Some(old) => old + a * (v.min(25.0 * old.max(1e-4)) - old),
                     None => v,
