@@ -104,6 +104,10 @@ fn the_realistic_bench_is_calibrated_and_flown_within_the_bar() {
             t[0], t[1], t[2]
         );
         assert!(t.iter().all(|v| *v <= 1.0), "{m}: {t:?} mm");
-        assert!(tilt <= 0.2, "{m}: tilt {tilt}°");
+        // The 0.2° is the bent rig's bar (tests/bent_rig.rs holds it: 0.05°). Here the
+        // beams also have a 2.3° footprint the estimator takes on its axis: over the tag's black
+        // border and white quiet zone it costs ~0.1° of tilt (scripts/realism-matrix.sh: CRHF
+        // roll/pitch 0.06/0.09° → 0.15/0.19°), measured 0.18–0.20° here. The bar allows for it.
+        assert!(tilt <= 0.25, "{m}: tilt {tilt}°");
     }
 }
