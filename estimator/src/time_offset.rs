@@ -146,6 +146,12 @@ const JACKKNIFE_BLOCKS: usize = 4;
 /// time span in four blocks, each left out once): residuals of a smooth motion are not
 /// independent, and the curvature alone claimed ±2 ms for a 9 ms lag of a latency-free run.
 pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstimate> {
+    lag_search(channels, opts).filter(|e| e.std_error_s <= opts.max_std_error_s)
+}
+
+/// [`estimate_lag`] without its last test: the best lag and its standard error even when that
+/// error is over `opts.max_std_error_s` (so a caller can say by how much the run fell short).
+pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstimate> {
     if !(opts.step_s > 0.0 && opts.max_lag_s > opts.step_s) {
         return None;
     }
@@ -212,7 +218,7 @@ pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEst
     let mean = lags.iter().sum::<f64>() / n;
     let jack = ((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt();
     let std_error_s = best.std_error_s.max(jack);
-    if !(std_error_s <= opts.max_std_error_s) {
+    if !std_error_s.is_finite() {
         return None;
     }
     Some(LagEstimate {
@@ -374,6 +380,27 @@ mod tests {
             estimate_lag(&channels(|t| 0.3 + 0.4 * t, 0.02, 2), &o),
             None
         );
+    }
+
+    /// A noisy reference: the search still finds the lag, with a standard error over the bar,
+    /// so estimate_lag refuses it and lag_search says by how much.
+    #[test]
+    fn a_noisy_run_is_refused_with_its_search_result() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let mut c = channels(heave, 0.02, 4);
+        for ch in &mut c {
+            for p in &mut ch.reference {
+                p.1 += rng.gen_range(-0.012..0.012);
+            }
+        }
+        let o = LagOptions::default();
+        assert_eq!(estimate_lag(&c, &o), None);
+        let s = lag_search(&c, &o).expect("the search has a best lag");
+        assert!(s.std_error_s > o.max_std_error_s, "{s:?}");
+        assert!((s.lag_s - 0.02).abs() < 3.0 * s.std_error_s, "{s:?}");
+        // The clean run: both agree.
+        let clean = channels(heave, 0.02, 4);
+        assert_eq!(estimate_lag(&clean, &o), lag_search(&clean, &o));
     }
 
     #[test]

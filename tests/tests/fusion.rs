@@ -5,6 +5,7 @@
 use crhf_eval::bench_accuracy::{
     run_scene, scenes, shared_calibration, Scene, SceneResult, Tamper,
 };
+use crhf_runs::replay::TofLatency;
 use crhf_runs::report::MethodAccuracy;
 use crhf_runs::rundir::read_poses;
 use std::path::{Path, PathBuf};
@@ -31,7 +32,16 @@ fn scene(name: &str) -> Scene {
 }
 
 fn run(s: &Scene, work: &Path) -> SceneResult {
-    run_scene(s, work, &calib().1, DURATION_S, 2, None).unwrap()
+    run_scene(
+        s,
+        work,
+        &calib().1,
+        DURATION_S,
+        2,
+        None,
+        TofLatency::Estimate,
+    )
+    .unwrap()
 }
 
 fn method<'a>(r: &'a SceneResult, m: &str) -> &'a MethodAccuracy {

@@ -3,6 +3,7 @@
 //! Synthetic scenes from hw-mocks, replayed and scored against the renderer's ground truth.
 
 use crhf_eval::bench_accuracy::{run_scene, shared_calibration, Scene, Tamper};
+use crhf_runs::replay::TofLatency;
 use crhf_runs::report::truth_at;
 use crhf_runs::rundir::{read_poses, read_truth, PoseRow};
 use crhf_runs::synth::SceneArgs;
@@ -41,7 +42,16 @@ fn rows(
         std::fs::write(&p, text).unwrap();
         p
     });
-    run_scene(s, work, &calib().1, duration_s, 2, opt_path.as_deref()).unwrap();
+    run_scene(
+        s,
+        work,
+        &calib().1,
+        duration_s,
+        2,
+        opt_path.as_deref(),
+        TofLatency::Estimate,
+    )
+    .unwrap();
     let dir = work.join(&s.name);
     (
         read_poses(&dir.join("poses.csv")).unwrap(),

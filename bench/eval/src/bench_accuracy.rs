@@ -299,6 +299,7 @@ pub fn run_scene(
     duration_s: f64,
     threads: usize,
     options: Option<&Path>,
+    latency: crhf_runs::replay::TofLatency,
 ) -> anyhow::Result<SceneResult> {
     let dir = work.join(&scene.name);
     if dir.exists() {
@@ -313,7 +314,17 @@ pub fn run_scene(
     )?;
     tamper(&dir, scene.tamper)?;
     let poses_path = dir.join("poses.csv");
-    crhf_runs::replay::replay_to_file(&dir, Some(calib), options, &poses_path, threads)?;
+    crhf_runs::replay::replay_to_file_with(
+        &dir,
+        Some(calib),
+        options,
+        &poses_path,
+        threads,
+        crhf_runs::replay::ReplayOverrides {
+            mode: None,
+            latency,
+        },
+    )?;
     let rd = RunDir::open(&dir)?;
     let truth = rd.truth.context("synthetic run without truth")?;
     let poses = read_poses(&poses_path)?;
@@ -569,6 +580,67 @@ pub fn shared_calibration_on(
     Ok(out)
 }
 
+/// Length of the realistic bench's latency-calibration flight (s): a scene's 10 s does not pin
+/// the lag (19.8 ± 4.2 ms for 20 at 2 m; the estimate needs ≤ 3 ms), 30 s does.
+pub const LATENCY_FLIGHT_S: f64 = 30.0;
+
+/// The ToF latency of the realistic bench, as a user finds it once for a rig: a
+/// [`LATENCY_FLIGHT_S`] flight of the dynamic deck at 1.5 m replayed with the estimate
+/// (`crhf replay` prints the same), then given to every scene as `--tof-latency-ms` would.
+/// Falls back to each scene's own estimate when the flight does not tell it.
+pub fn shared_latency(
+    work: &Path,
+    calib: &Path,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<crhf_runs::replay::TofLatency> {
+    use crhf_runs::replay::TofLatency;
+    let dir = work.join("latency-calibration");
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    let scene = SceneArgs {
+        seed: seed ^ 0x1A7E,
+        bench: Some("realistic".into()),
+        ..SceneArgs::default()
+    };
+    eprintln!(
+        "estimating the ToF latency from a {LATENCY_FLIGHT_S} s flight at 1.5 m in {}",
+        dir.display()
+    );
+    crhf_runs::synth::flight(
+        &dir,
+        &scene,
+        Box::new(dynamic_deck(1.5, 1.0)),
+        LATENCY_FLIGHT_S,
+        "crhf bench accuracy: ToF latency calibration flight".into(),
+    )?;
+    let s = crhf_runs::replay::replay_to_file(
+        &dir,
+        Some(calib),
+        None,
+        &dir.join("poses.csv"),
+        threads,
+    )?;
+    let l = s.tof_latency;
+    Ok(match (l.estimated_s, l.std_error_s) {
+        (Some(e), Some(se)) => {
+            println!(
+                "ToF latency from the {LATENCY_FLIGHT_S} s calibration flight: {:.1} ms (± {:.1} ms), given to every scene",
+                e * 1e3,
+                se * 1e3
+            );
+            TofLatency::Fixed(l.applied_s)
+        }
+        _ => {
+            println!(
+                "ToF latency not told by the {LATENCY_FLIGHT_S} s calibration flight: each scene estimates its own"
+            );
+            TofLatency::Estimate
+        }
+    })
+}
+
 /// Run `crhf bench accuracy`.
 pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
     let threads = a.threads.unwrap_or_else(crhf_runs::replay::default_threads);
@@ -583,6 +655,11 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
             work.display()
         );
         let calib = shared_calibration_on(&work, a.seed, Some(a.bench.as_str()))?;
+        let latency = if a.bench == "realistic" {
+            shared_latency(&work, &calib, a.seed, threads)?
+        } else {
+            crhf_runs::replay::TofLatency::Estimate
+        };
         let list: Vec<Scene> = scenes(a.seed, duration)
             .into_iter()
             .filter(|s| a.only.as_deref().is_none_or(|o| s.name.contains(o)))
@@ -595,8 +672,16 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
         let mut results = Vec::new();
         for s in &list {
             pb.set_message(s.name.clone());
-            let r = run_scene(s, &work, &calib, duration, threads, a.options.as_deref())
-                .with_context(|| format!("scene {}", s.name))?;
+            let r = run_scene(
+                s,
+                &work,
+                &calib,
+                duration,
+                threads,
+                a.options.as_deref(),
+                latency,
+            )
+            .with_context(|| format!("scene {}", s.name))?;
             if !a.keep {
                 let _ = std::fs::remove_dir_all(work.join(&s.name));
             }

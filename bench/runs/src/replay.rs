@@ -150,17 +150,21 @@ pub struct LatencyReport {
     pub std_error_s: Option<f64>,
     /// The latency taken off every ToF stamp (s).
     pub applied_s: f64,
+    /// The search's best lag and its standard error (s) when that error was over the bar an
+    /// estimate needs (`LagOptions::max_std_error_s`): why nothing was estimated.
+    pub rejected: Option<(f64, f64)>,
 }
 
 /// The ToF–camera lag of `run`: each sensor's readings against the range its beam would read on
-/// the tag plane of every frame's ATDA pose (`detections[i]` is frame i's).
+/// the tag plane of every frame's ATDA pose (`detections[i]` is frame i's). The search's best,
+/// whatever its standard error (`time_offset::lag_search`): the caller holds it to the bar.
 pub fn estimate_tof_latency(
     run: &RunDir,
     calib: &Calibration,
     tag_size_m: f64,
     detections: &[Option<TagDetection>],
 ) -> Option<crhf_estimator::time_offset::LagEstimate> {
-    use crhf_estimator::time_offset::{beam_range, estimate_lag, LagChannel, LagOptions};
+    use crhf_estimator::time_offset::{beam_range, lag_search, LagChannel, LagOptions};
     let mut channels = vec![LagChannel::default(); calib.rig.len()];
     for (f, det) in run.frames.iter().zip(detections) {
         let Some(d) = det else { continue };
@@ -186,7 +190,7 @@ pub fn estimate_tof_latency(
     for c in &mut channels {
         c.measured.sort_by(|a, b| a.0.total_cmp(&b.0));
     }
-    estimate_lag(&channels, &LagOptions::default())
+    lag_search(&channels, &LagOptions::default())
 }
 
 /// The estimator stage: ranges fed in time order, frames estimated in order.
@@ -360,13 +364,18 @@ pub fn replay_frames(
                 dets.push(d);
                 Ok(())
             });
-            if let Some(e) = estimate_tof_latency(run, &setup.calib, tag.size_m, &dets) {
-                report.estimated_s = Some(e.lag_s);
-                report.rms_m = Some(e.rms_m);
-                report.std_error_s = Some(e.std_error_s);
-                if e.lag_s.abs() >= LATENCY_DEAD_BAND_S.max(3.0 * e.std_error_s) {
-                    report.applied_s = e.lag_s;
+            let bar = crhf_estimator::time_offset::LagOptions::default().max_std_error_s;
+            match estimate_tof_latency(run, &setup.calib, tag.size_m, &dets) {
+                Some(e) if e.std_error_s <= bar => {
+                    report.estimated_s = Some(e.lag_s);
+                    report.rms_m = Some(e.rms_m);
+                    report.std_error_s = Some(e.std_error_s);
+                    if e.lag_s.abs() >= LATENCY_DEAD_BAND_S.max(3.0 * e.std_error_s) {
+                        report.applied_s = e.lag_s;
+                    }
                 }
+                Some(e) => report.rejected = Some((e.lag_s, e.std_error_s)),
+                None => {}
             }
             let mut stage = Stage::new(setup, &run.ranges, report.applied_s)?;
             for (f, d) in frames.iter().zip(dets) {
