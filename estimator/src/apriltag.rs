@@ -265,7 +265,14 @@ pub struct TagDetection {
     pub center: Point2<f64>,
     /// Homography from tag coordinates in [−1, 1]² to pixels as docs/conventions.md defines them.
     pub homography: Matrix3<f64>,
+    /// The reflectance under each rig sensor's beam footprint in this frame, where the finder
+    /// was told the rig (crate::footprint; `None` otherwise).
+    pub footprint: Option<std::sync::Arc<FootprintSamples>>,
 }
+
+/// Per rig sensor, the reflectance under each ray of its footprint cone
+/// (`crate::footprint::sample_reflectance`); `None` where the footprint leaves the image.
+pub type FootprintSamples = Vec<Option<Vec<f32>>>;
 
 /// Tag-frame coordinates (units of half the tag size) of the four corners in detection order.
 pub const CORNER_TAG_UNITS: [[f64; 2]; 4] = [[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]];
@@ -496,6 +503,7 @@ impl Detector {
                 corners,
                 center: Point2::new(d.c[0] + ox, d.c[1] + oy),
                 homography: shift * h,
+                footprint: None,
             });
         }
         sys::apriltag_detections_destroy(zs);
@@ -707,6 +715,7 @@ mod tests {
             corners,
             center: cam.project(&Vector3::new(0.0, 0.0, 1.0)).unwrap(),
             homography: homography_from_corners(&corners).unwrap(),
+            footprint: None,
         };
         let good = atda_pose(&det, &cam, 0.2).expect("a clean view has a pose");
         assert!((good.pose.translation.vector.z - 1.0).abs() < 1e-3);

@@ -51,6 +51,11 @@ pub struct EstimatorOptions {
     /// `lookahead` (accuracy first, the default) or `causal` (latency first): which range
     /// readings a frame may use (docs/daemon.md, "Latency").
     pub alignment: crate::align::Alignment,
+    /// The ToF beams' full angle (degrees, the sensor's datasheet: TFmini 2.3, TF-Luna 2,
+    /// TFmini-S 3.6): each range is corrected for what its footprint lights
+    /// (crate::footprint) where the detect stage sampled the frame under the beams. 0 (the
+    /// default) takes every range on its beam's axis.
+    pub tof_footprint_deg: f64,
 }
 
 impl Default for EstimatorOptions {
@@ -62,6 +67,7 @@ impl Default for EstimatorOptions {
             range_window_s: 0.05,
             fused: FusionOptions::default(),
             alignment: crate::align::Alignment::default(),
+            tof_footprint_deg: 0.0,
         }
     }
 }
@@ -76,6 +82,15 @@ impl EstimatorOptions {
         self.fused
             .check()
             .map_err(|(k, m)| (format!("fused.{k}"), m))?;
+        if !(self.tof_footprint_deg.is_finite() && (0.0..=10.0).contains(&self.tof_footprint_deg)) {
+            return Err((
+                "tof_footprint_deg".into(),
+                format!(
+                    "{} must be a full angle in 0..=10 degrees",
+                    self.tof_footprint_deg
+                ),
+            ));
+        }
         if !(self.range_window_s > 0.0 && self.range_window_s.is_finite()) {
             return Err((
                 "range_window_s".into(),
@@ -217,14 +232,65 @@ impl FrameEstimator {
         self.process_detection(t_s, det, ranges)
     }
 
+    /// The finder's footprint probe for this estimator's rig and options (`None` when
+    /// `tof_footprint_deg` is 0): the detect stage samples what [`Self::process_detection`]
+    /// corrects the ranges with.
+    pub fn footprint_probe(&self) -> Option<crate::roi::FootprintProbe> {
+        footprint_probe(&self.calib, &self.tag, &self.opts)
+    }
+
+    /// Each sensor's footprint bias (m, to take off its reading; 0 where unknown): computed on
+    /// the plane of the corrected touch points, twice (crate::footprint::bias_m).
+    fn footprint_bias(&self, det: Option<&TagDetection>, ranges: &[Option<f64>]) -> Vec<f64> {
+        let rig = &self.calib.rig;
+        let mut bias = vec![0.0; rig.len()];
+        let alpha = self.opts.tof_footprint_deg.to_radians();
+        let Some(samples) = det
+            .and_then(|d| d.footprint.as_ref())
+            .filter(|_| alpha > 0.0)
+        else {
+            return bias;
+        };
+        for _ in 0..2 {
+            let corrected: Vec<Option<f64>> = ranges
+                .iter()
+                .zip(&bias)
+                .map(|(r, b)| r.map(|r| r - b))
+                .collect();
+            let pts: Vec<nalgebra::Vector3<f64>> = crate::crhf::touch_points(rig, &corrected)
+                .into_iter()
+                .map(|(_, p)| p)
+                .collect();
+            let Some(plane) = crate::plane::fit_plane(&pts) else {
+                return vec![0.0; rig.len()];
+            };
+            for (i, s) in rig.iter().enumerate() {
+                if let Some(Some(rho)) = samples.get(i) {
+                    // A footprint bias is millimetres; anything larger is not this model's.
+                    bias[i] = crate::footprint::bias_m(&plane, s, alpha, rho)
+                        .filter(|b| b.abs() < 0.02)
+                        .unwrap_or(0.0);
+                }
+            }
+        }
+        bias
+    }
+
     /// Process a frame whose detection is already known (benchmarks, tests).
     pub fn process_detection(
         &mut self,
         t_s: f64,
         det: Option<TagDetection>,
-        ranges: &[Option<f64>],
+        raw_ranges: &[Option<f64>],
     ) -> FrameEstimate {
         let cam = self.calib.camera;
+        let bias = self.footprint_bias(det.as_ref(), raw_ranges);
+        let corrected: Vec<Option<f64>> = raw_ranges
+            .iter()
+            .zip(&bias)
+            .map(|(r, b)| r.map(|r| r - b))
+            .collect();
+        let ranges = &corrected[..];
         let tracked = self.tracker.step(t_s, det.as_ref().map(|d| &d.corners));
         // The tag cross-check's corner σ: as configured, else what the fused solve has learned
         // from its reprojection residuals (floored at 0.1 px).
@@ -310,7 +376,8 @@ impl FrameEstimator {
             },
             det.as_ref(),
             sol.pose.as_ref(),
-            ranges,
+            raw_ranges,
+            &bias,
         );
         let fused_mode = match f.mode {
             FusedMode::Full => EstimateMode::Full,
@@ -343,4 +410,19 @@ impl FrameEstimator {
             sensors_used: n_used,
         }
     }
+}
+
+/// The finder's footprint probe for `calib`, `tag` and `opts` (`None` when
+/// `opts.tof_footprint_deg` is 0).
+pub fn footprint_probe(
+    calib: &Calibration,
+    tag: &TagSpec,
+    opts: &EstimatorOptions,
+) -> Option<crate::roi::FootprintProbe> {
+    (opts.tof_footprint_deg > 0.0).then(|| crate::roi::FootprintProbe {
+        camera: calib.camera,
+        rig: calib.rig.clone(),
+        full_angle_rad: opts.tof_footprint_deg.to_radians(),
+        tag_size_m: tag.size_m,
+    })
 }

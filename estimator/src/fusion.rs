@@ -198,12 +198,14 @@ impl Fusion {
         }
     }
 
-    /// The range observations of a frame: filtered readings if any were pushed, else `aligned`.
+    /// The range observations of a frame: filtered readings if any were pushed, else `aligned`,
+    /// each less its sensor's footprint bias (`bias_m[i]`, 0 where absent).
     fn observations(
         &mut self,
         t_s: f64,
         rig: &[RigSensor],
         aligned: &[Option<f64>],
+        bias_m: &[f64],
     ) -> Vec<RangeObservation> {
         let mut obs = Vec::new();
         if !self.ranges.is_empty() {
@@ -252,12 +254,16 @@ impl Fusion {
                 }
             }
         }
+        for o in &mut obs {
+            o.range_m -= bias_m.get(o.sensor).copied().unwrap_or(0.0);
+        }
         obs.retain(|o| o.range_m.is_finite() && o.range_m > 0.0);
         obs
     }
 
     /// The fused estimate at `t_s` from the detection (if the tag was seen), the CRHF pose of the
-    /// same frame (a start) and the frame-aligned ranges (used only when no reading was pushed).
+    /// same frame (a start) and the frame-aligned ranges (used only when no reading was pushed),
+    /// every range less its sensor's footprint bias `bias_m` (crate::footprint; empty = none).
     pub fn step(
         &mut self,
         t_s: f64,
@@ -265,9 +271,10 @@ impl Fusion {
         det: Option<&TagDetection>,
         crhf: Option<&Pose>,
         aligned: &[Option<f64>],
+        bias_m: &[f64],
     ) -> FusedEstimate {
         let (camera, rig, tag_size_m) = (geo.camera, geo.rig, geo.tag_size_m);
-        let obs = self.observations(t_s, rig, aligned);
+        let obs = self.observations(t_s, rig, aligned, bias_m);
         let sigma_px = self.corner_sigma_px();
         let invalid = |mode| FusedEstimate {
             pose: None,
@@ -483,9 +490,10 @@ mod tests {
                     corners,
                     center: cam.project(&p.translation.vector).unwrap(),
                     homography: homography_from_corners(&corners).unwrap(),
+                    footprint: None,
                 }
             });
-            let e = f.step(t, &geo, det.as_ref(), None, &ranges);
+            let e = f.step(t, &geo, det.as_ref(), None, &ranges, &[]);
             let err = e
                 .pose
                 .map(|q| (q.translation.vector - p.translation.vector).norm());

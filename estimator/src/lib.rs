@@ -8,6 +8,7 @@ pub mod beam;
 pub mod camera;
 pub mod chessboard;
 pub mod crhf;
+pub mod footprint;
 pub mod frame;
 pub mod fusion;
 pub mod hull;

@@ -161,6 +161,22 @@ pub struct TagFinder {
     /// The lens the frames come through: corners are measured again through it
     /// (crate::lens_corners).
     lens: Option<crate::camera::CameraModel>,
+    /// The rig whose footprints each detection samples (crate::footprint).
+    footprint: Option<FootprintProbe>,
+}
+
+/// What a finder needs to sample the reflectance under the rig's beams (crate::footprint):
+/// the frame's deck plane comes from the detection's ATDA pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FootprintProbe {
+    /// The calibrated camera.
+    pub camera: crate::camera::CameraModel,
+    /// The ToF sensors (camera frame).
+    pub rig: Vec<crate::crhf::RigSensor>,
+    /// The beams' full angle (rad).
+    pub full_angle_rad: f64,
+    /// The tag's edge (m).
+    pub tag_size_m: f64,
 }
 
 impl TagFinder {
@@ -190,6 +206,7 @@ impl TagFinder {
             last: SearchReport::default(),
             others: Vec::new(),
             lens: None,
+            footprint: None,
         })
     }
 
@@ -197,6 +214,13 @@ impl TagFinder {
     /// (crate::lens_corners); without it, corners are as the library found them.
     pub fn with_lens(mut self, cam: crate::camera::CameraModel) -> Self {
         self.lens = Some(cam);
+        self
+    }
+
+    /// This finder with every detection carrying the reflectance under the rig's beam
+    /// footprints ([`TagDetection::footprint`]); `None` or a zero angle samples nothing.
+    pub fn with_footprint(mut self, probe: Option<FootprintProbe>) -> Self {
+        self.footprint = probe.filter(|p| p.full_angle_rad > 0.0);
         self
     }
 
@@ -322,10 +346,36 @@ impl TagFinder {
 
     /// `found` with corners measured again through the lens (when the finder has one).
     fn through_lens(&self, img: &Image, found: Vec<TagDetection>) -> Vec<TagDetection> {
-        match &self.lens {
+        let found: Vec<TagDetection> = match &self.lens {
             Some(cam) => found
                 .iter()
                 .map(|d| crate::lens_corners::refine_for_lens(img, cam, d))
+                .collect(),
+            None => found,
+        };
+        match &self.footprint {
+            Some(p) => found
+                .into_iter()
+                .map(|mut d| {
+                    d.footprint =
+                        crate::apriltag::atda_pose(&d, &p.camera, p.tag_size_m).map(|a| {
+                            std::sync::Arc::new(
+                                p.rig
+                                    .iter()
+                                    .map(|s| {
+                                        crate::footprint::sample_reflectance(
+                                            img,
+                                            &p.camera,
+                                            &a.pose,
+                                            s,
+                                            p.full_angle_rad,
+                                        )
+                                    })
+                                    .collect(),
+                            )
+                        });
+                    d
+                })
                 .collect(),
             None => found,
         }

@@ -3,7 +3,8 @@
 //! crosses back and forth makes that sensor's readings "fly" (board and floor mixed, then the
 //! floor alone); the estimator must reject or down-weight it, and every pose it calls valid must
 //! stay within 20 mm of the simulator's truth (truth.csv). The centre of the deck: the footprint
-//! over black and white tag cells must not cost the accuracy bar either.
+//! over black and white tag cells must not cost the accuracy bar either, and an estimator told
+//! the beams' angle (`tof_footprint_deg`) must take most of that cost back.
 
 use crhf_calibration::calibrate_tof::synthetic;
 use crhf_estimator::pose::from_euler_rpy;
@@ -234,16 +235,33 @@ fn footprints_over_the_tag_cells_keep_the_accuracy_bar() {
     .unwrap();
     let truth = read_truth(&run.join("truth.csv")).unwrap();
     let rows = replay(&run, &calib, "poses.csv", None);
+    // The estimator told the beams' angle models each footprint from the frame's own pixels
+    // under it (crhf_estimator::footprint) and takes its bias off the range.
+    let told = replay(
+        &run,
+        &calib,
+        "poses-told.csv",
+        Some("tof_footprint_deg = 2.3\n"),
+    );
     for m in ["crhf", "fused"] {
-        let a = method(&rows, &truth, m);
-        assert!(a.coverage() > 0.95, "{m}: {a:?}");
-        let t = a.mae_t.map(|v| v * 1e3);
-        let tilt = a.mae_r[0].max(a.mae_r[1]).to_degrees();
-        eprintln!(
-            "{m}: MAE x {:.3} y {:.3} z {:.3} mm, tilt {tilt:.3}°",
-            t[0], t[1], t[2]
-        );
-        assert!(t.iter().all(|v| *v <= 1.0), "{m}: {t:?} mm");
-        assert!(tilt <= 0.2, "{m}: tilt {tilt}°");
+        let summary = |rows: &[PoseRow], what: &str| {
+            let a = method(rows, &truth, m);
+            assert!(a.coverage() > 0.95, "{m} {what}: {a:?}");
+            let t = a.mae_t.map(|v| v * 1e3);
+            let tilt = a.mae_r[0].max(a.mae_r[1]).to_degrees();
+            eprintln!(
+                "{m} {what}: MAE x {:.3} y {:.3} z {:.3} mm, tilt {tilt:.3}°",
+                t[0], t[1], t[2]
+            );
+            assert!(t.iter().all(|v| *v <= 1.0), "{m} {what}: {t:?} mm");
+            assert!(tilt <= 0.2, "{m} {what}: tilt {tilt}°");
+            (t[2], tilt)
+        };
+        let (z, tilt) = summary(&rows, "on the beam axis");
+        let (zc, tiltc) = summary(&told, "footprint modelled");
+        // Measured: crhf z 0.247 → 0.144 mm, tilt 0.116 → 0.066° (without footprints at all
+        // 0.099 mm, 0.048°); fused 0.199 → 0.117 mm, 0.092 → 0.056°.
+        assert!(zc <= 0.75 * z, "{m}: z {z} → {zc} mm");
+        assert!(tiltc <= 0.75 * tilt, "{m}: tilt {tilt} → {tiltc}°");
     }
 }

@@ -148,10 +148,14 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
             ),
         )?;
         eprintln!("[4/4] replaying {frames} frames through the estimator");
+        // The options the live bench would fly with (the beams' footprint angle told), kept
+        // beside the flight as a live recording keeps them.
+        let est_path = flight_dir.join("estimator.toml");
+        crhf_runs::rundir::write_toml(&est_path, &args.bench.estimator_options())?;
         crhf_runs::replay::replay_to_file(
             &flight_dir,
             Some(&calib_path),
-            None,
+            Some(&est_path),
             &poses_path,
             crhf_runs::replay::default_threads(),
         )?;

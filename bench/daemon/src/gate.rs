@@ -577,6 +577,7 @@ mod tests {
             ],
             center: Point2::new(320.0, 220.0),
             homography: nalgebra::Matrix3::identity(),
+            footprint: None,
         }
     }
 
@@ -841,6 +842,7 @@ mod tests {
                 corners,
                 center: c,
                 homography: crhf_estimator::apriltag::homography_from_corners(&corners).unwrap(),
+                footprint: None,
             }
         }
 

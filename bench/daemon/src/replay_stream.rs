@@ -337,16 +337,18 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         None if l.applied_s != 0.0 => {
             println!("ToF latency {:.1} ms (given)", l.applied_s * 1000.0)
         }
-        None if args.tof_latency_ms.is_none() && args.stream.mavlink.is_none() => match l.rejected {
-            Some((lag, se)) => println!(
+        None if args.tof_latency_ms.is_none() && args.stream.mavlink.is_none() => {
+            match l.rejected {
+                Some((lag, se)) => println!(
                 "ToF latency not estimated: the run's motion tells {:.1} ms ± {:.1} ms, over the \
                      {:.1} ms an estimate needs (a longer or livelier run, or --tof-latency-ms)",
                 lag * 1000.0,
                 se * 1000.0,
                 crhf_estimator::time_offset::LagOptions::default().max_std_error_s * 1000.0
             ),
-            None => println!("ToF latency not estimated (the run's motion does not tell it)"),
-        },
+                None => println!("ToF latency not estimated (the run's motion does not tell it)"),
+            }
+        }
         None => {}
     }
     let pct = |n: usize| 100.0 * n as f64 / s.frames.max(1) as f64;

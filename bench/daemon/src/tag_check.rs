@@ -181,6 +181,7 @@ mod tests {
             corners: [Point2::new(0.0, 0.0); 4],
             center: Point2::new(0.0, 0.0),
             homography: nalgebra::Matrix3::identity(),
+            footprint: None,
         }
     }
 

@@ -39,7 +39,8 @@ pub struct AccuracyArgs {
     /// Worker threads for rendering and detection (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Estimator options for the replays (TOML, as `crhf replay --options`).
+    /// Estimator options for the replays (TOML, as `crhf replay --options`); default, on the
+    /// realistic bench: `tof_footprint_deg` = its beams' angle.
     #[arg(long)]
     pub options: Option<PathBuf>,
     /// Also (or, with --predictor-only, only) score the deck-motion predictor.
@@ -660,6 +661,22 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
         } else {
             crhf_runs::replay::TofLatency::Estimate
         };
+        // The realistic bench's beams have a footprint; the estimator is told their angle, as
+        // the sensors' datasheet gives it, unless --options says otherwise.
+        let options = match (&a.options, a.bench.as_str()) {
+            (None, "realistic") => {
+                let p = work.join("estimator.toml");
+                let deg = SceneArgs {
+                    bench: Some("realistic".into()),
+                    ..SceneArgs::default()
+                }
+                .footprint_deg();
+                std::fs::write(&p, format!("tof_footprint_deg = {deg}\n"))
+                    .with_context(|| format!("writing {}", p.display()))?;
+                Some(p)
+            }
+            (o, _) => o.clone(),
+        };
         let list: Vec<Scene> = scenes(a.seed, duration)
             .into_iter()
             .filter(|s| a.only.as_deref().is_none_or(|o| s.name.contains(o)))
@@ -678,7 +695,7 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
                 &calib,
                 duration,
                 threads,
-                a.options.as_deref(),
+                options.as_deref(),
                 latency,
             )
             .with_context(|| format!("scene {}", s.name))?;

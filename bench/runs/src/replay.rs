@@ -290,6 +290,7 @@ fn detect_in_order(
     tag: &TagSpec,
     det_opts: &crhf_estimator::apriltag::DetectorOptions,
     lens: crhf_estimator::CameraModel,
+    probe: Option<crhf_estimator::roi::FootprintProbe>,
     threads: usize,
     mut sink: impl FnMut(usize, Option<TagDetection>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
@@ -304,10 +305,11 @@ fn detect_in_order(
         for w in 0..threads {
             let tx = tx.clone();
             let family = family.clone();
+            let probe = probe.clone();
             scope.spawn(move || {
                 // The detector is created on the thread that uses it (docs/architecture.md).
                 let mut det = match TagFinder::new(&family, det_opts) {
-                    Ok(d) => d.with_lens(lens),
+                    Ok(d) => d.with_lens(lens).with_footprint(probe),
                     Err(_) => return,
                 };
                 for i in (w..frames.len()).step_by(threads) {
@@ -360,7 +362,8 @@ pub fn replay_frames(
             // A frame that cannot be read ends the detection there; the frames before it are
             // still estimated and handed on (nothing already read is lost), then the error.
             let lens = setup.calib.camera;
-            let detected = detect_in_order(run, &tag, &det_opts, lens, threads, |_, d| {
+            let probe = crhf_estimator::frame::footprint_probe(&setup.calib, &tag, &setup.opts);
+            let detected = detect_in_order(run, &tag, &det_opts, lens, probe, threads, |_, d| {
                 dets.push(d);
                 Ok(())
             });
@@ -394,7 +397,8 @@ pub fn replay_frames(
             report.applied_s = shift;
             let mut stage = Stage::new(setup, &run.ranges, shift)?;
             let lens = stage.est.calib.camera;
-            detect_in_order(run, &tag, &det_opts, lens, threads, |i, d| {
+            let probe = stage.est.footprint_probe();
+            detect_in_order(run, &tag, &det_opts, lens, probe, threads, |i, d| {
                 let f = &frames[i];
                 let e = stage.step(f, d);
                 on_frame(f, &e)?;

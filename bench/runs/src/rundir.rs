@@ -186,6 +186,13 @@ pub fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunDi
     parse_toml(path, &read_text(path)?)
 }
 
+/// Write `value` to `path` as TOML (the estimator.toml a run replays with, …).
+pub fn write_toml<T: serde::Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let text = toml::to_string_pretty(value).with_context(|| format!("{}", path.display()))?;
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
 /// Parse `text`, already read from `path`, into `T`; errors name the file and line.
 pub fn parse_toml<T: serde::de::DeserializeOwned>(
     path: &Path,

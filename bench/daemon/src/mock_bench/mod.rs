@@ -111,6 +111,8 @@ impl MockBenchArgs {
     pub fn estimator_options(&self) -> crhf_estimator::frame::EstimatorOptions {
         let mut opts = crhf_estimator::frame::EstimatorOptions::default();
         opts.detector.mode = self.detector;
+        // The beam angle as the sensors' datasheet gives it (a user who read it).
+        opts.tof_footprint_deg = self.scene.footprint_deg();
         opts
     }
 }

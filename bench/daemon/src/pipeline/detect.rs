@@ -51,9 +51,12 @@ pub(super) fn run_detector(
     opts: &DetectorOptions,
     tag_id: u32,
     lens: crhf_estimator::CameraModel,
+    probe: Option<crhf_estimator::roi::FootprintProbe>,
     out: mpsc::SyncSender<Detected>,
 ) -> anyhow::Result<()> {
-    let mut finder = TagFinder::new(family, opts)?.with_lens(lens);
+    let mut finder = TagFinder::new(family, opts)?
+        .with_lens(lens)
+        .with_footprint(probe);
     let mut wrong_tag = crate::tag_check::WrongTag::new(family, tag_id);
     while let Some((n, f)) = latest.take() {
         let t0 = Instant::now();

@@ -72,6 +72,7 @@ fn estimator_thread(
     let mut latency =
         super::latency::LatencyTracker::new(est.calib.rig.clone(), tof_latency, &align);
     let lens = est.calib.camera;
+    let probe = est.footprint_probe();
     // Detection runs on its own thread, overlapping the wait for a frame's ranges and the
     // previous frame's solve; the estimator stays strictly in frame order.
     let (dtx, drx) = mpsc::sync_channel::<Detected>(1);
@@ -80,7 +81,7 @@ fn estimator_thread(
         let detector = std::thread::Builder::new()
             .name("detector".into())
             .spawn_scoped(sc, move || {
-                run_detector(latest, &family, &det_opts, tag_id, lens, dtx)
+                run_detector(latest, &family, &det_opts, tag_id, lens, probe, dtx)
             })?;
         let mut screen = Screen::default();
         for (n, f, det, det_time) in drx.iter() {
