@@ -426,3 +426,37 @@ pub fn footprint_probe(
         tag_size_m: tag.size_m,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_footprint_angle_is_checked_and_named() {
+        let with = |deg: f64| EstimatorOptions {
+            tof_footprint_deg: deg,
+            ..EstimatorOptions::default()
+        };
+        assert_eq!(with(0.0).check(), Ok(()));
+        assert_eq!(with(2.3).check(), Ok(()));
+        for bad in [-1.0, 12.0, f64::NAN] {
+            let e = with(bad).check().unwrap_err();
+            assert_eq!(e.0, "tof_footprint_deg", "{bad}: {e:?}");
+        }
+        // No angle, no probe: the detect stage samples nothing.
+        let calib = Calibration {
+            camera: CameraModel::paper_default(),
+            rig: vec![RigSensor::at_xy(0.1, 0.1)],
+            tables: vec![None],
+        };
+        let tag = TagSpec {
+            family: "tag36h11".into(),
+            id: 0,
+            size_m: 0.2,
+        };
+        assert_eq!(footprint_probe(&calib, &tag, &with(0.0)), None);
+        let p = footprint_probe(&calib, &tag, &with(2.3)).unwrap();
+        assert!((p.full_angle_rad - 2.3f64.to_radians()).abs() < 1e-15);
+        assert_eq!(p.rig, calib.rig);
+    }
+}
