@@ -70,20 +70,20 @@ fn bilinear(img: &Image, p: Point2<f64>) -> Option<f64> {
     )
 }
 
-/// The reflectance (luma / 255) under each of `sensor`'s cone rays, where they meet the deck
-/// plane of `deck` (plane → camera, the tag's z = 0), seen through `camera` in `img`. `None`
-/// when a ray misses the plane or its point falls outside the image.
+/// The reflectance (luma / 255) under each of `rays` (the sensor's [`cone_rays`]) from
+/// `sensor`, where they meet the deck plane of `deck` (plane → camera, the tag's z = 0), seen
+/// through `camera` in `img`. `None` when a ray misses the plane or its point falls outside the
+/// image.
 pub fn sample_reflectance(
     img: &Image,
     camera: &CameraModel,
     deck: &Pose,
     sensor: &RigSensor,
-    full_angle_rad: f64,
+    rays: &[Vector3<f64>],
 ) -> Option<Vec<f32>> {
     let n = deck.rotation * Vector3::z();
     let plane = DeckPlane::from_point_normal(deck.translation.vector, n)?;
-    cone_rays(&sensor.direction, full_angle_rad)
-        .iter()
+    rays.iter()
         .map(|r| {
             let s = plane.beam_range(&sensor.position, r)?;
             let px = camera.project(&(sensor.position + r * s))?;
@@ -93,16 +93,15 @@ pub fn sample_reflectance(
 }
 
 /// The footprint's bias for `sensor` on `plane` (camera frame): the return-weighted mean range
-/// of its cone minus the range on its axis (m), `rho[i]` the reflectance under ray i of
-/// [`cone_rays`]. `None` when the axis or every ray misses the plane, or `rho` is not the
-/// cone's.
+/// of its cone minus the range on its axis (m), `rho[i]` the reflectance under `rays[i]` (the
+/// sensor's [`cone_rays`]). `None` when the axis or every ray misses the plane, or `rho` is not
+/// the cone's.
 pub fn bias_m(
     plane: &DeckPlane,
     sensor: &RigSensor,
-    full_angle_rad: f64,
+    rays: &[Vector3<f64>],
     rho: &[f32],
 ) -> Option<f64> {
-    let rays = cone_rays(&sensor.direction, full_angle_rad);
     if rays.len() != rho.len() {
         return None;
     }
@@ -156,8 +155,9 @@ mod tests {
     fn uniform_plane_matches_the_analytic_bias() {
         let s = RigSensor::at_xy(0.1, -0.1);
         let alpha = 2.3f64.to_radians();
-        let rho = vec![1.0f32; RINGS * RAYS_PER_RING];
-        let b = bias_m(&tilted(0.0, 1.5), &s, alpha, &rho).unwrap();
+        let rays = cone_rays(&s.direction, alpha);
+        let rho = vec![1.0f32; rays.len()];
+        let b = bias_m(&tilted(0.0, 1.5), &s, &rays, &rho).unwrap();
         let expect = 1.5 * (alpha / 2.0).powi(2) / 4.0;
         assert!((b - expect).abs() < 0.02 * expect, "{b} vs {expect}");
     }
@@ -176,8 +176,8 @@ mod tests {
             .map(|r| if r.x > 0.0 { 1.0 } else { 0.05 })
             .collect();
         // What a uniform footprint reads on this plane (the second-order geometric term).
-        let uniform = bias_m(&plane, &s, alpha, &vec![1.0; rays.len()]).unwrap();
-        let b = bias_m(&plane, &s, alpha, &rho).unwrap() - uniform;
+        let uniform = bias_m(&plane, &s, &rays, &vec![1.0; rays.len()]).unwrap();
+        let b = bias_m(&plane, &s, &rays, &rho).unwrap() - uniform;
         // The normal leans to +x: rays to +x meet the plane nearer. Centroid of a half disc of
         // radius R = h·tan(α/2): 4R/(3π); range slope tan 5°; weights 1 : 0.05.
         let r = 1.5 * (alpha / 2.0).tan();
@@ -187,13 +187,14 @@ mod tests {
         assert!((b - expect).abs() < 0.05 * expect.abs(), "{b} vs {expect}");
         // Mirror the reflectance: the sign flips.
         let flipped: Vec<f32> = rho.iter().map(|p| 1.05 - p).collect();
-        let bf = bias_m(&plane, &s, alpha, &flipped).unwrap() - uniform;
+        let bf = bias_m(&plane, &s, &rays, &flipped).unwrap() - uniform;
         assert!((bf + b).abs() < 0.05 * b.abs(), "{bf} vs {b}");
     }
 
     #[test]
     fn a_wrong_sample_count_has_no_bias() {
         let s = RigSensor::at_xy(0.0, 0.0);
-        assert_eq!(bias_m(&tilted(0.0, 1.0), &s, 0.04, &[1.0; 5]), None);
+        let rays = cone_rays(&s.direction, 0.04);
+        assert_eq!(bias_m(&tilted(0.0, 1.0), &s, &rays, &[1.0; 5]), None);
     }
 }

@@ -251,23 +251,23 @@ impl FrameEstimator {
         else {
             return bias;
         };
+        let rays: Vec<_> = rig
+            .iter()
+            .map(|s| crate::footprint::cone_rays(&s.direction, alpha))
+            .collect();
         for _ in 0..2 {
-            let corrected: Vec<Option<f64>> = ranges
-                .iter()
-                .zip(&bias)
-                .map(|(r, b)| r.map(|r| r - b))
-                .collect();
-            let pts: Vec<nalgebra::Vector3<f64>> = crate::crhf::touch_points(rig, &corrected)
-                .into_iter()
-                .map(|(_, p)| p)
-                .collect();
+            let pts: Vec<nalgebra::Vector3<f64>> =
+                crate::crhf::touch_points(rig, &less(ranges, &bias))
+                    .into_iter()
+                    .map(|(_, p)| p)
+                    .collect();
             let Some(plane) = crate::plane::fit_plane(&pts) else {
                 return vec![0.0; rig.len()];
             };
-            for (i, s) in rig.iter().enumerate() {
+            for (i, (s, r)) in rig.iter().zip(&rays).enumerate() {
                 if let Some(Some(rho)) = samples.get(i) {
                     // A footprint bias is millimetres; anything larger is not this model's.
-                    bias[i] = crate::footprint::bias_m(&plane, s, alpha, rho)
+                    bias[i] = crate::footprint::bias_m(&plane, s, r, rho)
                         .filter(|b| b.abs() < 0.02)
                         .unwrap_or(0.0);
                 }
@@ -285,11 +285,7 @@ impl FrameEstimator {
     ) -> FrameEstimate {
         let cam = self.calib.camera;
         let bias = self.footprint_bias(det.as_ref(), raw_ranges);
-        let corrected: Vec<Option<f64>> = raw_ranges
-            .iter()
-            .zip(&bias)
-            .map(|(r, b)| r.map(|r| r - b))
-            .collect();
+        let corrected = less(raw_ranges, &bias);
         let ranges = &corrected[..];
         let tracked = self.tracker.step(t_s, det.as_ref().map(|d| &d.corners));
         // The tag cross-check's corner σ: as configured, else what the fused solve has learned
@@ -412,6 +408,15 @@ impl FrameEstimator {
     }
 }
 
+/// Each range less its sensor's bias (`bias[i]`; sensors past its end unchanged).
+fn less(ranges: &[Option<f64>], bias: &[f64]) -> Vec<Option<f64>> {
+    ranges
+        .iter()
+        .enumerate()
+        .map(|(i, r)| r.map(|r| r - bias.get(i).copied().unwrap_or(0.0)))
+        .collect()
+}
+
 /// The finder's footprint probe for `calib`, `tag` and `opts` (`None` when
 /// `opts.tof_footprint_deg` is 0).
 pub fn footprint_probe(
@@ -423,6 +428,11 @@ pub fn footprint_probe(
         camera: calib.camera,
         rig: calib.rig.clone(),
         full_angle_rad: opts.tof_footprint_deg.to_radians(),
+        rays: calib
+            .rig
+            .iter()
+            .map(|s| crate::footprint::cone_rays(&s.direction, opts.tof_footprint_deg.to_radians()))
+            .collect(),
         tag_size_m: tag.size_m,
     })
 }

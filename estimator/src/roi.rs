@@ -175,6 +175,8 @@ pub struct FootprintProbe {
     pub rig: Vec<crate::crhf::RigSensor>,
     /// The beams' full angle (rad).
     pub full_angle_rad: f64,
+    /// Each sensor's footprint cone (`crate::footprint::cone_rays`), cast for every frame.
+    pub rays: Vec<Vec<nalgebra::Vector3<f64>>>,
     /// The tag's edge (m).
     pub tag_size_m: f64,
 }
@@ -362,13 +364,10 @@ impl TagFinder {
                             std::sync::Arc::new(
                                 p.rig
                                     .iter()
-                                    .map(|s| {
+                                    .zip(&p.rays)
+                                    .map(|(s, rays)| {
                                         crate::footprint::sample_reflectance(
-                                            img,
-                                            &p.camera,
-                                            &a.pose,
-                                            s,
-                                            p.full_angle_rad,
+                                            img, &p.camera, &a.pose, s, rays,
                                         )
                                     })
                                     .collect(),
