@@ -666,13 +666,15 @@ pub fn run(a: AccuracyArgs) -> anyhow::Result<()> {
         let options = match (&a.options, a.bench.as_str()) {
             (None, "realistic") => {
                 let p = work.join("estimator.toml");
-                let deg = SceneArgs {
-                    bench: Some("realistic".into()),
-                    ..SceneArgs::default()
-                }
-                .footprint_deg();
-                std::fs::write(&p, format!("tof_footprint_deg = {deg}\n"))
-                    .with_context(|| format!("writing {}", p.display()))?;
+                let opts = crhf_estimator::frame::EstimatorOptions {
+                    tof_footprint_deg: SceneArgs {
+                        bench: Some("realistic".into()),
+                        ..SceneArgs::default()
+                    }
+                    .footprint_deg(),
+                    ..Default::default()
+                };
+                crhf_runs::rundir::write_toml(&p, &opts)?;
                 Some(p)
             }
             (o, _) => o.clone(),

@@ -19,10 +19,7 @@ pub(super) fn start(cfg: &PipelineConfig) -> anyhow::Result<Option<Recorder>> {
     if let Some(cf) = &cfg.calib_file {
         cf.save(&dir.join("calib.toml"))?;
     }
-    std::fs::write(
-        dir.join("estimator.toml"),
-        toml::to_string_pretty(&cfg.opts)?,
-    )?;
+    crhf_runs::rundir::write_toml(&dir.join("estimator.toml"), &cfg.opts)?;
     Ok(Some(r))
 }
 
