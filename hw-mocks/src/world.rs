@@ -1380,15 +1380,7 @@ mod tests {
     #[test]
     fn frames_are_stamped_at_the_rate_with_truth() {
         let cfg = WorldConfig {
-            camera: CameraModel {
-                width: 64,
-                height: 64,
-                fx: 60.0,
-                fy: 60.0,
-                cx: 31.5,
-                cy: 31.5,
-                dist: [0.0; 5],
-            },
+            camera: small_camera(),
             ..Default::default()
         };
         let w = World::builtin_flight(&cfg, &TagConfig::default()).unwrap();
