@@ -190,6 +190,20 @@ fn flag_error(flag: &str, msg: String) -> anyhow::Error {
     crate::rundir::RunDirError::flag(flag, msg).into()
 }
 
+/// `v` when it is finite and within `range`, else the flag's error: "`flag` `v`: need `need`".
+fn flag_within(
+    flag: &str,
+    v: f64,
+    range: std::ops::RangeInclusive<f64>,
+    need: &str,
+) -> anyhow::Result<f64> {
+    if v.is_finite() && range.contains(&v) {
+        Ok(v)
+    } else {
+        Err(flag_error(flag, format!("{flag} {v}: need {need}")))
+    }
+}
+
 /// Parse `WxH` (e.g. `1280x720`).
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
@@ -283,24 +297,20 @@ impl SceneArgs {
         }
     }
 
+    /// `given`, else `realistic` on the realistic bench and 0 (the imperfection off) on the
+    /// ideal one.
+    fn or_bench(&self, given: Option<f64>, realistic: f64) -> f64 {
+        given.unwrap_or(if self.realistic() { realistic } else { 0.0 })
+    }
+
     /// The ToF footprint's full angle (degrees): `--footprint-deg`, else the bench's.
     pub fn footprint_deg(&self) -> f64 {
-        let d = if self.realistic() {
-            REALISTIC_FOOTPRINT_DEG
-        } else {
-            0.0
-        };
-        self.footprint_deg.unwrap_or(d)
+        self.or_bench(self.footprint_deg, REALISTIC_FOOTPRINT_DEG)
     }
 
     /// How long after mid-exposure the synthetic camera's driver stamps a frame (s).
     pub fn camera_stamp_lag_s(&self) -> f64 {
-        let d = if self.realistic() {
-            REALISTIC_CAMERA_STAMP_LAG_MS
-        } else {
-            0.0
-        };
-        self.camera_stamp_lag_ms.unwrap_or(d) / 1000.0
+        self.or_bench(self.camera_stamp_lag_ms, REALISTIC_CAMERA_STAMP_LAG_MS) / 1000.0
     }
 
     /// What the software takes off every frame stamp (s): `--camera-timestamp-offset-ms`, else
@@ -380,14 +390,12 @@ impl SceneArgs {
                 self.rig_seed,
             );
         }
-        let fp = self.footprint_deg();
-        if !(fp.is_finite() && (0.0..=10.0).contains(&fp)) {
-            return Err(flag_error(
-                "--footprint-deg",
-                format!("--footprint-deg {fp}: need 0 ≤ full angle ≤ 10°"),
-            ));
-        }
-        cfg.tof.footprint_deg = fp;
+        cfg.tof.footprint_deg = flag_within(
+            "--footprint-deg",
+            self.footprint_deg(),
+            0.0..=10.0,
+            "0 ≤ full angle ≤ 10°",
+        )?;
         cfg.tof.background_m = match self.tof_floor_m {
             Some(f) if !(f > 0.0 && f.is_finite()) => {
                 return Err(flag_error(
@@ -399,17 +407,12 @@ impl SceneArgs {
             None => self.realistic().then_some(REALISTIC_FLOOR_M),
         };
         cfg.tof.background_reflectance = crhf_hw_mocks::world::reflectance(cfg.render.background);
-        let drift = self.exposure_drift.unwrap_or(if self.realistic() {
-            REALISTIC_EXPOSURE_DRIFT
-        } else {
-            0.0
-        });
-        if !(drift.is_finite() && (0.0..=0.5).contains(&drift)) {
-            return Err(flag_error(
-                "--exposure-drift",
-                format!("--exposure-drift {drift}: need 0 ≤ drift ≤ 0.5"),
-            ));
-        }
+        let drift = flag_within(
+            "--exposure-drift",
+            self.or_bench(self.exposure_drift, REALISTIC_EXPOSURE_DRIFT),
+            0.0..=0.5,
+            "0 ≤ drift ≤ 0.5",
+        )?;
         cfg.exposure = (drift > 0.0).then(|| crhf_hw_mocks::world::ExposureDrift {
             gain_amplitude: drift,
             offset_amplitude: 40.0 * drift,
@@ -429,17 +432,12 @@ impl SceneArgs {
                 1.0
             };
         cfg.render.threads = 1;
-        let exposure_ms = self.exposure_ms.unwrap_or(if self.realistic() {
-            REALISTIC_EXPOSURE_MS
-        } else {
-            0.0
-        });
-        if !(exposure_ms.is_finite() && (0.0..=200.0).contains(&exposure_ms)) {
-            return Err(flag_error(
-                "--exposure-ms",
-                format!("--exposure-ms {exposure_ms}: need 0 ≤ exposure ≤ 200 ms"),
-            ));
-        }
+        let exposure_ms = flag_within(
+            "--exposure-ms",
+            self.or_bench(self.exposure_ms, REALISTIC_EXPOSURE_MS),
+            0.0..=200.0,
+            "0 ≤ exposure ≤ 200 ms",
+        )?;
         cfg.render.exposure_s = exposure_ms / 1000.0;
         if self.gray {
             cfg.render.format = OutputFormat::Gray;
