@@ -664,6 +664,27 @@ mod tests {
         )
     }
 
+    /// One random deck pose seen by the paper's rig: ranges with noise `sigma`, rounded to 1 mm,
+    /// and the 0.2 m tag's corners with 0.3 px of noise (drawn in that order from `rng`).
+    fn noisy_view(
+        rng: &mut rand::rngs::StdRng,
+        cam: &CameraModel,
+        rig: &[RigSensor],
+        sigma: f64,
+    ) -> (Vec<Option<f64>>, [Point2<f64>; 4]) {
+        let truth = random_pose(rng);
+        let ranges = exact_ranges(rig, &truth)
+            .into_iter()
+            .map(|d| d.map(|d| ((d + sigma * gauss(rng)) / 0.001).round() * 0.001))
+            .collect();
+        let mut corners = projected_corners(cam, &truth, 0.2);
+        for c in corners.iter_mut() {
+            c.x += 0.3 * gauss(rng);
+            c.y += 0.3 * gauss(rng);
+        }
+        (ranges, corners)
+    }
+
     /// Monte-Carlo over noisy frames (ranges σ, corners 0.3 px): how often CRHF reports a
     /// plane mismatch, with sensors `drop` missing and `bad` = (sensor, error m) added.
     fn mismatch_rate(sigma: f64, drop: &[usize], bad: Option<(usize, f64)>, trials: usize) -> f64 {
@@ -679,21 +700,12 @@ mod tests {
         let mut n = 0;
         let mut mism = 0;
         while n < trials {
-            let truth = random_pose(&mut rng);
-            let mut ranges: Vec<Option<f64>> = exact_ranges(&rig, &truth)
-                .into_iter()
-                .map(|d| d.map(|d| ((d + sigma * gauss(&mut rng)) / 0.001).round() * 0.001))
-                .collect();
+            let (mut ranges, corners) = noisy_view(&mut rng, &cam, &rig, sigma);
             for &k in drop {
                 ranges[k] = None;
             }
             if let Some((k, e)) = bad {
                 ranges[k] = ranges[k].map(|d| d + e);
-            }
-            let mut corners = projected_corners(&cam, &truth, 0.2);
-            for c in corners.iter_mut() {
-                c.x += 0.3 * gauss(&mut rng);
-                c.y += 0.3 * gauss(&mut rng);
             }
             let s = solve_frame(&cam, &rig, &[], &ranges, Some(&corners), 0.2, &opts);
             if s.plane.is_none() {
@@ -720,18 +732,9 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(29);
         let (mut right, mut wrong) = (0, 0);
         for _ in 0..trials {
-            let truth = random_pose(&mut rng);
-            let mut ranges: Vec<Option<f64>> = exact_ranges(&rig, &truth)
-                .into_iter()
-                .map(|d| d.map(|d| ((d + sigma * gauss(&mut rng)) / 0.001).round() * 0.001))
-                .collect();
+            let (mut ranges, corners) = noisy_view(&mut rng, &cam, &rig, sigma);
             if let Some((k, e)) = bad {
                 ranges[k] = ranges[k].map(|d| d + e);
-            }
-            let mut corners = projected_corners(&cam, &truth, 0.2);
-            for c in corners.iter_mut() {
-                c.x += 0.3 * gauss(&mut rng);
-                c.y += 0.3 * gauss(&mut rng);
             }
             match tag_blamed_sensor(&cam, &rig, &ranges, &corners, 0.2, &opts) {
                 Some(k) if Some(k) == bad.map(|b| b.0) => right += 1,
