@@ -15,7 +15,7 @@ use crhf_runs::report::{accuracy, truth_at, MethodAccuracy};
 use crhf_runs::rundir::{read_poses, read_truth, PoseRow, RunDir};
 use crhf_runs::synth::{dynamic_deck, flight_timed, SceneArgs, TofTimingArgs};
 use nalgebra::{Translation3, Vector2};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The ideal bench with footprints: only the cones differ from the exact model.
 fn footprints(seed: u64) -> SceneArgs {
@@ -101,26 +101,40 @@ fn method(rows: &[PoseRow], truth: &[crhf_runs::rundir::TruthRow], m: &str) -> M
         .unwrap_or_else(|| panic!("no {m} rows"))
 }
 
-#[test]
-fn a_beam_crossing_the_deck_edge_flies_and_no_valid_pose_follows_it() {
-    let dir = tempfile::tempdir().unwrap();
-    let calib = synthetic(
-        &dir.path().join("cal"),
-        &footprints(21),
-        RisingCamera::default(),
-    )
-    .unwrap();
-    let run = dir.path().join("edge");
+/// Under `dir`: a ToF calibration of the footprint bench (seed `seed`), then a flight of
+/// `motion` (seed `seed + 1`, ranges stamped as measured); the calib.toml, the run and its truth.
+fn calibrated_flight(
+    dir: &Path,
+    seed: u64,
+    motion: Box<dyn crhf_hw_mocks::world::DeckMotion>,
+    duration_s: f64,
+    what: &str,
+) -> (PathBuf, PathBuf, Vec<crhf_runs::rundir::TruthRow>) {
+    let calib = synthetic(&dir.join("cal"), &footprints(seed), RisingCamera::default()).unwrap();
+    let run = dir.join("flight");
     flight_timed(
         &run,
-        &footprints(22),
+        &footprints(seed + 1),
         &TofTimingArgs::default(),
-        Box::new(edge_deck),
-        16.0,
-        "footprint: beam 3 across the deck edge".into(),
+        motion,
+        duration_s,
+        what.into(),
     )
     .unwrap();
     let truth = read_truth(&run.join("truth.csv")).unwrap();
+    (calib, run, truth)
+}
+
+#[test]
+fn a_beam_crossing_the_deck_edge_flies_and_no_valid_pose_follows_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (calib, run, truth) = calibrated_flight(
+        dir.path(),
+        21,
+        Box::new(edge_deck),
+        16.0,
+        "footprint: beam 3 across the deck edge",
+    );
 
     // The scene does what it claims: sensor 3 reads the board, mixtures and the floor; the
     // others the board (their axis ranges within the footprint's path excess, < 1 mm).
@@ -217,23 +231,13 @@ fn a_beam_crossing_the_deck_edge_flies_and_no_valid_pose_follows_it() {
 #[test]
 fn footprints_over_the_tag_cells_keep_the_accuracy_bar() {
     let dir = tempfile::tempdir().unwrap();
-    let calib = synthetic(
-        &dir.path().join("cal"),
-        &footprints(31),
-        RisingCamera::default(),
-    )
-    .unwrap();
-    let run = dir.path().join("flight");
-    flight_timed(
-        &run,
-        &footprints(32),
-        &TofTimingArgs::default(),
+    let (calib, run, truth) = calibrated_flight(
+        dir.path(),
+        31,
         Box::new(dynamic_deck(1.2, 1.0)),
         12.0,
-        "footprint: the built-in dynamic deck".into(),
-    )
-    .unwrap();
-    let truth = read_truth(&run.join("truth.csv")).unwrap();
+        "footprint: the built-in dynamic deck",
+    );
     let rows = replay(&run, &calib, "poses.csv", None);
     // The estimator told the beams' angle models each footprint from the frame's own pixels
     // under it (crhf_estimator::footprint) and takes its bias off the range.
