@@ -1,5 +1,5 @@
 //! ToF–camera time offset: how late the ToF readings are stamped relative to the camera frames
-//! (docs/calibration.md, "ToF latency"). Pure math: series in, lag out.
+//! (docs/fusion.md, "The realistic bench", and docs/daemon.md, "ToF latency"). Pure math: series in, lag out.
 //!
 //! For every sensor, a reference series is what the camera alone predicts that sensor reads
 //! (its beam intersected with the tag plane of each frame) and the measured series is the
@@ -66,44 +66,60 @@ pub struct LagEstimate {
     pub samples: usize,
 }
 
-/// Linear interpolation of a time-ordered series at `t`, `None` outside it or across a gap.
-fn interp(series: &[(f64, f64)], t: f64, max_gap_s: f64) -> Option<f64> {
+/// The measured series smoothed at `t`: a local linear fit over the readings within 4 σ_k of
+/// `t`, weighted by a Gaussian of σ_k = `sigma_s`. `None` outside the series or across a gap
+/// wider than `max_gap_s`.
+///
+/// Why a Gaussian of two reading intervals, not interpolation: the frames keep one phase
+/// against the readings (20 Hz against 100 Hz), and reading the measured series at `t + lag`
+/// moves that phase with the lag. Interpolated between two noisy readings a value has σ²/2 of
+/// noise midway and σ² at a reading, so the cost rippled with the lag by a share of σ² — at
+/// σ 5 mm more than a heaving deck's curvature a few milliseconds from the best lag: 18.9 ±
+/// 8.4 ms for 20 on a recorded flight. A Gaussian this wide sampled at regular readings has
+/// the same weights' sums at every phase (to e^−79, Poisson summation), so the noise it leaves
+/// does not depend on the lag, and its zero phase shifts nothing.
+fn smooth(series: &[(f64, f64)], t: f64, sigma_s: f64, max_gap_s: f64) -> Option<f64> {
     let i = series.partition_point(|p| p.0 <= t);
     if i == 0 || i == series.len() {
         return (i > 0 && series[i - 1].0 == t).then(|| series[i - 1].1);
     }
-    let (a, b) = (series[i - 1], series[i]);
-    if b.0 - a.0 > max_gap_s {
+    if series[i].0 - series[i - 1].0 > max_gap_s {
         return None;
     }
-    let w = if b.0 > a.0 {
-        (t - a.0) / (b.0 - a.0)
-    } else {
-        0.0
-    };
-    Some(a.1 + w * (b.1 - a.1))
+    let reach = 4.0 * sigma_s;
+    let lo = series[..i].partition_point(|p| p.0 < t - reach);
+    let hi = i + series[i..].partition_point(|p| p.0 <= t + reach);
+    let inv = -0.5 / (sigma_s * sigma_s);
+    let (mut s0, mut s1, mut s2, mut t0, mut t1) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for &(ti, yi) in &series[lo..hi] {
+        let u = ti - t;
+        let w = (inv * u * u).exp();
+        s0 += w;
+        s1 += w * u;
+        s2 += w * u * u;
+        t0 += w * yi;
+        t1 += w * u * yi;
+    }
+    let det = s0 * s2 - s1 * s1;
+    if det <= 1e-9 * s0 * s2 {
+        return Some(t0 / s0);
+    }
+    Some((s2 * t0 - s1 * t1) / det)
 }
 
-/// Mean squared disagreement at `lag` over the reference samples usable at every lag searched.
-fn cost(channels: &[LagChannel], usable: &[Vec<bool>], lag: f64, gap: f64) -> Option<(f64, usize)> {
-    let mut sum = 0.0;
-    let mut n = 0usize;
-    for (c, ok) in channels.iter().zip(usable) {
-        let res: Vec<f64> = c
-            .reference
-            .iter()
-            .zip(ok)
-            .filter(|(_, &u)| u)
-            .filter_map(|(&(t, r), _)| interp(&c.measured, t + lag, gap).map(|m| m - r))
-            .collect();
-        if res.is_empty() {
-            continue;
-        }
-        let mean = res.iter().sum::<f64>() / res.len() as f64;
-        sum += res.iter().map(|e| (e - mean).powi(2)).sum::<f64>();
-        n += res.len();
-    }
-    (n > 0).then(|| (sum / n as f64, n))
+/// The median sample interval of a series (s), `None` with fewer than two distinct times.
+fn median_interval(series: &[(f64, f64)]) -> Option<f64> {
+    let dt: Vec<f64> = series
+        .windows(2)
+        .map(|w| w[1].0 - w[0].0)
+        .filter(|d| *d > 0.0)
+        .collect();
+    (!dt.is_empty()).then(|| median(dt))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 /// A series with its outliers removed (a Hampel filter): a sample further than
@@ -137,146 +153,218 @@ pub fn without_outliers(series: &[(f64, f64)], floor_m: f64) -> Vec<(f64, f64)> 
 }
 
 /// Blocks of the reference's time span left out one at a time for the jackknife error.
-const JACKKNIFE_BLOCKS: usize = 4;
+const JACKKNIFE_BLOCKS: usize = 8;
+
+/// Reference samples further than this many robust σ from their channel's median residual are
+/// left out after the first pass.
+const TRIM_SIGMAS: f64 = 4.0;
 
 /// The lag of the measured series behind the reference, `None` when the series cannot tell it
-/// (too few samples, too little motion, or the best lag at the edge of the search). Outliers
-/// are removed from both series first ([`without_outliers`], 5 mm floor). The standard error is
-/// the larger of the cost's curvature (independent residuals) and a block jackknife (the run's
-/// time span in four blocks, each left out once): residuals of a smooth motion are not
-/// independent, and the curvature alone claimed ±2 ms for a 9 ms lag of a latency-free run.
+/// (too few samples, too little motion, or the best lag at the edge of the search); see
+/// [`lag_search`]. The estimate must also have a standard error within
+/// `opts.max_std_error_s`.
 pub fn estimate_lag(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstimate> {
     lag_search(channels, opts).filter(|e| e.std_error_s <= opts.max_std_error_s)
 }
 
-/// [`estimate_lag`] without its last test: the best lag and its standard error even when that
-/// error is over `opts.max_std_error_s` (so a caller can say by how much the run fell short).
-pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstimate> {
-    if !(opts.step_s > 0.0 && opts.max_lag_s > opts.step_s) {
-        return None;
-    }
-    let cleaned: Vec<LagChannel> = channels
-        .iter()
-        .map(|c| LagChannel {
-            reference: without_outliers(&c.reference, 0.005),
-            measured: without_outliers(&c.measured, 0.005),
-        })
-        .collect();
-    let channels = &cleaned[..];
-    let gap = opts.max_gap_s;
-    // A reference sample counts only where the measured series exists at every lag searched.
-    let usable: Vec<Vec<bool>> = channels
-        .iter()
-        .map(|c| {
-            c.reference
-                .iter()
-                .map(|&(t, r)| {
-                    r.is_finite()
-                        && interp(&c.measured, t - opts.max_lag_s, gap).is_some()
-                        && interp(&c.measured, t + opts.max_lag_s, gap).is_some()
-                })
-                .collect()
-        })
-        .collect();
-    let total: usize = usable
-        .iter()
-        .map(|u| u.iter().filter(|&&b| b).count())
-        .sum();
-    if total < opts.min_samples {
-        return None;
-    }
-    let best = best_lag(channels, &usable, opts)?;
-    // Block jackknife over time.
-    let (t0, t1) = channels
-        .iter()
-        .flat_map(|c| c.reference.iter().map(|p| p.0))
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| {
-            (a.min(t), b.max(t))
-        });
-    let span = (t1 - t0).max(1e-9);
-    let mut lags = Vec::with_capacity(JACKKNIFE_BLOCKS);
-    for k in 0..JACKKNIFE_BLOCKS {
-        let (lo, hi) = (
-            t0 + span * k as f64 / JACKKNIFE_BLOCKS as f64,
-            t0 + span * (k + 1) as f64 / JACKKNIFE_BLOCKS as f64,
-        );
-        let u: Vec<Vec<bool>> = channels
-            .iter()
-            .zip(&usable)
-            .map(|(c, ok)| {
-                c.reference
-                    .iter()
-                    .zip(ok)
-                    .map(|(p, &o)| o && !(p.0 >= lo && p.0 <= hi))
-                    .collect()
-            })
-            .collect();
-        // A block whose absence leaves nothing to tell the lag: the run cannot vouch for it.
-        lags.push(best_lag(channels, &u, opts)?.lag_s);
-    }
-    let n = lags.len() as f64;
-    let mean = lags.iter().sum::<f64>() / n;
-    let jack = ((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt();
-    let std_error_s = best.std_error_s.max(jack);
-    if !std_error_s.is_finite() {
-        return None;
-    }
-    Some(LagEstimate {
-        std_error_s,
-        ..best
-    })
+/// One channel ready for the search.
+struct Chan {
+    /// Reference sample times (s) and values (m).
+    reference: Vec<(f64, f64)>,
+    /// The smoothed measured series at each reference time + each lag of the grid
+    /// (`table[i][j]`, lag −K + j steps); rows with a gap anywhere are not counted.
+    table: Vec<Vec<f64>>,
+    /// Reference samples counted (their row is complete and, after the first pass, not trimmed).
+    counted: Vec<bool>,
+    /// 1 / the channel's residual variance (1 in the first pass).
+    weight: f64,
 }
 
-/// The grid search and its refinement over the `usable` reference samples: the lag, the cost
-/// there and the curvature-based standard error.
+/// The weighted mean squared disagreement at grid lag `j`, each channel's mean removed, over
+/// the counted samples `keep` allows; and the samples.
+fn cost(chs: &[Chan], j: usize, keep: &dyn Fn(f64) -> bool) -> Option<(f64, usize)> {
+    let (mut sum, mut wn, mut samples) = (0.0, 0.0, 0usize);
+    for c in chs {
+        let (mut s1, mut s2, mut n) = (0.0, 0.0, 0usize);
+        for ((row, &(_, r)), _) in c
+            .table
+            .iter()
+            .zip(&c.reference)
+            .zip(&c.counted)
+            .filter(|((_, &(t, _)), &ok)| ok && keep(t))
+        {
+            let d = row[j] - r;
+            s1 += d;
+            s2 += d * d;
+            n += 1;
+        }
+        if n > 0 {
+            sum += c.weight * (s2 - s1 * s1 / n as f64);
+            wn += c.weight * n as f64;
+            samples += n;
+        }
+    }
+    (wn > 0.0).then(|| (sum / wn, samples))
+}
+
+/// The best lag (s) over the grid refined by a parabola through its neighbours, the cost's
+/// curvature there (m²/s²), the cost at the best grid point and its samples; `None` at the edge
+/// of the search or without curvature.
 fn best_lag(
-    channels: &[LagChannel],
-    usable: &[Vec<bool>],
+    chs: &[Chan],
     opts: &LagOptions,
-) -> Option<LagEstimate> {
-    let gap = opts.max_gap_s;
-    let k = (opts.max_lag_s / opts.step_s).round() as i64;
-    let grid: Vec<(f64, f64)> = (-k..=k)
-        .filter_map(|i| {
-            let lag = i as f64 * opts.step_s;
-            cost(channels, usable, lag, gap).map(|(c, _)| (lag, c))
-        })
-        .collect();
-    let (ib, &(lag_b, c_b)) = grid
+    k: usize,
+    keep: &dyn Fn(f64) -> bool,
+) -> Option<(f64, f64, f64, usize)> {
+    let costs: Vec<Option<(f64, usize)>> = (0..=2 * k).map(|j| cost(chs, j, keep)).collect();
+    let (ib, cb, nb) = costs
         .iter()
         .enumerate()
-        .min_by(|a, b| a.1 .1.total_cmp(&b.1 .1))?;
-    if ib == 0 || ib + 1 == grid.len() {
+        .filter_map(|(i, c)| c.map(|(c, n)| (i, c, n)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    if ib == 0 || ib + 1 == costs.len() {
         return None;
     }
-    // Curvature: C(τ) ≈ C₀ + var(v)·(τ − τ₀)² with v the range rate, so a least-squares lag has
-    // variance C₀ / (N·var(v)). Readings 100 Hz against frames 20 Hz: each frame sample counts once.
+    let at = |i: usize| costs.get(i).copied().flatten().map(|c| c.0);
     let w = ((opts.curvature_span_s / opts.step_s).round() as usize).max(1);
-    let (Some(lo), Some(hi)) = (
-        ib.checked_sub(w).and_then(|j| grid.get(j)),
-        grid.get(ib + w),
-    ) else {
+    let (Some(lo), Some(hi)) = (ib.checked_sub(w).and_then(at), at(ib + w)) else {
         return None;
     };
     let span = w as f64 * opts.step_s;
-    let curvature = (lo.1 + hi.1 - 2.0 * c_b) / (2.0 * span * span);
+    let curvature = (lo + hi - 2.0 * cb) / (2.0 * span * span);
     if !(curvature > 0.0 && curvature.is_finite()) {
         return None;
     }
-    // Parabola through the best grid point and its neighbours.
-    let (cm, cp) = (grid[ib - 1].1, grid[ib + 1].1);
-    let denom = cm - 2.0 * c_b + cp;
+    let (cm, cp) = (at(ib - 1)?, at(ib + 1)?);
+    let denom = cm - 2.0 * cb + cp;
     let frac = if denom > 0.0 {
         (0.5 * (cm - cp) / denom).clamp(-0.5, 0.5)
     } else {
         0.0
     };
-    let lag_s = lag_b + frac * opts.step_s;
-    let (c, samples) = cost(channels, usable, lag_s, gap)?;
-    let std_error_s = (c.max(0.0) / (samples as f64 * curvature)).sqrt();
+    Some((
+        (ib as f64 - k as f64 + frac) * opts.step_s,
+        curvature,
+        cb,
+        nb,
+    ))
+}
+
+/// [`estimate_lag`] without its last test: the best lag and its standard error even when that
+/// error is over `opts.max_std_error_s` (so a caller can say by how much the run fell short).
+///
+/// Outliers are removed from both series first ([`without_outliers`], 5 mm floor). The cost of
+/// a lag is the mean squared difference between each reference sample and the measured series
+/// smoothed ([`smooth`], σ_k two median reading intervals) at the sample's time + the lag, each
+/// channel's mean removed (which absorbs a rig not mounted as drawn); the lag minimising it is
+/// refined by a parabola through the grid's three best points.
+///
+/// Two passes: the first weighs every channel alike; the second weighs each by the inverse of
+/// its residual variance at the first pass's lag (a sensor whose beam the camera predicts
+/// poorly, or whose readings are noisier, counts less) and leaves out reference samples beyond
+/// [`TRIM_SIGMAS`] robust σ (a misdetected frame, a pose flip). The standard error is the larger
+/// of the cost's curvature (samples as independent) and a block jackknife (the time span in
+/// eight blocks, each left out once): residuals of a smooth motion are not independent.
+pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstimate> {
+    if !(opts.step_s > 0.0 && opts.max_lag_s > opts.step_s) {
+        return None;
+    }
+    let k = (opts.max_lag_s / opts.step_s).round() as usize;
+    let mut chs: Vec<Chan> = channels
+        .iter()
+        .map(|c| {
+            let reference: Vec<(f64, f64)> = without_outliers(&c.reference, 0.005)
+                .into_iter()
+                .filter(|p| p.0.is_finite() && p.1.is_finite())
+                .collect();
+            let measured: Vec<(f64, f64)> = without_outliers(&c.measured, 0.005)
+                .into_iter()
+                .filter(|p| p.0.is_finite() && p.1.is_finite())
+                .collect();
+            let sigma_s = 2.0 * median_interval(&measured).unwrap_or(0.01);
+            let rows: Vec<Option<Vec<f64>>> = reference
+                .iter()
+                .map(|&(t, _)| {
+                    (0..=2 * k)
+                        .map(|j| {
+                            let lag = (j as f64 - k as f64) * opts.step_s;
+                            smooth(&measured, t + lag, sigma_s, opts.max_gap_s)
+                        })
+                        .collect()
+                })
+                .collect();
+            Chan {
+                counted: rows.iter().map(Option::is_some).collect(),
+                table: rows.into_iter().map(Option::unwrap_or_default).collect(),
+                reference,
+                weight: 1.0,
+            }
+        })
+        .collect();
+    let count = |chs: &[Chan]| -> usize {
+        chs.iter()
+            .map(|c| c.counted.iter().filter(|&&b| b).count())
+            .sum()
+    };
+    if count(&chs) < opts.min_samples {
+        return None;
+    }
+    let all = |_: f64| true;
+    let (first, ..) = best_lag(&chs, opts, k, &all)?;
+    // Second pass: weigh and trim by the first pass's residuals (at its nearest grid lag).
+    let j1 = ((first / opts.step_s).round() as i64 + k as i64).clamp(0, 2 * k as i64) as usize;
+    for c in &mut chs {
+        let res: Vec<Option<f64>> = c
+            .table
+            .iter()
+            .zip(&c.reference)
+            .zip(&c.counted)
+            .map(|((row, &(_, r)), &ok)| ok.then(|| row[j1] - r))
+            .collect();
+        let kept: Vec<f64> = res.iter().flatten().copied().collect();
+        if kept.len() < 3 {
+            c.counted.iter_mut().for_each(|b| *b = false);
+            continue;
+        }
+        let med = median(kept.clone());
+        // A 0.1 mm floor: exact ranges would otherwise weigh without bound.
+        let sigma = (1.4826 * median(kept.iter().map(|e| (e - med).abs()).collect())).max(1e-4);
+        c.weight = 1.0 / (sigma * sigma);
+        for (b, e) in c.counted.iter_mut().zip(&res) {
+            *b = e.is_some_and(|e| (e - med).abs() <= TRIM_SIGMAS * sigma);
+        }
+    }
+    if count(&chs) < opts.min_samples {
+        return None;
+    }
+    let (lag_s, curvature, c_best, samples) = best_lag(&chs, opts, k, &all)?;
+    let curvature_se = (c_best.max(0.0) / (samples as f64 * curvature)).sqrt();
+    // Block jackknife over time.
+    let (t0, t1) = chs
+        .iter()
+        .flat_map(|c| c.reference.iter().map(|q| q.0))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| {
+            (a.min(t), b.max(t))
+        });
+    let span = (t1 - t0).max(1e-9);
+    let mut lags = Vec::with_capacity(JACKKNIFE_BLOCKS);
+    for b in 0..JACKKNIFE_BLOCKS {
+        let lo = t0 + span * b as f64 / JACKKNIFE_BLOCKS as f64;
+        let hi = t0 + span * (b + 1) as f64 / JACKKNIFE_BLOCKS as f64;
+        let keep = move |t: f64| !(t >= lo && t <= hi);
+        // A block whose absence leaves nothing to tell the lag: the run cannot vouch for it.
+        lags.push(best_lag(&chs, opts, k, &keep)?.0);
+    }
+    let n = lags.len() as f64;
+    let mean = lags.iter().sum::<f64>() / n;
+    let jack = ((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt();
+    let std_error_s = curvature_se.max(jack);
+    if !std_error_s.is_finite() {
+        return None;
+    }
     Some(LagEstimate {
         lag_s,
-        rms_m: c.sqrt(),
+        rms_m: c_best.max(0.0).sqrt(),
         std_error_s,
         samples,
     })
@@ -390,7 +478,7 @@ mod tests {
         let mut c = channels(heave, 0.02, 4);
         for ch in &mut c {
             for p in &mut ch.reference {
-                p.1 += rng.gen_range(-0.012..0.012);
+                p.1 += rng.gen_range(-0.03..0.03);
             }
         }
         let o = LagOptions::default();
@@ -401,6 +489,83 @@ mod tests {
         // The clean run: both agree.
         let clean = channels(heave, 0.02, 4);
         assert_eq!(estimate_lag(&clean, &o), lag_search(&clean, &o));
+    }
+
+    /// A camera whose tag pose flips for a few frames (as ATDA's does at range, a tilt of a few
+    /// degrees one way and the other): the reference of two sensors jumps up by 8 mm and of the
+    /// other two down, in three bursts of half a second, while the readings carry 5 mm of
+    /// Gaussian noise. One pass of least squares followed the bursts (19 ± 8 ms on such a
+    /// recorded flight); the second pass leaves them out and weighs each channel by its noise.
+    #[test]
+    fn pose_flips_and_noisy_readings_still_tell_the_lag() {
+        use rand_distr::{Distribution, Normal};
+        let noise = Normal::new(0.0, 0.005).unwrap();
+        let flipped = |t: f64| [1.0, 4.0, 7.5].iter().any(|b| (t - b).abs() < 0.25);
+        for seed in 0..6u64 {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(100 + seed);
+            let lag = 0.02;
+            let c: Vec<LagChannel> = (0..4)
+                .map(|s| LagChannel {
+                    reference: (0..200)
+                        .map(|i| {
+                            let t = i as f64 / 20.0;
+                            let flip = if flipped(t) { 0.008 } else { 0.0 };
+                            let sign = if s < 2 { 1.0 } else { -1.0 };
+                            (t, heave(t) + sign * flip + rng.gen_range(-0.0005..0.0005))
+                        })
+                        .collect(),
+                    measured: (0..1000)
+                        .map(|k| {
+                            let t = 0.0037 + k as f64 / 100.0;
+                            (t + lag, heave(t) + noise.sample(&mut rng))
+                        })
+                        .collect(),
+                })
+                .collect();
+            let e = estimate_lag(&c, &LagOptions::default()).expect("a heaving deck tells it");
+            assert!((e.lag_s - lag).abs() < 0.002, "seed {seed}: {e:?}");
+            assert!(e.std_error_s < 0.0015, "seed {seed}: {e:?}");
+        }
+    }
+
+    /// The built-in dynamic deck's heave at 2 m, readings with 5 mm of noise quantised to 1 mm
+    /// and a fifth of them dropped: the lag within 2.5 ms of 20 on every seed (1.4 ms rms over
+    /// these six), and within 3.5 of its standard errors. (A tent smoother with its noise taken off gave 14.4 ± 8.7
+    /// here, and replayed flights with such dropouts 27.7 ± 1.2 ms.)
+    #[test]
+    fn dropouts_and_noisy_readings_do_not_bias_the_lag() {
+        use rand_distr::{Distribution, Normal};
+        let deck = |t: f64| {
+            2.0 + 0.15 * (std::f64::consts::TAU / 7.3 * t).sin()
+                + 0.05 * (std::f64::consts::TAU / 3.1 * t + 0.7).sin()
+        };
+        let noise = Normal::new(0.0, 0.005).unwrap();
+        for seed in 0..6u64 {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(200 + seed);
+            let c: Vec<LagChannel> = (0..4)
+                .map(|_| LagChannel {
+                    reference: (0..200)
+                        .map(|i| {
+                            let t = i as f64 / 20.0;
+                            (t, deck(t) + 0.2 * noise.sample(&mut rng))
+                        })
+                        .collect(),
+                    measured: (0..1000)
+                        .filter_map(|k| {
+                            let t = 0.0037 + k as f64 / 100.0;
+                            let d = ((deck(t) + noise.sample(&mut rng)) * 1000.0).round() / 1000.0;
+                            (rng.gen::<f64>() >= 0.2).then_some((t + 0.02, d))
+                        })
+                        .collect(),
+                })
+                .collect();
+            let e = lag_search(&c, &LagOptions::default()).expect("a heaving deck tells it");
+            assert!((e.lag_s - 0.02).abs() < 0.0025, "seed {seed}: {e:?}");
+            assert!(
+                (e.lag_s - 0.02).abs() < 3.5 * e.std_error_s.max(2e-4),
+                "seed {seed}: {e:?}"
+            );
+        }
     }
 
     #[test]

@@ -581,8 +581,9 @@ pub fn shared_calibration_on(
     Ok(out)
 }
 
-/// Length of the realistic bench's latency-calibration flight (s): a scene's 10 s does not pin
-/// the lag (19.8 ± 4.2 ms for 20 at 2 m; the estimate needs ≤ 3 ms), 30 s does.
+/// Length of the realistic bench's latency-calibration flight (s): a scene's 10 s pins the lag
+/// at 1.2 and 2 m (18.6 ± 0.8, 18.9 ± 1.7 ms for 20 ± 2) but not at 3 m or with σ 20 mm ranges
+/// (± 5–16 ms, over the 3 ms an estimate needs); 30 s at 1.5 m gives 21.4 ± 0.7 ms.
 pub const LATENCY_FLIGHT_S: f64 = 30.0;
 
 /// The ToF latency of the realistic bench, as a user finds it once for a rig: a
