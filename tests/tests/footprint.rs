@@ -269,3 +269,65 @@ fn footprints_over_the_tag_cells_keep_the_accuracy_bar() {
         assert!(tiltc <= 0.75 * tilt, "{m}: tilt {tilt} → {tiltc}°");
     }
 }
+
+/// A bent rig (beams 1.5° off the axis, sensors 3 mm off) with 2.3° footprints, ranges stamped
+/// 20 ms late, nothing in run.toml saying so. The latency search compares each reading with the
+/// range the camera predicts; the tag's cells moving under a tilted cone shift its return as the
+/// deck moves, and a reference on the beam's axis read 18.9 ms (`crhf replay`, 1.2 m). Told the
+/// footprint, the replay predicts the footprint's return instead (20.3 ms).
+#[test]
+fn the_tof_latency_estimate_models_the_footprint_when_told() {
+    let dir = tempfile::tempdir().unwrap();
+    let bent = |seed| SceneArgs {
+        rig_offset_mm: 3.0,
+        beam_tilt_deg: 1.5,
+        ..footprints(seed)
+    };
+    let calib = synthetic(&dir.path().join("cal"), &bent(41), RisingCamera::default()).unwrap();
+    let run = dir.path().join("flight");
+    flight_timed(
+        &run,
+        &SceneArgs {
+            tof_quantum_mm: 0.0,
+            ..bent(42)
+        },
+        &TofTimingArgs {
+            tof_latency_ms: 20.0,
+            tof_jitter_ms: 0.0,
+        },
+        Box::new(dynamic_deck(1.2, 1.0)),
+        10.0,
+        "footprint: late ranges on a bent rig".into(),
+    )
+    .unwrap();
+    let estimate = |options: &str, poses: &str| {
+        let p = run.join(format!("{poses}.options.toml"));
+        std::fs::write(&p, options).unwrap();
+        let s = replay_to_file_with(
+            &run,
+            Some(&calib),
+            Some(&p),
+            &run.join(poses),
+            2,
+            ReplayOverrides::default(),
+        )
+        .unwrap();
+        s.tof_latency
+            .estimated_s
+            .expect("a heaving deck tells the lag")
+    };
+    let axis = estimate("tof_footprint_deg = 0\n", "poses-axis.csv");
+    let told = estimate("tof_footprint_deg = 2.3\n", "poses-told.csv");
+    eprintln!(
+        "ToF latency: {:.2} ms on the beam axis, {:.2} ms with the footprint modelled",
+        axis * 1e3,
+        told * 1e3
+    );
+    assert!((told - 0.020).abs() < 0.001, "told: {} ms", told * 1e3);
+    assert!(
+        (told - 0.020).abs() < (axis - 0.020).abs(),
+        "axis {} ms, told {} ms",
+        axis * 1e3,
+        told * 1e3
+    );
+}

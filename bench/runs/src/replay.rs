@@ -156,25 +156,58 @@ pub struct LatencyReport {
 }
 
 /// The ToF–camera lag of `run`: each sensor's readings against the range its beam would read on
-/// the tag plane of every frame's ATDA pose (`detections[i]` is frame i's). The search's best,
-/// whatever its standard error (`time_offset::lag_search`): the caller holds it to the bar.
+/// the tag plane of every frame's ATDA pose (`detections[i]` is frame i's) — with the footprint
+/// model told (`footprint_deg` > 0, the estimator's `tof_footprint_deg`), the range its footprint
+/// would return there (the axis range plus `footprint::bias_m` over the frame's sampled
+/// reflectance), since the tag's cells moving under a cone shift its return as the deck moves:
+/// a 2.3° footprint read 18.6 ± 0.8 ms for 20 on the axis range, 20.0 with no footprint. The
+/// search's best, whatever its standard error (`time_offset::lag_search`): the caller holds it
+/// to the bar.
 pub fn estimate_tof_latency(
     run: &RunDir,
     calib: &Calibration,
     tag_size_m: f64,
     detections: &[Option<TagDetection>],
+    footprint_deg: f64,
 ) -> Option<crhf_estimator::time_offset::LagEstimate> {
+    use crhf_estimator::footprint::{bias_m, cone_rays};
+    use crhf_estimator::plane::DeckPlane;
     use crhf_estimator::time_offset::{beam_range, lag_search, LagChannel, LagOptions};
+    let alpha = footprint_deg.to_radians();
+    let rays: Vec<Vec<nalgebra::Vector3<f64>>> = if alpha > 0.0 {
+        calib
+            .rig
+            .iter()
+            .map(|s| cone_rays(&s.direction, alpha))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let mut channels = vec![LagChannel::default(); calib.rig.len()];
     for (f, det) in run.frames.iter().zip(detections) {
         let Some(d) = det else { continue };
         let Some(p) = crhf_estimator::apriltag::atda_pose(d, &calib.camera, tag_size_m) else {
             continue;
         };
-        for (c, s) in channels.iter_mut().zip(&calib.rig) {
-            if let Some(r) = beam_range(&p.pose, &s.position, &s.direction) {
-                c.reference.push((f.t_s, r));
-            }
+        let plane = DeckPlane::from_point_normal(
+            p.pose.translation.vector,
+            p.pose.rotation * nalgebra::Vector3::z(),
+        );
+        for (i, (c, s)) in channels.iter_mut().zip(&calib.rig).enumerate() {
+            let Some(r) = beam_range(&p.pose, &s.position, &s.direction) else {
+                continue;
+            };
+            let bias = match (
+                plane.as_ref(),
+                rays.get(i),
+                d.footprint.as_ref().and_then(|f| f.get(i)),
+            ) {
+                (Some(plane), Some(rays), Some(Some(rho))) => bias_m(plane, s, rays, rho)
+                    .filter(|b| b.abs() < 0.02)
+                    .unwrap_or(0.0),
+                _ => 0.0,
+            };
+            c.reference.push((f.t_s, r + bias));
         }
     }
     for r in &run.ranges {
@@ -368,7 +401,13 @@ pub fn replay_frames(
                 Ok(())
             });
             let bar = crhf_estimator::time_offset::LagOptions::default().max_std_error_s;
-            match estimate_tof_latency(run, &setup.calib, tag.size_m, &dets) {
+            match estimate_tof_latency(
+                run,
+                &setup.calib,
+                tag.size_m,
+                &dets,
+                setup.opts.tof_footprint_deg,
+            ) {
                 Some(e) if e.std_error_s <= bar => {
                     report.estimated_s = Some(e.lag_s);
                     report.rms_m = Some(e.rms_m);
