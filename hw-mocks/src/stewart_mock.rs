@@ -237,6 +237,8 @@ struct Controller {
     corrupt_acks: usize,
     nak_legs: usize,
     rng: StdRng,
+    /// The line being handled (text, controller µs, world s), published with its effect.
+    pending_line: Option<(String, u64, f64)>,
 }
 
 impl Controller {
@@ -260,6 +262,7 @@ impl Controller {
             started: Instant::now(),
             corrupt_left: 0,
             corrupt_acks: 0,
+            pending_line: None,
             nak_legs: 0,
             rng,
         }
@@ -292,8 +295,31 @@ impl Controller {
         st.faults_sent_us.push(at_us);
     }
 
-    /// Handle one received line (without its terminator).
+    /// Handle one received line (without its terminator), and publish what it changed in the
+    /// same breath: a test that sees the line in `received` sees its effect on `state` (a
+    /// `$STOP` seen while the state still read `Moving` failed devices_stewart once).
     fn handle_line(&mut self, tx: &mut UartTx, line: &[u8]) {
+        self.take_line(tx, line);
+        self.publish();
+    }
+
+    /// The state, target and actual legs as the stats show them, with the line just taken.
+    fn publish(&mut self) {
+        let (state, target, actual) = (self.state, self.target, self.actual);
+        let line = self.pending_line.take();
+        let mut s = self.stats();
+        if let Some((text, at_us, at_s)) = line {
+            s.received.push(text);
+            s.received_us.push(at_us);
+            s.received_t_s.push(at_s);
+        }
+        s.state = state;
+        s.target_mm = target;
+        s.actual_mm = actual;
+    }
+
+    /// [`Self::handle_line`] before publishing.
+    fn take_line(&mut self, tx: &mut UartTx, line: &[u8]) {
         let Some(start) = line.iter().rposition(|b| *b == b'$') else {
             return;
         };
@@ -319,12 +345,7 @@ impl Controller {
         }
         let at_us = self.started.elapsed().as_micros() as u64;
         let at_s = self.clock.now_s();
-        {
-            let mut st = self.stats();
-            st.received.push(text.clone());
-            st.received_us.push(at_us);
-            st.received_t_s.push(at_s);
-        }
+        self.pending_line = Some((text.clone(), at_us, at_s));
         let Some(seq) = seq else { return };
         match (fields[0], fields.len()) {
             ("PING", 2) => self.ack(tx, seq),
@@ -491,13 +512,7 @@ impl Controller {
                     return;
                 }
             }
-            let (state, target, actual) = (self.state, self.target, self.actual);
-            {
-                let mut s = self.stats();
-                s.state = state;
-                s.target_mm = target;
-                s.actual_mm = actual;
-            }
+            self.publish();
             std::thread::sleep(Duration::from_micros(500));
         }
     }
