@@ -60,8 +60,21 @@ fn edge_deck(t: f64) -> Pose {
 
 /// Replay `run` (estimator options `options`, TOML, if given) into `poses`; its rows.
 fn replay(run: &Path, calib: &Path, poses: &str, options: Option<&str>) -> Vec<PoseRow> {
+    replay_summary(run, calib, poses, options, TofLatency::AsRecorded);
+    read_poses(&run.join(poses)).unwrap()
+}
+
+/// Replay `run` into `poses` with `options` (TOML text, written beside it) and the ToF stamps
+/// as `latency` says; the replay's summary.
+fn replay_summary(
+    run: &Path,
+    calib: &Path,
+    poses: &str,
+    options: Option<&str>,
+    latency: TofLatency,
+) -> crhf_runs::replay::ReplaySummary {
     let overrides = ReplayOverrides {
-        latency: TofLatency::AsRecorded,
+        latency,
         ..Default::default()
     };
     let opt_path = options.map(|text| {
@@ -77,8 +90,7 @@ fn replay(run: &Path, calib: &Path, poses: &str, options: Option<&str>) -> Vec<P
         2,
         overrides,
     )
-    .unwrap();
-    read_poses(&run.join(poses)).unwrap()
+    .unwrap()
 }
 
 /// Valid rows of method `m` and the worst translation error among them (m).
@@ -301,18 +313,8 @@ fn the_tof_latency_estimate_models_the_footprint_when_told() {
     )
     .unwrap();
     let estimate = |options: &str, poses: &str| {
-        let p = run.join(format!("{poses}.options.toml"));
-        std::fs::write(&p, options).unwrap();
-        let s = replay_to_file_with(
-            &run,
-            Some(&calib),
-            Some(&p),
-            &run.join(poses),
-            2,
-            ReplayOverrides::default(),
-        )
-        .unwrap();
-        s.tof_latency
+        replay_summary(&run, &calib, poses, Some(options), TofLatency::Estimate)
+            .tof_latency
             .estimated_s
             .expect("a heaving deck tells the lag")
     };
