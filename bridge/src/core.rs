@@ -22,6 +22,9 @@ const PENDING_TIMESYNC_S: f64 = 5.0;
 const FUTURE_TOLERANCE_S: f64 = 0.005;
 /// TIMESYNC requests go at 10 Hz until this many samples are in the estimator's window.
 const FAST_TIMESYNC_SAMPLES: usize = 8;
+/// Vehicle-frame targets wait this long after our first TIMESYNC request for a reply before
+/// vehicle state is placed by arrival time instead, seconds.
+const TIMESYNC_GRACE_S: f64 = 2.0;
 /// Latencies kept for percentiles.
 const LATENCY_WINDOW: usize = 2048;
 /// Euler angles beyond this (rad) in ATTITUDE are refused: no autopilot reports them.
@@ -189,6 +192,10 @@ pub struct BridgeCore {
     started_s: Option<f64>,
     next_heartbeat_s: f64,
     next_timesync_s: f64,
+    /// When our first TIMESYNC request went out (the grace for a reply starts there).
+    first_timesync_request_s: Option<f64>,
+    /// The arrival-time fallback has been announced in the log.
+    arrival_fallback_logged: bool,
     last_estimate_s: Option<f64>,
     last_valid_s: Option<f64>,
     last_sent_capture_s: Option<f64>,
@@ -219,6 +226,8 @@ impl BridgeCore {
             started_s: None,
             next_heartbeat_s: f64::NEG_INFINITY,
             next_timesync_s: f64::NEG_INFINITY,
+            first_timesync_request_s: None,
+            arrival_fallback_logged: false,
             last_estimate_s: None,
             last_valid_s: None,
             last_sent_capture_s: None,
@@ -463,6 +472,31 @@ impl BridgeCore {
         Vec::new()
     }
 
+    /// Without a TIMESYNC offset, vehicle state could only be placed by its arrival time, which
+    /// is late by the link's delay (at 1.6 m/s, 10 ms of it is 16 mm of target). While our
+    /// requests are enabled, wait `TIMESYNC_GRACE_S` from the first for a reply; after that
+    /// (an autopilot that never answers) fall back to arrival time, said once in the log.
+    fn await_timesync(&mut self, now_s: f64) -> Result<(), Suppressed> {
+        if self.cfg.timesync_period_s <= 0.0 {
+            return Ok(());
+        }
+        match self.first_timesync_request_s {
+            Some(t0) if now_s - t0 >= TIMESYNC_GRACE_S => {
+                if !self.arrival_fallback_logged {
+                    self.arrival_fallback_logged = true;
+                    tracing::warn!(
+                        "no TIMESYNC reply from the autopilot in {TIMESYNC_GRACE_S} s: vehicle \
+                         state is placed by its arrival time (late by the link's delay)"
+                    );
+                }
+                Ok(())
+            }
+            _ => Err(Suppressed::NoVehicleState(StateError::Missing(
+                "TIMESYNC reply",
+            ))),
+        }
+    }
+
     fn heartbeat_status(&mut self, now_s: f64) -> Option<MavState> {
         let started = *self.started_s.get_or_insert(now_s);
         match self.last_estimate_s {
@@ -525,6 +559,7 @@ impl BridgeCore {
                 self.cfg.timesync_period_s
             };
             self.next_timesync_s = now_s + period;
+            self.first_timesync_request_s.get_or_insert(now_s);
             let ts1 = ns(now_s).max(1);
             self.pending_timesync
                 .retain(|p| now_s - p.1 <= PENDING_TIMESYNC_S);
@@ -626,6 +661,9 @@ impl BridgeCore {
             max_gap_s: self.cfg.state_max_gap_s,
         };
         let offset = self.timesync.offset_s();
+        if self.cfg.profile != Profile::Ardupilot && offset.is_none() {
+            self.await_timesync(now_s)?;
+        }
         let (vehicle, attitude) = match self.cfg.profile {
             Profile::Ardupilot => (None, None),
             Profile::Px4 => {
@@ -960,7 +998,13 @@ mod tests {
 
     #[test]
     fn px4_needs_fresh_vehicle_state_and_uses_it_at_the_image_time() {
-        let mut c = core(Profile::Px4);
+        // No TIMESYNC of ours: vehicle state is placed by arrival time from the start.
+        let mut c = BridgeCore::new(BridgeConfig {
+            profile: Profile::Px4,
+            timesync_period_s: 0.0,
+            ..Default::default()
+        })
+        .unwrap();
         assert!(matches!(
             c.submit(&est(1.0), 1.01),
             Err(Suppressed::NoVehicleState(StateError::Missing("attitude")))
@@ -1013,6 +1057,102 @@ mod tests {
         };
         c2.handle_message(&cam, &MavMessage::ATTITUDE(ATTITUDE_DATA::default()), 0.0);
         assert_eq!(c2.stats().attitude_samples, 0);
+    }
+
+    /// Feed a moving vehicle's ATTITUDE + LOCAL_POSITION_NED stamped `t + clock_s` at 50 Hz
+    /// for `t` in [t0, t1], arriving `delay_s` late: north at 2 m/s, heading east.
+    fn feed_vehicle(c: &mut BridgeCore, t0: f64, t1: f64, clock_s: f64, delay_s: f64) {
+        let mut t = t0;
+        while t <= t1 + 1e-9 {
+            let ms = ((t + clock_s) * 1e3).round() as u32;
+            let att = MavMessage::ATTITUDE(ATTITUDE_DATA {
+                time_boot_ms: ms,
+                yaw: FRAC_PI_2 as f32,
+                ..Default::default()
+            });
+            let pos = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                time_boot_ms: ms,
+                x: (10.0 + 2.0 * t) as f32,
+                y: 5.0,
+                z: -3.0,
+                ..Default::default()
+            });
+            c.handle_message(&AP, &att, t + delay_s);
+            c.handle_message(&AP, &pos, t + delay_s);
+            t += 0.02;
+        }
+    }
+
+    #[test]
+    fn vehicle_frame_targets_wait_for_timesync_then_fall_back_to_arrival_time() {
+        // The autopilot's clock is 100 s ahead of ours; its state arrives 15 ms late, which
+        // placed by arrival would put the target 30 mm behind the moving vehicle.
+        let mut c = core(Profile::Px4);
+        c.handle_message(&AP, &autopilot_heartbeat(), 0.0);
+        let req = |o: &[Outgoing]| {
+            o.iter().find_map(|o| match &o.message {
+                MavMessage::TIMESYNC(r) if r.tc1 == 0 => Some(r.ts1),
+                _ => None,
+            })
+        };
+        let ts1 = req(&c.poll(0.0)).expect("our first TIMESYNC request");
+        feed_vehicle(&mut c, 0.0, 0.5, 100.0, 0.015);
+        assert!(matches!(
+            c.submit(&est(0.5), 0.52),
+            Err(Suppressed::NoVehicleState(StateError::Missing(
+                "TIMESYNC reply"
+            )))
+        ));
+        // The reply (4 ms round trip, symmetric): the offset is known and the target exact.
+        let reply = MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: ns(100.002),
+            ts1,
+            ..Default::default()
+        });
+        c.handle_message(&AP, &reply, 0.004);
+        let out = c.submit(&est(0.49), 0.53).unwrap();
+        let d = lt(&out[0]);
+        assert!((d.x - (10.98 - 0.1)).abs() < 1e-4, "{}", d.x);
+        // An autopilot that never answers: refused for 2 s after our first request, then
+        // placed by arrival (15 ms late here, so 30 mm behind: the fallback's known cost).
+        let mut c = core(Profile::Px4);
+        c.handle_message(&AP, &autopilot_heartbeat(), 0.0);
+        let mut sent = Vec::new();
+        for k in 0..=150 {
+            let t = k as f64 * 0.02;
+            c.poll(t);
+            feed_vehicle(&mut c, t, t, 100.0, 0.015);
+            if let Ok(out) = c.submit(&est(t - 0.001), t + 0.02) {
+                sent.push((t + 0.02, lt(&out[0]).x));
+            }
+        }
+        let first = sent.first().expect("targets after the grace").0;
+        assert!((2.0..2.03).contains(&first), "first sent at {first}");
+        let (now, x) = sent[sent.len() / 2];
+        let truth = 10.0 + 2.0 * (now - 0.021) - 0.1;
+        assert!(
+            (x as f64 - (truth - 0.03)).abs() < 1e-3,
+            "x {x} truth {truth}"
+        );
+    }
+
+    #[test]
+    fn a_lone_vehicle_sample_is_not_sent_as_the_state_at_a_later_image() {
+        let mut c = BridgeCore::new(BridgeConfig {
+            profile: Profile::Px4,
+            timesync_period_s: 0.0,
+            ..Default::default()
+        })
+        .unwrap();
+        c.handle_message(&AP, &autopilot_heartbeat(), 0.0);
+        feed_vehicle(&mut c, 1.0, 1.0, 0.0, 0.0);
+        assert!(matches!(
+            c.submit(&est(1.01), 1.02),
+            Err(Suppressed::NoVehicleState(StateError::Lone { .. }))
+        ));
+        feed_vehicle(&mut c, 1.02, 1.02, 0.0, 0.0);
+        let out = c.submit(&est(1.03), 1.04).unwrap();
+        assert!((lt(&out[0]).x - (12.06 - 0.1)).abs() < 1e-4);
     }
 
     fn request(ts1: i64) -> MavMessage {

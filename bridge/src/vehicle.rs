@@ -19,6 +19,12 @@ pub enum StateError {
     /// Nothing of this kind received yet.
     #[error("no {0} received from the autopilot yet")]
     Missing(&'static str),
+    /// One sample only, and the image is after it: its motion since is unknown.
+    #[error("only one {what} sample so far, older than the image: its motion is unknown")]
+    Lone {
+        /// `attitude` or `position`.
+        what: &'static str,
+    },
     /// The image is newer than the newest sample by more than allowed.
     #[error("{what} is {ahead_s:.3} s older than the image (max {max_s:.3} s)")]
     TooOld {
@@ -52,7 +58,7 @@ pub enum StateError {
 /// How far image times may stray from the samples.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Freshness {
-    /// Hold the newest sample for at most this past its time, seconds.
+    /// Extrapolate the newest two samples for at most this past the newest, seconds.
     pub max_extrapolation_s: f64,
     /// Do not interpolate across samples further apart than this, seconds.
     pub max_gap_s: f64,
@@ -217,15 +223,26 @@ fn sample_at<T: Copy>(
                 max_s: f.max_extrapolation_s,
             });
         }
-        // Continue the last two samples' motion (holding would lag by `ahead` × velocity).
-        if buf.len() >= 2 {
-            let prev = &buf[buf.len() - 2];
-            let gap = t_new - local(prev);
-            if gap > 0.0 && gap <= f.max_gap_s {
-                return Ok(extrap(&prev.value, &newest.value, 1.0 + ahead / gap));
-            }
+        if ahead == 0.0 {
+            return Ok(newest.value);
         }
-        return Ok(newest.value);
+        // Continue the last two samples' motion: holding the newest would lag by `ahead` ×
+        // velocity (64 mm at 1.6 m/s and 40 ms), so a lone sample or one after a dropout is
+        // not carried forward at all.
+        let prev = buf
+            .len()
+            .checked_sub(2)
+            .map(|i| &buf[i])
+            .ok_or(StateError::Lone { what })?;
+        let gap = t_new - local(prev);
+        if !(gap > 0.0 && gap <= f.max_gap_s) {
+            return Err(StateError::Gap {
+                what,
+                gap_s: gap,
+                max_s: f.max_gap_s,
+            });
+        }
+        return Ok(extrap(&prev.value, &newest.value, 1.0 + ahead / gap));
     }
     // First sample after t (times are monotonic in remote order; arrival nearly so).
     let after = buf
@@ -338,20 +355,35 @@ mod tests {
     }
 
     #[test]
-    fn holds_a_lone_sample_briefly_then_refuses() {
+    fn a_lone_sample_is_not_carried_forward_nor_one_after_a_dropout() {
         let mut b = VehicleStateBuffer::new();
         b.push_position(10.0, 10.0, Vector3::new(1.0, 0.0, 0.0));
+        // Exactly at the sample: that is the state. After it: unknown motion.
         assert_eq!(
-            b.position_at(10.04, Some(0.0), F).unwrap(),
+            b.position_at(10.0, Some(0.0), F).unwrap(),
             Vector3::new(1.0, 0.0, 0.0)
         );
-        match b.position_at(10.2, Some(0.0), F) {
-            Err(StateError::TooOld { ahead_s, .. }) => assert!((ahead_s - 0.2).abs() < 1e-9),
-            other => panic!("{other:?}"),
-        }
+        assert_eq!(
+            b.position_at(10.04, Some(0.0), F),
+            Err(StateError::Lone { what: "position" })
+        );
         assert!(matches!(
             b.position_at(9.0, Some(0.0), F),
             Err(StateError::BeforeBuffer { .. })
+        ));
+        // A second sample 20 ms later: 40 ms past it is extrapolated (2 m/s).
+        b.push_position(10.02, 10.02, Vector3::new(1.04, 0.0, 0.0));
+        let p = b.position_at(10.06, Some(0.0), F).unwrap();
+        assert!((p - Vector3::new(1.12, 0.0, 0.0)).norm() < 1e-9, "{p:?}");
+        match b.position_at(10.2, Some(0.0), F) {
+            Err(StateError::TooOld { ahead_s, .. }) => assert!((ahead_s - 0.18).abs() < 1e-9),
+            other => panic!("{other:?}"),
+        }
+        // The next sample after a 0.3 s dropout (max gap 0.1 s): its motion is not known.
+        b.push_position(10.32, 10.32, Vector3::new(1.6, 0.0, 0.0));
+        assert!(matches!(
+            b.position_at(10.33, Some(0.0), F),
+            Err(StateError::Gap { .. })
         ));
     }
 
