@@ -181,6 +181,10 @@ pub trait RangeSource: Send {
     /// The device's name (its address).
     fn device(&self) -> &str;
     /// The next reading, valid or not; `NoData` readings come after the no-data timeout.
+    ///
+    /// Cancel-safe, and readings are stamped when read: once a call is dropped unfinished at
+    /// clock time T, every reading returned afterwards is stamped T or later (the daemon's
+    /// align stage relies on it to know a silent sensor has nothing older to deliver).
     fn next_reading(&mut self) -> BoxFuture<'_, Result<RangeReading, DeviceError>>;
     /// Bytes dropped and frames refused so far while resynchronising (`None`: not counted).
     fn resync_count(&self) -> Option<u64> {

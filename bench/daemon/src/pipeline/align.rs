@@ -16,8 +16,12 @@ use std::time::Duration;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
-/// Slack after the alignment window before a frame is estimated without a sensor's next reading.
-pub(super) const ALIGN_SLACK_S: f64 = 0.03;
+/// How long past the alignment window a frame waits for a sensor whose reader has not said it
+/// has nothing older (a hung reader task) before it is estimated without that sensor (s).
+pub(super) const HUNG_READER_S: f64 = 0.15;
+
+/// A ToF reader that has had no reading for this long says so, moving its sensor's mark.
+const HEARD_TICK: Duration = Duration::from_millis(5);
 
 /// A raw reading for the fused method's range filter: sensor index, time, distance.
 pub(super) type RawReading = (usize, f64, Option<f64>);
@@ -30,6 +34,8 @@ pub(super) struct AlignState {
     /// How far past a frame's time the range filter looks (s).
     pub(super) lead_s: f64,
     pub(super) last_valid: Vec<f64>,
+    /// Per sensor, the (aligned) time up to which everything it will ever deliver is in: its
+    /// latest reading's stamp, or later when its reader has waited since with nothing to read.
     pub(super) last_any: Vec<f64>,
     pub(super) dead: Vec<bool>,
     /// Look-ahead (wait for the readings around a frame) or causal (take what has arrived).
@@ -82,7 +88,9 @@ impl AlignState {
     }
 
     /// Every reading that `RangeAligner::at(t)` or the range filter (up to t + lead) can use has
-    /// arrived, or cannot arrive any more.
+    /// arrived, or cannot arrive any more. Decided on the readers' marks, not on the wall clock
+    /// (save a hung reader, after `HUNG_READER_S`): a reader starved of CPU holds the frame until
+    /// its readings are in, so `crhf replay` sees the same readings as the live estimate did.
     pub(super) fn ready(&self, t: f64, now: f64) -> bool {
         if self.alignment == Alignment::Causal {
             // Every reading stamped up to t arrived before the frame was even detected.
@@ -90,7 +98,7 @@ impl AlignState {
         }
         let w = self.aligner.window_s;
         let lead = self.lead_s;
-        if now > t + w.max(lead) + ALIGN_SLACK_S {
+        if now > t + w.max(lead) + HUNG_READER_S {
             return true;
         }
         (0..self.dead.len()).all(|s| {
@@ -140,6 +148,19 @@ impl AlignState {
             self.last_valid[idx] = self.last_valid[idx].max(t);
         }
     }
+
+    /// Sensor `idx`'s reader has waited up to `t_arrival` (its clock) with nothing to read:
+    /// every reading still to come is stamped later (`RangeSource`'s contract).
+    fn heard(&mut self, idx: usize, t_arrival: f64) {
+        let t = if self.shift_s == 0.0 {
+            t_arrival
+        } else {
+            super::q6(t_arrival - self.shift_s)
+        };
+        if let Some(m) = self.last_any.get_mut(idx) {
+            *m = m.max(t);
+        }
+    }
 }
 
 /// Wait until frame time `t`'s ranges are all in (or cannot come), then take them: the aligned
@@ -160,6 +181,8 @@ pub(super) fn ranges_for_frame(
 /// What a ToF task tells the range task.
 enum RangeMsg {
     Reading(RangeReading),
+    /// The sensor's reader has had nothing to read up to this time (its clock, s).
+    Heard(u8, f64),
     Lost(u8),
     Back(u8),
 }
@@ -253,6 +276,10 @@ async fn range_task(
                     }));
                 }
             }
+            RangeMsg::Heard(s, t) => {
+                let idx = (s as usize).wrapping_sub(1);
+                lock(&align).heard(idx, q6(t));
+            }
             RangeMsg::Lost(s) | RangeMsg::Back(s) => {
                 let back = matches!(m, RangeMsg::Back(_));
                 let idx = (s as usize).wrapping_sub(1);
@@ -285,7 +312,14 @@ async fn tof_task(
         let r = tokio::select! {
             biased;
             _ = stop.changed() => return,
-            r = src.next_reading() => r,
+            r = tokio::time::timeout(HEARD_TICK, src.next_reading()) => r,
+        };
+        let Ok(r) = r else {
+            // Nothing to read for a tick (the read is cancel-safe): say how far we have heard.
+            if rtx.send(RangeMsg::Heard(sensor, clock.now_s())).is_err() {
+                return;
+            }
+            continue;
         };
         match r {
             Ok(r) => {
@@ -432,12 +466,46 @@ mod tests {
         );
         a.last_any[1] = 1.013;
         assert!(a.ready(t, 1.02));
-        // A lost sensor is not waited for; a silent one only until the window and slack pass.
+        // A lost sensor is not waited for; a hung reader only until the window and its bound.
         let b = AlignState::new(2, 0.05, 0.012, &[]);
         assert!(b.ready(t, 1.0));
         let c = state();
-        assert!(!c.ready(t, 1.0 + 0.05 + ALIGN_SLACK_S));
-        assert!(c.ready(t, 1.0 + 0.051 + ALIGN_SLACK_S));
+        assert!(!c.ready(t, 1.0 + 0.05 + HUNG_READER_S));
+        assert!(c.ready(t, 1.0 + 0.051 + HUNG_READER_S));
+    }
+
+    #[test]
+    fn a_silent_sensor_releases_the_frame_by_its_readers_mark_a_starved_one_holds_it() {
+        let mut a = state();
+        let t = 1.0;
+        a.push(0, 1.02, Some(1.0));
+        // Sensor 2 sends nothing, but its reader has waited past the window: nothing to wait for.
+        a.heard(1, 1.03);
+        assert!(
+            !a.ready(t, 1.03),
+            "heard only to 1.03, the window runs to 1.05"
+        );
+        a.heard(1, 1.0505);
+        assert!(a.ready(t, 1.0505));
+        // Sensor 2's reader starved: 100 ms on, its reading stamped 1.004 is still not in
+        // and nothing says it has none, so the frame waits (the old wall-clock rule let go at
+        // 1.08, and replay then used a reading the live estimate had not).
+        let mut b = state();
+        b.push(0, 1.02, Some(1.0));
+        assert!(!b.ready(t, 1.1));
+        b.push(1, 1.004, Some(2.0));
+        assert!(!b.ready(t, 1.1), "1.004 is before the lead");
+        b.heard(1, 1.013);
+        assert!(b.ready(t, 1.1));
+        // With a latency taken off the stamps, the mark moves by the same shift.
+        let mut c = state();
+        c.shift_s = 0.02;
+        c.push(0, 1.04, Some(1.0));
+        c.heard(1, 1.06);
+        assert_eq!(c.last_any[1], 1.04);
+        assert!(!c.ready(t, 1.1));
+        c.heard(1, 1.0705);
+        assert!(c.ready(t, 1.1));
     }
 
     #[test]
