@@ -1,5 +1,7 @@
 //! Renderer speed: one 512×512 frame (4×4 supersampling) against the 50 ms frame period and
-//! against libapriltag's detection of the same frame, measured in the same run.
+//! against libapriltag's detection of the same frame, measured in the same run; and a
+//! 1280×720 frame of the cluttered deck through a distorted lens (what `crhf sim --size
+//! 1280x720 --deck cluttered` renders live) against the 33 ms period of 30 Hz.
 
 use crhf_estimator::apriltag::{Detector, DetectorOptions};
 use crhf_estimator::pose::from_euler_rpy;
@@ -99,5 +101,56 @@ fn bench_render(c: &mut Criterion) {
     );
 }
 
-criterion_group!(benches, bench_render);
+/// The live 720p sim's frame: the realistic bench's lens (focal lengths of the paper's camera
+/// scaled to 1280 px, 1.2 % / 0.9 % off, principal point off centre, radial distortion) looking
+/// at the tag board on the cluttered deck from 1.2 m, rendered on both cores.
+fn bench_render_720p(c: &mut Criterion) {
+    let p = CameraModel::paper_default();
+    let s = 1280.0 / p.width as f64;
+    let cam = CameraModel {
+        width: 1280,
+        height: 720,
+        fx: p.fx * s * 1.012,
+        fy: p.fy * s * 1.009,
+        cx: 639.5 + 2.6,
+        cy: 359.5 - 1.9,
+        dist: [-0.12, 0.035, 0.0006, -0.0004, 0.0],
+    };
+    let board = board()
+        .with_deck(Some(crhf_hw_mocks::clutter::DeckClutter::default()))
+        .unwrap();
+    let mut g = c.benchmark_group("render_1280x720_cluttered");
+    g.sample_size(10);
+    let mut line = Vec::new();
+    for (name, fmt) in [("gray", OutputFormat::Gray), ("rgb", OutputFormat::Rgb)] {
+        let opts = RenderOptions {
+            format: fmt,
+            threads: 2,
+            ..Default::default()
+        };
+        let r = Renderer::new(cam, opts).unwrap();
+        g.bench_function(name, |bn| {
+            bn.iter(|| black_box(r.render(&pose(), &board, 1)))
+        });
+        let ms = median_ms(|| drop(black_box(r.render(&pose(), &board, 1))), 15);
+        line.push(format!("{name} {ms:.1} ms"));
+    }
+    g.finish();
+    let opts = RenderOptions {
+        format: OutputFormat::Gray,
+        threads: 2,
+        ..Default::default()
+    };
+    let build_ms = median_ms(
+        || drop(black_box(Renderer::new(cam, opts.clone()).unwrap())),
+        3,
+    );
+    println!(
+        "\nrender 1280x720 cluttered deck, distorted, 2 threads: {}; 30 Hz period 33.3 ms; \
+         ray cache built in {build_ms:.0} ms",
+        line.join(", ")
+    );
+}
+
+criterion_group!(benches, bench_render, bench_render_720p);
 criterion_main!(benches);

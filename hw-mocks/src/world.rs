@@ -821,10 +821,7 @@ impl World {
             let times = (0..n).map(|i| t_s + opts.exposure_s * ((i as f64 + 0.5) / n as f64 - 0.5));
             let poses: Vec<Pose> = times.map(|t| self.truth(t)).collect();
             return match &self.texture {
-                SceneTexture::Tag(b) => {
-                    let at: Vec<_> = poses.into_iter().map(|p| (p, b)).collect();
-                    renderer.render_exposure(&at, seed)
-                }
+                SceneTexture::Tag(b) => renderer.render_exposure_of(&poses, b, seed),
                 SceneTexture::Pads(p) => {
                     let at: Vec<_> = poses
                         .into_iter()
@@ -835,10 +832,7 @@ impl World {
                         .collect();
                     renderer.render_exposure(&at, seed)
                 }
-                SceneTexture::Custom(c) => {
-                    let at: Vec<_> = poses.into_iter().map(|p| (p, c.as_ref())).collect();
-                    renderer.render_exposure(&at, seed)
-                }
+                SceneTexture::Custom(c) => renderer.render_exposure_of(&poses, c.as_ref(), seed),
             };
         }
         let pose = self.truth(t_s);

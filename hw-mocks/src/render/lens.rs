@@ -86,8 +86,13 @@ impl Lens {
             }
             let dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
             let dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
-            x = (tx - dx) / radial;
-            y = (ty - dy) / radial;
+            let (nx, ny) = ((tx - dx) / radial, (ty - dy) / radial);
+            let step = (nx - x).abs().max((ny - y).abs());
+            (x, y) = (nx, ny);
+            // Converged to far below what Gauss–Newton polishes next.
+            if step < 1e-12 {
+                break;
+            }
         }
         // Gauss–Newton on the residual, central-difference Jacobian.
         let tol = 1e-9 / self.fx.abs().max(self.fy.abs()).max(1.0);

@@ -8,6 +8,9 @@
 /// 1/n² holds exactly one sample, and the pattern is shuffled and jittered by a hash of (u, v).
 /// A fixed grid would bias every edge parallel to a lattice direction (an axis-aligned edge by
 /// up to 1/(2n) px, 0.125 px at 4×4); the per-pixel pattern turns that into zero-mean noise.
+/// The renderer takes all of a pixel's at once ([`pixel_offsets`]); this one-sample form is the
+/// definition that is tested against.
+#[cfg(test)]
 pub(super) fn sample_offset(u: usize, v: usize, s: usize, n: usize) -> (f64, f64) {
     let nf = n as f64;
     let (i, j) = (s % n, s / n);
