@@ -118,6 +118,33 @@ pub fn bias_m(
     (sw > 0.0).then(|| swd / sw - axis)
 }
 
+/// What each rig sensor would read with the tag at `pose` (plane → camera, its z = 0 the deck),
+/// as far as the camera can tell: the range on the beam's axis, plus the footprint's
+/// [`bias_m`] where the sensor's cone `rays[i]` and the frame's reflectance `samples[i]` are
+/// given (a bias beyond 2 cm is a failed sample and left out). The camera-only reference of
+/// the ToF latency search (`crate::time_offset`), in `crhf replay` and the daemon alike.
+pub fn expected_ranges(
+    pose: &Pose,
+    rig: &[RigSensor],
+    rays: &[Vec<Vector3<f64>>],
+    samples: Option<&crate::apriltag::FootprintSamples>,
+) -> Vec<Option<f64>> {
+    let plane = DeckPlane::from_point_normal(pose.translation.vector, pose.rotation * Vector3::z());
+    rig.iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let axis = crate::time_offset::beam_range(pose, &s.position, &s.direction)?;
+            let bias = match (plane.as_ref(), rays.get(i), samples.and_then(|f| f.get(i))) {
+                (Some(plane), Some(rays), Some(Some(rho))) => bias_m(plane, s, rays, rho)
+                    .filter(|b| b.abs() < 0.02)
+                    .unwrap_or(0.0),
+                _ => 0.0,
+            };
+            Some(axis + bias)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -196,5 +223,41 @@ mod tests {
         let s = RigSensor::at_xy(0.0, 0.0);
         let rays = cone_rays(&s.direction, 0.04);
         assert_eq!(bias_m(&tilted(0.0, 1.0), &s, &rays, &[1.0; 5]), None);
+    }
+
+    #[test]
+    fn expected_ranges_add_the_footprint_where_its_samples_are_given() {
+        use nalgebra::{Translation3, UnitQuaternion};
+        // Deck 1.5 m below, tilted 5° about y; two sensors, the second with no samples.
+        let pose = Pose::from_parts(
+            Translation3::new(0.0, 0.0, 1.5),
+            UnitQuaternion::from_euler_angles(0.0, 5f64.to_radians(), 0.0),
+        );
+        let rig = [RigSensor::at_xy(0.0, 0.0), RigSensor::at_xy(0.1, 0.0)];
+        let rays: Vec<_> = rig
+            .iter()
+            .map(|s| cone_rays(&s.direction, 2.3f64.to_radians()))
+            .collect();
+        let half_black: Vec<f32> = rays[0]
+            .iter()
+            .map(|r| if r.x > 0.0 { 1.0 } else { 0.05 })
+            .collect();
+        let samples: crate::apriltag::FootprintSamples = vec![Some(half_black.clone()), None];
+        let axis: Vec<f64> = rig
+            .iter()
+            .map(|s| crate::time_offset::beam_range(&pose, &s.position, &s.direction).unwrap())
+            .collect();
+        let got = expected_ranges(&pose, &rig, &rays, Some(&samples));
+        let plane =
+            DeckPlane::from_point_normal(pose.translation.vector, pose.rotation * Vector3::z())
+                .unwrap();
+        let bias = bias_m(&plane, &rig[0], &rays[0], &half_black).unwrap();
+        assert!(bias.abs() > 5e-4, "{bias}");
+        assert!((got[0].unwrap() - (axis[0] + bias)).abs() < 1e-12);
+        assert_eq!(got[1], Some(axis[1]), "no samples: the axis range");
+        // Not told the footprint (no rays), or no samples at all: the axis ranges.
+        let plain = expected_ranges(&pose, &rig, &[], Some(&samples));
+        assert_eq!(plain, vec![Some(axis[0]), Some(axis[1])]);
+        assert_eq!(expected_ranges(&pose, &rig, &rays, None), plain);
     }
 }

@@ -170,9 +170,8 @@ pub fn estimate_tof_latency(
     detections: &[Option<TagDetection>],
     footprint_deg: f64,
 ) -> Option<crhf_estimator::time_offset::LagEstimate> {
-    use crhf_estimator::footprint::{bias_m, cone_rays};
-    use crhf_estimator::plane::DeckPlane;
-    use crhf_estimator::time_offset::{beam_range, lag_search, LagChannel, LagOptions};
+    use crhf_estimator::footprint::{cone_rays, expected_ranges};
+    use crhf_estimator::time_offset::{lag_search, LagChannel, LagOptions};
     let alpha = footprint_deg.to_radians();
     let rays: Vec<Vec<nalgebra::Vector3<f64>>> = if alpha > 0.0 {
         calib
@@ -189,25 +188,11 @@ pub fn estimate_tof_latency(
         let Some(p) = crhf_estimator::apriltag::atda_pose(d, &calib.camera, tag_size_m) else {
             continue;
         };
-        let plane = DeckPlane::from_point_normal(
-            p.pose.translation.vector,
-            p.pose.rotation * nalgebra::Vector3::z(),
-        );
-        for (i, (c, s)) in channels.iter_mut().zip(&calib.rig).enumerate() {
-            let Some(r) = beam_range(&p.pose, &s.position, &s.direction) else {
-                continue;
-            };
-            let bias = match (
-                plane.as_ref(),
-                rays.get(i),
-                d.footprint.as_ref().and_then(|f| f.get(i)),
-            ) {
-                (Some(plane), Some(rays), Some(Some(rho))) => bias_m(plane, s, rays, rho)
-                    .filter(|b| b.abs() < 0.02)
-                    .unwrap_or(0.0),
-                _ => 0.0,
-            };
-            c.reference.push((f.t_s, r + bias));
+        let expected = expected_ranges(&p.pose, &calib.rig, &rays, d.footprint.as_deref());
+        for (c, r) in channels.iter_mut().zip(expected) {
+            if let Some(r) = r {
+                c.reference.push((f.t_s, r));
+            }
         }
     }
     for r in &run.ranges {

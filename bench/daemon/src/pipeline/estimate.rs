@@ -69,8 +69,12 @@ fn estimator_thread(
     let tag_size_m = tag.size_m;
     let mut est = FrameEstimator::new(calib, tag, opts)?;
     let mut size_check = crate::tag_check::TagSize::new(est.calib.camera, tag_size_m);
-    let mut latency =
-        super::latency::LatencyTracker::new(est.calib.rig.clone(), tof_latency, &align);
+    let mut latency = super::latency::LatencyTracker::new(
+        est.calib.rig.clone(),
+        est.opts.tof_footprint_deg,
+        tof_latency,
+        &align,
+    );
     let lens = est.calib.camera;
     let probe = est.footprint_probe();
     // Detection runs on its own thread, overlapping the wait for a frame's ranges and the
@@ -94,6 +98,8 @@ fn estimator_thread(
             }
             let t1 = Instant::now();
             let t0 = t1.checked_sub(det_time).unwrap_or(t1);
+            // The footprint samples the latency estimate needs too (a shared handle, no copy).
+            let footprint = det.as_ref().and_then(|d| d.footprint.clone());
             let e = est.process_detection(t, det, &ranges);
             // The camera-only plane of this frame, for the latency estimate, as `crhf replay`
             // makes it: ATDA is the library's pose of the raw detection with the calibrated
@@ -103,7 +109,7 @@ fn estimator_thread(
             if let Some(w) = size_check.observe(&e) {
                 tracing::warn!("{w}");
             }
-            if let Some(m) = latency.observe(t, atda.as_ref(), &align) {
+            if let Some(m) = latency.observe(t, atda.as_ref(), footprint.as_deref(), &align) {
                 tracing::info!("{m}");
             }
             if let Some(l) = latency.last {

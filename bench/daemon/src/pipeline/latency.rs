@@ -2,14 +2,18 @@
 //! reading is stamped when its bytes arrive, some milliseconds after the sensor measured; on a
 //! heaving deck that shows as a range error of speed × latency. Every few seconds the readings
 //! as they arrived are compared with what the camera alone predicts each sensor reads (its beam
-//! on the ATDA tag plane of each frame) — `crhf_estimator::time_offset`, the same estimate as
+//! on the ATDA tag plane of each frame, and where `tof_footprint_deg` is told, its footprint's
+//! return over the frame's reflectance) — `crhf_estimator::time_offset`, the same estimate as
 //! `crhf replay` — on a worker thread, and a significant estimate is taken off every later
 //! reading's stamp (`AlignState::shift_s`). No paper equations.
 
 use super::align::SharedAlign;
 use super::stats::lock;
+use crhf_estimator::apriltag::FootprintSamples;
 use crhf_estimator::crhf::RigSensor;
-use crhf_estimator::time_offset::{beam_range, estimate_lag, LagChannel, LagEstimate, LagOptions};
+use crhf_estimator::footprint::{cone_rays, expected_ranges};
+use crhf_estimator::time_offset::{estimate_lag, LagChannel, LagEstimate, LagOptions};
+use nalgebra::Vector3;
 use std::collections::VecDeque;
 use std::sync::mpsc;
 
@@ -62,6 +66,8 @@ pub(super) const SIGMAS: f64 = 3.0;
 /// The camera-predicted ranges of recent frames, and the worker estimating the lag.
 pub(super) struct LatencyTracker {
     rig: Vec<RigSensor>,
+    /// Each sensor's footprint cone (empty: ranges on the beam axis).
+    rays: Vec<Vec<Vector3<f64>>>,
     reference: Vec<VecDeque<(f64, f64)>>,
     next_s: Option<f64>,
     busy: bool,
@@ -77,9 +83,15 @@ pub(super) struct LatencyTracker {
 }
 
 impl LatencyTracker {
-    /// A tracker for `rig`'s beams (the calibrated rig the estimator uses), doing what `mode`
-    /// says with its estimates; a fixed latency is applied to `align` at once.
-    pub(super) fn new(rig: Vec<RigSensor>, mode: TofLatencyMode, align: &SharedAlign) -> Self {
+    /// A tracker for `rig`'s beams (the calibrated rig the estimator uses), each a cone of
+    /// `footprint_deg` (0: a ray), doing what `mode` says with its estimates; a fixed latency
+    /// is applied to `align` at once.
+    pub(super) fn new(
+        rig: Vec<RigSensor>,
+        footprint_deg: f64,
+        mode: TofLatencyMode,
+        align: &SharedAlign,
+    ) -> Self {
         let applied_s = match mode {
             TofLatencyMode::Fixed(s) => s,
             _ => 0.0,
@@ -97,8 +109,16 @@ impl LatencyTracker {
                     }
                 }
             });
+        let rays = if footprint_deg > 0.0 {
+            rig.iter()
+                .map(|s| cone_rays(&s.direction, footprint_deg.to_radians()))
+                .collect()
+        } else {
+            Vec::new()
+        };
         LatencyTracker {
             reference: vec![VecDeque::new(); rig.len()],
+            rays,
             rig,
             next_s: None,
             busy: false,
@@ -112,17 +132,21 @@ impl LatencyTracker {
     }
 
     /// The frame captured at `t_s`, with its camera-only tag pose `atda` (the library's pose of
-    /// the raw detection): remember the ranges it predicts; collect a finished estimate (applying
-    /// it to `align` when the mode says so) and start the next when due. Returns what to log.
+    /// the raw detection) and the reflectance under each beam's footprint (`footprint`, where
+    /// the detect stage sampled it): remember the ranges it predicts; collect a finished
+    /// estimate (applying it to `align` when the mode says so) and start the next when due.
+    /// Returns what to log.
     pub(super) fn observe(
         &mut self,
         t_s: f64,
         atda: Option<&crhf_estimator::Pose>,
+        footprint: Option<&FootprintSamples>,
         align: &SharedAlign,
     ) -> Option<String> {
         if let Some(p) = atda {
-            for (q, s) in self.reference.iter_mut().zip(&self.rig) {
-                if let Some(r) = beam_range(p, &s.position, &s.direction) {
+            let expected = expected_ranges(p, &self.rig, &self.rays, footprint);
+            for (q, r) in self.reference.iter_mut().zip(expected) {
+                if let Some(r) = r {
                     q.push_back((t_s, r));
                 }
             }
