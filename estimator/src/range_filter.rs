@@ -31,6 +31,10 @@ pub struct RangeFilterOptions {
     pub max_gap_s: f64,
     /// Polynomial order of the local fit: 0 = mean, 1 = line, 2 = parabola.
     pub order: usize,
+    /// Highest order when no reading lies after the frame time (causal alignment, or a sensor
+    /// whose next reading is missing): the fit is then extrapolated to its window's end, where
+    /// a parabola's noise is about twice a line's.
+    pub end_order: usize,
     /// σ of one reading (m); `None` = learn it from the residuals.
     pub sigma_m: Option<f64>,
     /// Quantisation step (m); `None` = recognise it from the readings (1 cm, 5 mm, 2 mm, 1 mm…).
@@ -54,6 +58,7 @@ impl Default for RangeFilterOptions {
             min_samples: 4,
             max_gap_s: 0.05,
             order: 2,
+            end_order: 1,
             sigma_m: None,
             quantum_m: None,
             initial_sigma_m: 0.01,
@@ -328,7 +333,13 @@ impl RangeFilter {
         // two time clusters is singular and extrapolates anywhere.
         let distinct = distinct_times(&pts, MIN_TIME_SEPARATION_S);
         // Order drops until the fit keeps two spare readings to test residuals with.
-        let order = (0..=o.order.min(2))
+        let ahead = pts.iter().any(|p| p.0 > 0.0);
+        let max_order = if ahead {
+            o.order
+        } else {
+            o.order.min(o.end_order)
+        };
+        let order = (0..=max_order.min(2))
             .rev()
             .find(|p| pts.len() >= p + 3 && distinct > *p + usize::from(*p > 0))
             .unwrap_or(0);
@@ -516,6 +527,37 @@ mod tests {
             "σ {} vs rms {rms}",
             e.sigma_m
         );
+    }
+
+    #[test]
+    fn a_fit_ending_at_the_frame_is_a_line_with_less_noise_than_a_parabola() {
+        // Causal alignment: each frame sees only the readings up to it. On the heaving deck
+        // with σ 3 mm readings at 100 Hz, the line (end_order 1, the default) extrapolated to
+        // the window's end errs less than the parabola (end_order 2) on the same readings.
+        let rms = |end_order: usize| {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+            let opts = RangeFilterOptions {
+                end_order,
+                ..Default::default()
+            };
+            let mut f = RangeFilter::new(1, opts);
+            let (mut e2, mut n) = (0.0, 0);
+            for k in 0..6000 {
+                let t = 0.0037 + k as f64 * 0.01;
+                f.push(0, t, Some(truth(t) + 0.003 * gauss(&mut rng)));
+                if k % 3 == 2 && k > 20 {
+                    // The frame 1 ms after the reading: nothing after it yet.
+                    let tf = t + 0.001;
+                    let e = f.estimate(0, tf).unwrap();
+                    e2 += (e.range_m - truth(tf)).powi(2);
+                    n += 1;
+                }
+            }
+            (e2 / n as f64).sqrt()
+        };
+        let (line, parabola) = (rms(1), rms(2));
+        println!("causal rms: line {line:.5} m, parabola {parabola:.5} m");
+        assert!(line < 0.85 * parabola, "line {line} vs parabola {parabola}");
     }
 
     #[test]
