@@ -235,10 +235,8 @@ impl Renderer {
     pub fn new(camera: CameraModel, opts: RenderOptions) -> Result<Self, RenderError> {
         check_camera(&camera)?;
         opts.validate()?;
-        let n = opts.supersampling as usize;
         let (w, h) = (camera.width as usize, camera.height as usize);
         let lens = Lens::of(&camera);
-        let _ = n;
         let rays = if lens.is_pinhole() {
             Rays::Affine
         } else {
@@ -255,12 +253,9 @@ impl Renderer {
         })
     }
 
-    /// The same camera (and its ray cache) with other options; the cache is rebuilt only if
-    /// the supersampling changes.
+    /// The same camera (and its ray cache, which holds pixel corners only and so serves any
+    /// supersampling) with other options.
     pub fn with_options(&self, opts: RenderOptions) -> Result<Self, RenderError> {
-        if opts.supersampling != self.opts.supersampling {
-            return Self::new(self.camera, opts);
-        }
         opts.validate()?;
         let illumination = illumination_map(&self.camera, &opts).map(Arc::new);
         Ok(Self {
