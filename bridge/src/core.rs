@@ -998,42 +998,14 @@ mod tests {
 
     #[test]
     fn px4_needs_fresh_vehicle_state_and_uses_it_at_the_image_time() {
-        // No TIMESYNC of ours: vehicle state is placed by arrival time from the start.
-        let mut c = BridgeCore::new(BridgeConfig {
-            profile: Profile::Px4,
-            timesync_period_s: 0.0,
-            ..Default::default()
-        })
-        .unwrap();
+        let mut c = arrival_time_core();
         assert!(matches!(
             c.submit(&est(1.0), 1.01),
             Err(Suppressed::NoVehicleState(StateError::Missing("attitude")))
         ));
         // Heading east, moving north at 2 m/s; samples every 20 ms, arrival = stamp.
         c.handle_message(&AP, &autopilot_heartbeat(), 0.0);
-        for k in 0..=60 {
-            let t = k as f64 * 0.02;
-            c.handle_message(
-                &AP,
-                &MavMessage::ATTITUDE(ATTITUDE_DATA {
-                    time_boot_ms: (t * 1e3).round() as u32,
-                    yaw: FRAC_PI_2 as f32,
-                    ..Default::default()
-                }),
-                t,
-            );
-            c.handle_message(
-                &AP,
-                &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
-                    time_boot_ms: (t * 1e3).round() as u32,
-                    x: (10.0 + 2.0 * t) as f32,
-                    y: 5.0,
-                    z: -3.0,
-                    ..Default::default()
-                }),
-                t,
-            );
-        }
+        feed_vehicle(&mut c, 0.0, 1.2, 0.0, 0.0);
         // Image at 1.01 s (between samples): vehicle at x = 12.02.
         let out = c.submit(&est(1.01), 1.05).unwrap();
         let d = lt(&out[0]);
@@ -1059,11 +1031,22 @@ mod tests {
         assert_eq!(c2.stats().attitude_samples, 0);
     }
 
+    /// A PX4 bridge without TIMESYNC requests of its own: vehicle state is placed by arrival
+    /// time from the start.
+    fn arrival_time_core() -> BridgeCore {
+        BridgeCore::new(BridgeConfig {
+            profile: Profile::Px4,
+            timesync_period_s: 0.0,
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
     /// Feed a moving vehicle's ATTITUDE + LOCAL_POSITION_NED stamped `t + clock_s` at 50 Hz
     /// for `t` in [t0, t1], arriving `delay_s` late: north at 2 m/s, heading east.
     fn feed_vehicle(c: &mut BridgeCore, t0: f64, t1: f64, clock_s: f64, delay_s: f64) {
-        let mut t = t0;
-        while t <= t1 + 1e-9 {
+        for k in 0..=((t1 - t0) / 0.02).round() as usize {
+            let t = t0 + k as f64 * 0.02;
             let ms = ((t + clock_s) * 1e3).round() as u32;
             let att = MavMessage::ATTITUDE(ATTITUDE_DATA {
                 time_boot_ms: ms,
@@ -1079,7 +1062,6 @@ mod tests {
             });
             c.handle_message(&AP, &att, t + delay_s);
             c.handle_message(&AP, &pos, t + delay_s);
-            t += 0.02;
         }
     }
 
@@ -1138,12 +1120,7 @@ mod tests {
 
     #[test]
     fn a_lone_vehicle_sample_is_not_sent_as_the_state_at_a_later_image() {
-        let mut c = BridgeCore::new(BridgeConfig {
-            profile: Profile::Px4,
-            timesync_period_s: 0.0,
-            ..Default::default()
-        })
-        .unwrap();
+        let mut c = arrival_time_core();
         c.handle_message(&AP, &autopilot_heartbeat(), 0.0);
         feed_vehicle(&mut c, 1.0, 1.0, 0.0, 0.0);
         assert!(matches!(
