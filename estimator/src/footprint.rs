@@ -118,6 +118,18 @@ pub fn bias_m(
     (sw > 0.0).then(|| swd / sw - axis)
 }
 
+/// Every rig sensor's [`cone_rays`] for beams of full angle `full_angle_deg`; none when the
+/// angle is not positive (ranges then taken on the beam axis).
+pub fn rig_cones(rig: &[RigSensor], full_angle_deg: f64) -> Vec<Vec<Vector3<f64>>> {
+    if full_angle_deg > 0.0 {
+        rig.iter()
+            .map(|s| cone_rays(&s.direction, full_angle_deg.to_radians()))
+            .collect()
+    } else {
+        Vec::new()
+    }
+}
+
 /// What each rig sensor would read with the tag at `pose` (plane → camera, its z = 0 the deck),
 /// as far as the camera can tell: the range on the beam's axis, plus the footprint's
 /// [`bias_m`] where the sensor's cone `rays[i]` and the frame's reflectance `samples[i]` are

@@ -251,10 +251,7 @@ impl FrameEstimator {
         else {
             return bias;
         };
-        let rays: Vec<_> = rig
-            .iter()
-            .map(|s| crate::footprint::cone_rays(&s.direction, alpha))
-            .collect();
+        let rays = crate::footprint::rig_cones(rig, self.opts.tof_footprint_deg);
         for _ in 0..2 {
             let pts: Vec<nalgebra::Vector3<f64>> =
                 crate::crhf::touch_points(rig, &less(ranges, &bias))
@@ -428,11 +425,7 @@ pub fn footprint_probe(
         camera: calib.camera,
         rig: calib.rig.clone(),
         full_angle_rad: opts.tof_footprint_deg.to_radians(),
-        rays: calib
-            .rig
-            .iter()
-            .map(|s| crate::footprint::cone_rays(&s.direction, opts.tof_footprint_deg.to_radians()))
-            .collect(),
+        rays: crate::footprint::rig_cones(&calib.rig, opts.tof_footprint_deg),
         tag_size_m: tag.size_m,
     })
 }

@@ -170,18 +170,9 @@ pub fn estimate_tof_latency(
     detections: &[Option<TagDetection>],
     footprint_deg: f64,
 ) -> Option<crhf_estimator::time_offset::LagEstimate> {
-    use crhf_estimator::footprint::{cone_rays, expected_ranges};
+    use crhf_estimator::footprint::{expected_ranges, rig_cones};
     use crhf_estimator::time_offset::{lag_search, LagChannel, LagOptions};
-    let alpha = footprint_deg.to_radians();
-    let rays: Vec<Vec<nalgebra::Vector3<f64>>> = if alpha > 0.0 {
-        calib
-            .rig
-            .iter()
-            .map(|s| cone_rays(&s.direction, alpha))
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let rays = rig_cones(&calib.rig, footprint_deg);
     let mut channels = vec![LagChannel::default(); calib.rig.len()];
     for (f, det) in run.frames.iter().zip(detections) {
         let Some(d) = det else { continue };

@@ -11,7 +11,7 @@ use super::align::SharedAlign;
 use super::stats::lock;
 use crhf_estimator::apriltag::FootprintSamples;
 use crhf_estimator::crhf::RigSensor;
-use crhf_estimator::footprint::{cone_rays, expected_ranges};
+use crhf_estimator::footprint::{expected_ranges, rig_cones};
 use crhf_estimator::time_offset::{estimate_lag, LagChannel, LagEstimate, LagOptions};
 use nalgebra::Vector3;
 use std::collections::VecDeque;
@@ -109,16 +109,9 @@ impl LatencyTracker {
                     }
                 }
             });
-        let rays = if footprint_deg > 0.0 {
-            rig.iter()
-                .map(|s| cone_rays(&s.direction, footprint_deg.to_radians()))
-                .collect()
-        } else {
-            Vec::new()
-        };
         LatencyTracker {
+            rays: rig_cones(&rig, footprint_deg),
             reference: vec![VecDeque::new(); rig.len()],
-            rays,
             rig,
             next_s: None,
             busy: false,
