@@ -136,11 +136,7 @@ impl AlignState {
                 q.pop_front();
             }
         }
-        let t = if self.shift_s == 0.0 {
-            t_arrival
-        } else {
-            super::q6(t_arrival - self.shift_s)
-        };
+        let t = self.aligned(t_arrival);
         self.aligner.push(idx, t, d);
         self.raw.push((idx, t, d));
         self.last_any[idx] = self.last_any[idx].max(t);
@@ -149,14 +145,19 @@ impl AlignState {
         }
     }
 
-    /// Sensor `idx`'s reader has waited up to `t_arrival` (its clock) with nothing to read:
-    /// every reading still to come is stamped later (`RangeSource`'s contract).
-    fn heard(&mut self, idx: usize, t_arrival: f64) {
-        let t = if self.shift_s == 0.0 {
+    /// An arrival stamp less the latency now applied (rounded as ranges.csv holds stamps).
+    fn aligned(&self, t_arrival: f64) -> f64 {
+        if self.shift_s == 0.0 {
             t_arrival
         } else {
             super::q6(t_arrival - self.shift_s)
-        };
+        }
+    }
+
+    /// Sensor `idx`'s reader has waited up to `t_arrival` (its clock) with nothing to read:
+    /// every reading still to come is stamped later (`RangeSource`'s contract).
+    fn heard(&mut self, idx: usize, t_arrival: f64) {
+        let t = self.aligned(t_arrival);
         if let Some(m) = self.last_any.get_mut(idx) {
             *m = m.max(t);
         }
