@@ -561,7 +561,7 @@ impl Renderer {
                     let g = |p: (f64, f64)| (if vertical { p.0 } else { p.1 }) - at;
                     let f = below_fraction(g(p00), g(p10), g(p01), g(p11)) as f32;
                     let (lo, hi) = (below.unwrap_or(bg), above.unwrap_or(bg));
-                    [0, 1, 2].map(|k| lo[k] * f + hi[k] * (1.0 - f))
+                    mix(lo, hi, f)
                 }
                 _ => {
                     let mut acc = [0f32; 3];
@@ -709,12 +709,7 @@ impl Renderer {
                                         ) as f32;
                                     }
                                     let f = f * inv_k;
-                                    put(
-                                        out,
-                                        bx + k,
-                                        by + l,
-                                        [0, 1, 2].map(|c| lo[c] * f + hi[c] * (1.0 - f)),
-                                    );
+                                    put(out, bx + k, by + l, mix(lo, hi, f));
                                 }
                             }
                         }
@@ -790,6 +785,12 @@ impl Renderer {
             None => {}
         }
     }
+}
+
+/// A pixel's colour with `lo` over the fraction `f` of it and `hi` over the rest.
+#[inline(always)]
+fn mix(lo: Colour, hi: Colour, f: f32) -> Colour {
+    [0, 1, 2].map(|k| lo[k] * f + hi[k] * (1.0 - f))
 }
 
 /// The fraction of a pixel where a function of the plane point is negative, from its values at
