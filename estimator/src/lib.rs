@@ -5,6 +5,7 @@
 pub mod align;
 pub mod apriltag;
 pub mod beam;
+pub mod calib_lag;
 pub mod camera;
 pub mod chessboard;
 pub mod crhf;

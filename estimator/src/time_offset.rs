@@ -78,7 +78,7 @@ pub struct LagEstimate {
 /// 8.4 ms for 20 on a recorded flight. A Gaussian this wide sampled at regular readings has
 /// the same weights' sums at every phase (to e^−79, Poisson summation), so the noise it leaves
 /// does not depend on the lag, and its zero phase shifts nothing.
-fn smooth(series: &[(f64, f64)], t: f64, sigma_s: f64, max_gap_s: f64) -> Option<f64> {
+pub(crate) fn smooth(series: &[(f64, f64)], t: f64, sigma_s: f64, max_gap_s: f64) -> Option<f64> {
     let i = series.partition_point(|p| p.0 <= t);
     if i == 0 || i == series.len() {
         return (i > 0 && series[i - 1].0 == t).then(|| series[i - 1].1);
@@ -108,7 +108,7 @@ fn smooth(series: &[(f64, f64)], t: f64, sigma_s: f64, max_gap_s: f64) -> Option
 }
 
 /// The median sample interval of a series (s), `None` with fewer than two distinct times.
-fn median_interval(series: &[(f64, f64)]) -> Option<f64> {
+pub(crate) fn median_interval(series: &[(f64, f64)]) -> Option<f64> {
     let dt: Vec<f64> = series
         .windows(2)
         .map(|w| w[1].0 - w[0].0)
@@ -117,7 +117,7 @@ fn median_interval(series: &[(f64, f64)]) -> Option<f64> {
     (!dt.is_empty()).then(|| median(dt))
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
@@ -153,11 +153,11 @@ pub fn without_outliers(series: &[(f64, f64)], floor_m: f64) -> Vec<(f64, f64)> 
 }
 
 /// Blocks of the reference's time span left out one at a time for the jackknife error.
-const JACKKNIFE_BLOCKS: usize = 8;
+pub(crate) const JACKKNIFE_BLOCKS: usize = 8;
 
 /// Reference samples further than this many robust σ from their channel's median residual are
 /// left out after the first pass.
-const TRIM_SIGMAS: f64 = 4.0;
+pub(crate) const TRIM_SIGMAS: f64 = 4.0;
 
 /// The lag of the measured series behind the reference, `None` when the series cannot tell it
 /// (too few samples, too little motion, or the best lag at the edge of the search); see
@@ -207,9 +207,7 @@ fn cost(chs: &[Chan], j: usize, keep: &dyn Fn(f64) -> bool) -> Option<(f64, usiz
     (wn > 0.0).then(|| (sum / wn, samples))
 }
 
-/// The best lag (s) over the grid refined by a parabola through its neighbours, the cost's
-/// curvature there (m²/s²), the cost at the best grid point and its samples; `None` at the edge
-/// of the search or without curvature.
+/// [`best_of`] the channels' cost curve (curvature in m²/s²) over the samples `keep` allows.
 fn best_lag(
     chs: &[Chan],
     opts: &LagOptions,
@@ -217,6 +215,18 @@ fn best_lag(
     keep: &dyn Fn(f64) -> bool,
 ) -> Option<(f64, f64, f64, usize)> {
     let costs: Vec<Option<(f64, usize)>> = (0..=2 * k).map(|j| cost(chs, j, keep)).collect();
+    best_of(&costs, opts, k)
+}
+
+/// The best lag (s) of a cost curve over the grid (`costs[j]` at lag (j − k) steps: the cost and
+/// its samples), refined by a parabola through its neighbours; the cost's curvature there
+/// (per s²), the cost at the best grid point and its samples. `None` at the edge of the search
+/// or without curvature.
+pub(crate) fn best_of(
+    costs: &[Option<(f64, usize)>],
+    opts: &LagOptions,
+    k: usize,
+) -> Option<(f64, f64, f64, usize)> {
     let (ib, cb, nb) = costs
         .iter()
         .enumerate()
@@ -355,10 +365,7 @@ pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstim
         // A block whose absence leaves nothing to tell the lag: the run cannot vouch for it.
         lags.push(best_lag(&chs, opts, k, &keep)?.0);
     }
-    let n = lags.len() as f64;
-    let mean = lags.iter().sum::<f64>() / n;
-    let jack = ((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt();
-    let std_error_s = curvature_se.max(jack);
+    let std_error_s = curvature_se.max(jackknife(&lags));
     if !std_error_s.is_finite() {
         return None;
     }
@@ -368,6 +375,13 @@ pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstim
         std_error_s,
         samples,
     })
+}
+
+/// The jackknife standard error of estimates each made with one block left out.
+pub(crate) fn jackknife(lags: &[f64]) -> f64 {
+    let n = lags.len() as f64;
+    let mean = lags.iter().sum::<f64>() / n;
+    ((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt()
 }
 
 /// The range a beam from `position` along `direction` (camera frame) reads on the plane z = 0 of

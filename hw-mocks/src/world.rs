@@ -238,23 +238,40 @@ pub struct RisingCamera {
     pub end_m: f64,
     /// Duration of the rise, seconds.
     pub duration_s: f64,
+    /// 0: at constant speed throughout. N ≥ 1: in N equal moves, each from rest to rest
+    /// (smoothstep) over [`RisingCamera::MOVE_SHARE`] of its share of the duration and then held,
+    /// as a gantry stepping through altitudes does.
+    pub steps: u32,
 }
 
 impl Default for RisingCamera {
-    /// 0.3 → 2.0 m over 3.75 s: frames 0..=75 at 20 Hz (`frames(20.0, 3.8)`) end at 2.0 m.
+    /// 0.3 → 2.0 m over 3.75 s at constant speed: frames 0..=75 at 20 Hz (`frames(20.0, 3.8)`)
+    /// end at 2.0 m.
     fn default() -> Self {
         Self {
             start_m: 0.3,
             end_m: 2.0,
             duration_s: 3.75,
+            steps: 0,
         }
     }
 }
 
 impl RisingCamera {
+    /// Share of each step's time spent moving (the rest is the hold).
+    pub const MOVE_SHARE: f64 = 0.6;
+
     /// Floor height below the camera at time `t`.
     pub fn height(&self, t: f64) -> f64 {
         let f = (t / self.duration_s).clamp(0.0, 1.0);
+        let f = if self.steps == 0 {
+            f
+        } else {
+            let n = self.steps as f64;
+            let k = (f * n).floor().min(n - 1.0);
+            let m = ((f * n - k) / Self::MOVE_SHARE).clamp(0.0, 1.0);
+            (k + m * m * (3.0 - 2.0 * m)) / n
+        };
         self.start_m + (self.end_m - self.start_m) * f
     }
 }
@@ -1076,6 +1093,36 @@ impl ExactSizeIterator for Frames<'_> {}
 mod tests {
     use super::*;
     use crhf_estimator::pose::tilt;
+
+    #[test]
+    fn a_stepped_rise_moves_from_rest_to_rest_and_holds() {
+        let r = RisingCamera {
+            steps: 4,
+            ..RisingCamera::default()
+        };
+        let share = r.duration_s / 4.0;
+        let speed = |t: f64| (r.height(t + 1e-4) - r.height(t - 1e-4)) / 2e-4;
+        for k in 0..4 {
+            let t0 = k as f64 * share;
+            // At rest where each move starts and ends, held until the next.
+            assert!(speed(t0 + 1e-3).abs() < 0.01, "step {k} start");
+            let end = t0 + RisingCamera::MOVE_SHARE * share;
+            assert!(speed(end - 1e-3).abs() < 0.01, "step {k} end");
+            let held = r.start_m + (r.end_m - r.start_m) * (k + 1) as f64 / 4.0;
+            assert!((r.height(end + 0.05) - held).abs() < 1e-12, "step {k} hold");
+            // Faster than the average speed mid-move.
+            assert!(
+                speed(t0 + 0.5 * RisingCamera::MOVE_SHARE * share)
+                    > (r.end_m - r.start_m) / r.duration_s
+            );
+        }
+        let hs: Vec<f64> = (0..=400)
+            .map(|i| r.height(i as f64 * r.duration_s / 400.0))
+            .collect();
+        assert!(hs.windows(2).all(|w| w[1] >= w[0]), "monotone");
+        assert_eq!((hs[0], hs[400]), (r.start_m, r.end_m));
+        assert_eq!(RisingCamera::default().height(1.0), 0.3 + 1.7 / 3.75);
+    }
 
     #[test]
     fn tag_config_holds_the_estimators_tag_and_is_written_flat() {

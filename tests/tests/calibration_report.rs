@@ -84,6 +84,12 @@ fn tof_calibration_report_draws_every_sensor_and_the_residuals() {
     assert_eq!(expect.len(), 4);
     expect.push(TOF_RESIDUALS_PNG.into());
     check_index(&dir, &expect);
+    // A constant-speed rise cannot tell the ToF latency, and the page says so.
+    let html = std::fs::read_to_string(dir.join("index.html")).unwrap();
+    assert!(
+        html.contains("ToF latency") && html.contains("constant speed"),
+        "{html}"
+    );
     for t in &c.tof {
         // Both curves are drawn, not just the frame: hundreds of pixels of each colour.
         let (_, n) = png_stats(

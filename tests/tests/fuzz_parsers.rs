@@ -27,6 +27,7 @@ fn template() -> &'static Path {
                 start_m: 0.4,
                 end_m: 1.6,
                 duration_s: 1.0,
+                steps: 0,
             },
         )
         .unwrap();

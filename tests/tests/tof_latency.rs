@@ -132,3 +132,73 @@ fn a_run_without_latency_replays_as_recorded() {
         std::fs::read_to_string(run.join("poses-raw.csv")).unwrap()
     );
 }
+
+/// A ToF-calibration run of the ideal bench (rig as drawn, camera stamps exact) with readings
+/// stamped 20 ± 2 ms late, the camera rising 0.3 → 2 m in `steps` moves (0: constant speed),
+/// calibrated offline with the run's intrinsics.
+fn late_calibration(dir: &Path, steps: u32) -> crhf_runs::calib::CalibFile {
+    let run = dir.join(format!("cal{steps}"));
+    let timing = TofTimingArgs {
+        tof_latency_ms: 20.0,
+        tof_jitter_ms: 2.0,
+    };
+    let rise = RisingCamera {
+        duration_s: 4.2,
+        steps,
+        ..RisingCamera::default()
+    };
+    crhf_runs::synth::tof_calibration_timed(&run, &SceneArgs::default(), &timing, rise).unwrap();
+    crhf_calibration::calibrate_tof::calibrate(
+        &crhf_calibration::calibrate_tof::TofCalibArgs::for_run(&run),
+    )
+    .unwrap()
+}
+
+/// The worst beam's origin shift (mm) and tilt (°) off the drawing, which is the truth here.
+fn worst_beam(c: &crhf_runs::calib::CalibFile) -> (f64, f64) {
+    c.beam_fits().iter().fold((0.0, 0.0), |(s, t), f| {
+        let f = f.as_ref().expect("every beam fitted");
+        (s.max(f.shift_m * 1e3), t.max(f.tilt_rad.to_degrees()))
+    })
+}
+
+#[test]
+fn calibrate_tof_estimates_the_latency_of_a_stepped_rise_and_fits_the_tables_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let stepped = late_calibration(dir.path(), 6);
+    let l = stepped.tof_latency.expect("a stepped rise has a best lag");
+    assert!((l.estimated_ms - 20.0).abs() <= 2.0, "{l:?}");
+    assert!(l.std_error_ms < 1.5, "{l:?}");
+    assert_eq!(l.applied_ms, l.estimated_ms);
+    assert!(l.speed_variation > 0.5, "{l:?}");
+    let (shift, tilt) = worst_beam(&stepped);
+    assert!(shift < 0.3 && tilt < 0.02, "stepped: {shift} mm, {tilt}°");
+
+    // At constant speed the lag is a range offset: not told, nothing applied, and the tables
+    // carry it (the beams come out millimetres off, which the stepped rise avoided).
+    let constant = late_calibration(dir.path(), 0);
+    if let Some(l) = constant.tof_latency {
+        assert_eq!(l.applied_ms, 0.0, "{l:?}");
+        assert!(l.speed_variation < 0.1, "{l:?}");
+    }
+    let (shift, tilt) = worst_beam(&constant);
+    assert!(
+        shift > 1.0 || tilt > 0.04,
+        "constant speed: {shift} mm, {tilt}°"
+    );
+
+    // The section survives calib.toml and is validated on load.
+    let path = dir.path().join("calib.toml");
+    stepped.save(&path).unwrap();
+    let back = crhf_runs::calib::CalibFile::load(&path).unwrap();
+    assert_eq!(back.tof_latency, stepped.tof_latency);
+    let text = std::fs::read_to_string(&path).unwrap().replace(
+        &format!("std_error_ms = {}", l.std_error_ms),
+        "std_error_ms = -1.0",
+    );
+    std::fs::write(&path, text).unwrap();
+    let err = crhf_runs::calib::CalibFile::load(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("tof_latency.std_error_ms"), "{err}");
+}

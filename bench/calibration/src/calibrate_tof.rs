@@ -7,7 +7,7 @@ use crhf_estimator::crhf::{fit_intrinsics, RigSensor, TofIntrinsics, TouchObserv
 use crhf_estimator::segment::{find_pad, PadFound, PadMiss, PadSpec, Region, YCbCrRange};
 use crhf_estimator::tof::{TofSample, TofTable};
 use crhf_estimator::{CameraModel, Image};
-use crhf_runs::calib::{rig_sensors, CalibFile, Provenance, TofTableEntry};
+use crhf_runs::calib::{rig_sensors, CalibFile, Provenance, TofLatencySection, TofTableEntry};
 use crhf_runs::rundir::{read_toml, CameraSection, RigSection, RunDir, RunDirError, RunKind};
 use nalgebra::Point2;
 use serde::Deserialize;
@@ -267,6 +267,65 @@ pub fn fit_tables(
     Ok((entries, fit_intrinsics(&obs)))
 }
 
+/// The ToF–camera lag of a calibration run from its pads' tracks (`pads_at[k]`: sensor k's
+/// centroids, raw pixels, at their frames' times) and its readings
+/// (`crhf_estimator::calib_lag`); applied when the run tells it (`CalibLag::told`: the speed
+/// changes, the standard error within 3 ms) and it is told from zero (over [`crhf_runs::replay::LATENCY_DEAD_BAND_S`] and three standard errors), as a
+/// replay applies a flight's. `None` when the search has no minimum (too few samples, or none
+/// inside ± 100 ms). Logged either way.
+pub fn estimate_latency(
+    run: &RunDir,
+    cam: &CameraModel,
+    pads_at: &[Vec<(f64, Point2<f64>)>],
+) -> Option<TofLatencySection> {
+    use crhf_estimator::calib_lag::{calibration_lag, PadTrack};
+    use crhf_estimator::time_offset::LagOptions;
+    let mut tracks: Vec<PadTrack> = pads_at
+        .iter()
+        .map(|track| PadTrack {
+            pixels: track
+                .iter()
+                .map(|(t, c)| {
+                    let p = cam.undistort_pixel(*c);
+                    (*t, p.x, p.y)
+                })
+                .collect(),
+            measured: Vec::new(),
+        })
+        .collect();
+    for r in &run.ranges {
+        if let (Some(tr), Some(d)) = (
+            (r.sensor as usize)
+                .checked_sub(1)
+                .and_then(|i| tracks.get_mut(i)),
+            r.d_m,
+        ) {
+            tr.measured.push((r.t_s, d));
+        }
+    }
+    for tr in &mut tracks {
+        tr.measured.sort_by(|a, b| a.0.total_cmp(&b.0));
+    }
+    let opts = LagOptions::default();
+    let Some(e) = calibration_lag(&tracks, &opts) else {
+        tracing::info!("{}", crhf_runs::calib::tof_latency_line(None));
+        return None;
+    };
+    let told = e.told(&opts);
+    let apply = told
+        && e.lag_s.abs() >= crhf_runs::replay::LATENCY_DEAD_BAND_S
+        && e.lag_s.abs() >= 3.0 * e.std_error_s;
+    let section = TofLatencySection {
+        estimated_ms: e.lag_s * 1e3,
+        std_error_ms: e.std_error_s * 1e3,
+        applied_ms: if apply { e.lag_s * 1e3 } else { 0.0 },
+        rms_px: e.rms_px,
+        speed_variation: e.speed_variation,
+    };
+    tracing::info!("{}", crhf_runs::calib::tof_latency_line(Some(&section)));
+    Some(section)
+}
+
 /// Run the calibration and return the calib file (not yet written).
 pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
     let run = RunDir::open(&args.run)?;
@@ -302,7 +361,8 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
         aligner.push(r.sensor as usize - 1, r.t_s, r.d_m);
     }
     let pb = crhf_runs::progress::bar(run.frames.len() as u64, "segmenting pads");
-    let mut samples: Vec<Vec<TofSample>> = vec![Vec::new(); rig.len()];
+    // Each sensor's pad centroids (raw pixels) at their frames' times.
+    let mut pads_at: Vec<Vec<(f64, Point2<f64>)>> = vec![Vec::new(); rig.len()];
     let mut stats = vec![PadStats::default(); rig.len()];
     for f in &run.frames {
         let img = run.load_frame(f)?;
@@ -318,19 +378,8 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
         }
         let pads = segment_frame(&img, &specs, &cam);
         for (k, pad) in pads.into_iter().enumerate() {
-            let Some(d) = aligner.at(k, f.t_s) else {
-                stats[k].no_range += 1;
-                continue;
-            };
             match pad {
-                Ok(p) => {
-                    stats[k].found += 1;
-                    samples[k].push(TofSample {
-                        d_m: d,
-                        u_px: p.centroid.x,
-                        v_px: p.centroid.y,
-                    });
-                }
+                Ok(p) => pads_at[k].push((f.t_s, p.centroid)),
                 Err(m) => {
                     *stats[k]
                         .misses
@@ -342,6 +391,26 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
         pb.inc(1);
     }
     pb.finish_and_clear();
+    let latency = estimate_latency(&run, &cam, &pads_at);
+    let applied_s = latency.map_or(0.0, |l| l.applied_ms * 1e-3);
+    // Each centroid paired with its sensor's range measured at the frame: read at the frame's
+    // time plus the lag applied.
+    let mut samples: Vec<Vec<TofSample>> = vec![Vec::new(); rig.len()];
+    for (k, track) in pads_at.iter().enumerate() {
+        for (t, c) in track {
+            match aligner.at(k, t + applied_s) {
+                Some(d) => {
+                    stats[k].found += 1;
+                    samples[k].push(TofSample {
+                        d_m: d,
+                        u_px: c.x,
+                        v_px: c.y,
+                    });
+                }
+                None => stats[k].no_range += 1,
+            }
+        }
+    }
     for (k, (color, _)) in specs.iter().enumerate() {
         if !stats[k].misses.is_empty() || stats[k].no_range > 0 {
             tracing::info!(
@@ -361,6 +430,7 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
         rig: rig_sec,
         tof: entries,
         tof_intrinsics,
+        tof_latency: latency,
         provenance: Provenance {
             run: run.path.display().to_string(),
             intrinsics_from,

@@ -90,9 +90,31 @@ pub struct CalibFile {
     /// Intrinsics estimated from the tables over the whole calibration run (eq. 40–45).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tof_intrinsics: Option<TofIntrinsics>,
+    /// The ToF–camera lag the calibration run told (docs/calibration.md, "ToF latency").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tof_latency: Option<TofLatencySection>,
     /// Provenance.
     #[serde(default)]
     pub provenance: Provenance,
+}
+
+/// `[tof_latency]` of calib.toml: how late the calibration run's ToF readings were stamped
+/// against its frames (`crhf_estimator::calib_lag`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TofLatencySection {
+    /// The search's best lag (ms): a reading stamped this long after a frame was measured at it.
+    pub estimated_ms: f64,
+    /// Its standard error (ms).
+    pub std_error_ms: f64,
+    /// Taken off every ToF stamp before the tables were fitted (ms); 0 when the run's motion
+    /// did not pin the lag (standard error over 3 ms) or it is not told from zero.
+    pub applied_ms: f64,
+    /// RMS residual of the pads' curves at the estimate (px).
+    pub rms_px: f64,
+    /// How much the run's speed changed (std / RMS of the ranges' rate): under
+    /// `crhf_estimator::calib_lag::MIN_SPEED_VARIATION` a lag is not told from a range offset.
+    pub speed_variation: f64,
 }
 
 /// Rig sensors of a `[rig]` section.
@@ -200,6 +222,22 @@ impl CalibFile {
                     return Err(err(
                         format!("tof_intrinsics.{f}"),
                         format!("{v} is not finite"),
+                    ));
+                }
+            }
+        }
+        if let Some(l) = &self.tof_latency {
+            for (f, v) in [
+                ("estimated_ms", l.estimated_ms),
+                ("std_error_ms", l.std_error_ms),
+                ("applied_ms", l.applied_ms),
+                ("rms_px", l.rms_px),
+                ("speed_variation", l.speed_variation),
+            ] {
+                if !v.is_finite() || (v < 0.0 && f != "estimated_ms" && f != "applied_ms") {
+                    return Err(err(
+                        format!("tof_latency.{f}"),
+                        format!("{v}: needs a finite number (not negative for an error)"),
                     ));
                 }
             }
@@ -362,6 +400,29 @@ pub fn print_summary(c: &CalibFile) {
     );
     if let Some(line) = touch_point_intrinsics_line(c) {
         println!("{line}");
+    }
+    println!("{}", tof_latency_line(c.tof_latency.as_ref()));
+}
+
+/// What a calibration run told of its ToF latency (`[tof_latency]`), as one line (printed and
+/// logged by `crhf calibrate tof`).
+pub fn tof_latency_line(latency: Option<&TofLatencySection>) -> String {
+    use crhf_estimator::calib_lag::MIN_SPEED_VARIATION;
+    let Some(l) = latency else {
+        return "ToF latency: not estimated (no best lag within ± 100 ms: too few pad samples, or a rise at constant speed)".into();
+    };
+    let best = format!("{:.1} ms (± {:.1} ms)", l.estimated_ms, l.std_error_ms);
+    if l.applied_ms != 0.0 {
+        format!("ToF latency estimated {best}, taken off the stamps before the tables were fitted")
+    } else if l.speed_variation < MIN_SPEED_VARIATION {
+        format!(
+            "ToF latency not told by this run (best {best}): its speed hardly changes (variation {:.2} < {MIN_SPEED_VARIATION}), and at constant speed a lag is a range offset; stamps used as recorded — rise in steps to tell it",
+            l.speed_variation
+        )
+    } else if l.std_error_ms > 3.0 {
+        format!("ToF latency not told by this run (best {best}, over the 3 ms bar); stamps used as recorded")
+    } else {
+        format!("ToF latency estimated {best}: not told from zero, stamps used as recorded")
     }
 }
 

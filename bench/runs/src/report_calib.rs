@@ -273,6 +273,10 @@ pub fn write_tof_report(
     if let Some(line) = crate::calib::touch_point_intrinsics_line(calib) {
         h.push_str(&format!("<p>{}</p>\n", html_escape(&line)));
     }
+    h.push_str(&format!(
+        "<p>{}</p>\n",
+        html_escape(&crate::calib::tof_latency_line(calib.tof_latency.as_ref()))
+    ));
     for t in &calib.tof {
         figure(
             &mut h,

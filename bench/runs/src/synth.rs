@@ -131,6 +131,14 @@ pub const REALISTIC_CAMERA_STAMP_LAG_MS: f64 = 8.0;
 pub const REALISTIC_RIG_OFFSET_MM: f64 = 3.0;
 /// … and beams tilted this far off the optical axis (degrees).
 pub const REALISTIC_BEAM_TILT_DEG: f64 = 1.5;
+/// Moves of the realistic bench's ToF-calibration rise (`RisingCamera::steps`) in `crhf sim`
+/// and `crhf bench accuracy --bench realistic`, as a lab steps a gantry through altitudes: a
+/// speed that changes lets the calibration tell the ToF latency and fit its tables without it.
+/// With ranges stamped 20 ms late, 8 steps calibrate the exact-range scenes' pitch to 0.026 /
+/// 0.058 / 0.134° at 1.2 / 2 / 3 m, where a constant-speed rise (whose lag the tables absorb as
+/// a range offset) gave 0.065 / 0.082 / 0.164°.
+pub const REALISTIC_CALIBRATION_STEPS: u32 = 8;
+
 /// The realistic bench's ToF latency and jitter (ms).
 pub const REALISTIC_TOF_LATENCY_MS: (f64, f64) = (20.0, 2.0);
 /// The realistic bench's exposure (ms, unless `--exposure-ms`): motion blur of the deck's own
@@ -588,6 +596,10 @@ pub enum SynthKind {
         /// Duration of the rise (s).
         #[arg(long, default_value_t = 3.75)]
         duration: f64,
+        /// Rise in this many moves, each from rest to rest and then held (0: constant speed).
+        /// A speed that changes lets `crhf calibrate tof` estimate the ToF latency.
+        #[arg(long, default_value_t = 0)]
+        steps: u32,
         /// ToF stamping.
         #[command(flatten)]
         timing: TofTimingArgs,
@@ -804,8 +816,15 @@ pub fn tof_calibration_timed(
         Some(&TagConfig::default()),
         &colours,
         format!(
-            "crhf synth tof-calibration: camera rising {:.2}→{:.2} m over {:.2} s, seed {}",
-            rise.start_m, rise.end_m, rise.duration_s, scene.seed
+            "crhf synth tof-calibration: camera rising {:.2}→{:.2} m over {:.2} s{}, seed {}",
+            rise.start_m,
+            rise.end_m,
+            rise.duration_s,
+            match rise.steps {
+                0 => String::new(),
+                n => format!(" in {n} steps"),
+            },
+            scene.seed
         ),
     );
     write_world_run_stamped(
@@ -921,12 +940,14 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
             start_m,
             end_m,
             duration,
+            steps,
             timing,
         } => {
             let rise = RisingCamera {
                 start_m,
                 end_m,
                 duration_s: duration,
+                steps,
             };
             let n = tof_calibration_timed(&out, &scene, &timing, rise)?;
             (out, n)

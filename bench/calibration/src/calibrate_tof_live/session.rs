@@ -330,6 +330,8 @@ pub(crate) async fn run_session(
         rig: setup.rig.clone(),
         tof: entries,
         tof_intrinsics,
+        // Still samples only: the stamps' lag costs them nothing and the session cannot tell it.
+        tof_latency: None,
         provenance: Provenance {
             run: setup.run_dir.display().to_string(),
             intrinsics_from: setup.intrinsics_from.clone(),
