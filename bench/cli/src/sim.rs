@@ -65,6 +65,14 @@ fn calibrate_camera(args: &SimArgs, dir: &std::path::Path) -> anyhow::Result<Pat
     Ok(out)
 }
 
+/// " in N steps" for a stepped rise, nothing at constant speed.
+fn in_steps(rise: &RisingCamera) -> String {
+    match rise.steps {
+        0 => String::new(),
+        n => format!(" in {n} steps"),
+    }
+}
+
 /// Run the simulated bench and return its accuracy.
 pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
     // The realistic bench unless --bench says otherwise (docs/fusion.md, "The realistic bench").
@@ -86,6 +94,15 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
         None
     };
     let calib_path = cal_dir.join("calib.toml");
+    // Stepped on the realistic bench, so the calibration tells its ToF latency.
+    let rise = RisingCamera {
+        steps: if args.bench.scene.realistic() {
+            crhf_runs::synth::REALISTIC_CALIBRATION_STEPS
+        } else {
+            0
+        },
+        ..RisingCamera::default()
+    };
     if args.live_cal.calibrate_live {
         crhf_calibration::calibrate_tof_live::sim_steps_1_2(
             &args.bench,
@@ -96,18 +113,20 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
         )?;
     } else if args.offline {
         eprintln!(
-            "[1/4] ToF calibration run (offline): camera rising 0.3 → 2.0 m over the four pads"
+            "[1/4] ToF calibration run (offline): camera rising 0.3 → 2.0 m{} over the four pads",
+            in_steps(&rise)
         );
-        crhf_runs::synth::tof_calibration(&cal_dir, &args.bench.scene, RisingCamera::default())?;
+        crhf_runs::synth::tof_calibration(&cal_dir, &args.bench.scene, rise)?;
     } else {
         eprintln!(
-            "[1/4] ToF calibration run through the mocked bench: camera rising 0.3 → 2.0 m over {LIVE_RISE_S} s above the four pads, PTY ToF ×4"
+            "[1/4] ToF calibration run through the mocked bench: camera rising 0.3 → 2.0 m over {LIVE_RISE_S} s{} above the four pads, PTY ToF ×4",
+            in_steps(&rise)
         );
         // Slower than the offline rise: live ToF stamps carry the host's scheduling jitter, and
         // a slow camera turns milliseconds of it into fractions of a millimetre.
         let rise = RisingCamera {
             duration_s: LIVE_RISE_S,
-            ..RisingCamera::default()
+            ..rise
         };
         let r = crhf_daemon::runtime()?.block_on(record_tof_calibration_live(
             &args.bench,
