@@ -345,6 +345,7 @@ pub fn validate(args: &ValidateArgs) -> anyhow::Result<ValidateOutcome> {
             kill_stewart: None,
             status_every: cfg.status.interval_s,
             scene: sim.scene(),
+            timing: sim.timing(),
             foxglove: None,
             detector: cfg.estimator.detector.mode,
         };

@@ -116,7 +116,12 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
             "[1/4] ToF calibration run (offline): camera rising 0.3 → 2.0 m{} over the four pads",
             in_steps(&rise)
         );
-        crhf_runs::synth::tof_calibration(&cal_dir, &args.bench.scene, rise)?;
+        crhf_runs::synth::tof_calibration_timed(
+            &cal_dir,
+            &args.bench.scene,
+            &args.bench.timing,
+            rise,
+        )?;
     } else {
         eprintln!(
             "[1/4] ToF calibration run through the mocked bench: camera rising 0.3 → 2.0 m over {LIVE_RISE_S} s{} above the four pads, PTY ToF ×4",

@@ -115,6 +115,78 @@ pub struct SimBenchConfig {
     /// Gaussian blur σ (px).
     #[serde(default)]
     pub blur_px: f64,
+    /// `ideal` (default: the exact model, the rig as drawn) or `realistic` (a lab's bench, as
+    /// `crhf sim` flies it: docs/fusion.md, "The realistic bench"); the calib file must then come
+    /// from a calibration of the same bench (`crhf sim --out DIR`, same `rig_seed`).
+    #[serde(default)]
+    pub bench: Option<SimBenchKind>,
+    /// What lies around the tag board: `plain` (default) or `cluttered`.
+    #[serde(default)]
+    pub deck: Option<SimDeck>,
+    /// Image size [width, height] (default 512 × 512); the intrinsics follow it.
+    #[serde(default)]
+    pub size: Option<[u32; 2]>,
+    /// Render grey frames instead of RGB.
+    #[serde(default)]
+    pub gray: bool,
+    /// Lens distortion [k1, k2, p1, p2, k3] (default none; the realistic bench's own).
+    #[serde(default)]
+    pub distortion: Option<[f64; 5]>,
+    /// ToF quantisation step (mm): 1 = mm output (default), 10 = cm output, 0 = none.
+    #[serde(default)]
+    pub tof_quantum_mm: Option<f64>,
+    /// ToF outlier probability per reading.
+    #[serde(default)]
+    pub tof_outlier: f64,
+    /// ToF reading rate (Hz, default 100).
+    #[serde(default)]
+    pub tof_rate_hz: Option<f64>,
+    /// ToF readings stamped this long (ms) after they were measured (default: the bench's, 20 on
+    /// the realistic one, 0 on the ideal one).
+    #[serde(default)]
+    pub tof_latency_ms: f64,
+    /// … varying by ± this much (ms, ≤ the latency).
+    #[serde(default)]
+    pub tof_jitter_ms: f64,
+    /// Each sensor this far (mm) off its drawn place (default: the bench's, 3 on the realistic).
+    #[serde(default)]
+    pub rig_offset_mm: Option<f64>,
+    /// Each beam tilted this far (°) off the optical axis (default: the bench's, 1.5 realistic).
+    #[serde(default)]
+    pub beam_tilt_deg: Option<f64>,
+    /// Seed of the bent rig's directions.
+    #[serde(default)]
+    pub rig_seed: Option<u64>,
+    /// Full angle (°) of each ToF beam's cone (default: the bench's, 2.3 realistic).
+    #[serde(default)]
+    pub footprint_deg: Option<f64>,
+    /// Exposure (ms): motion blur of the deck's own motion (default: the bench's, 8 realistic).
+    #[serde(default)]
+    pub exposure_ms: Option<f64>,
+    /// The camera driver stamps frames this long (ms) after mid-exposure (default: the bench's,
+    /// 8 realistic).
+    #[serde(default)]
+    pub camera_stamp_lag_ms: Option<f64>,
+}
+
+/// `[sim] bench`.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum SimBenchKind {
+    /// The exact model, for tests of the math.
+    Ideal,
+    /// A lab's bench: rig bent, ToF late with footprints, a real lens known through calibration.
+    Realistic,
+}
+
+/// `[sim] deck`.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum SimDeck {
+    /// Nothing around the tag board.
+    Plain,
+    /// A textured deck around it.
+    Cluttered,
 }
 
 fn default_sim_height() -> f64 {
@@ -152,11 +224,63 @@ impl SimBenchConfig {
         if !(0.0..1.0).contains(&self.tof_dropout) {
             return Err(("tof_dropout".into(), "must be within 0..1".into()));
         }
+        if !(0.0..1.0).contains(&self.tof_outlier) {
+            return Err(("tof_outlier".into(), "must be within 0..1".into()));
+        }
+        for (k, v) in [
+            ("tof_quantum_mm", self.tof_quantum_mm),
+            ("rig_offset_mm", self.rig_offset_mm),
+            ("beam_tilt_deg", self.beam_tilt_deg),
+            ("footprint_deg", self.footprint_deg),
+            ("exposure_ms", self.exposure_ms),
+            ("camera_stamp_lag_ms", self.camera_stamp_lag_ms),
+        ] {
+            if let Some(v) = v {
+                nonneg(k, v)?;
+            }
+        }
+        if let Some(r) = self.tof_rate_hz {
+            pos("tof_rate_hz", r)?;
+        }
+        if self.beam_tilt_deg.is_some_and(|t| t >= 20.0) {
+            return Err(("beam_tilt_deg".into(), "must be under 20°".into()));
+        }
+        if self.footprint_deg.is_some_and(|t| t >= 20.0) {
+            return Err(("footprint_deg".into(), "must be under 20°".into()));
+        }
+        if let Some([w, h]) = self.size {
+            if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+                return Err((
+                    "size".into(),
+                    format!("[{w}, {h}]: each within 16..=8192 px"),
+                ));
+            }
+        }
+        if let Some(k) = self.distortion {
+            if let Some(i) = k.iter().position(|v| !v.is_finite()) {
+                return Err((
+                    format!("distortion[{i}]"),
+                    format!("{} is not finite", k[i]),
+                ));
+            }
+        }
+        nonneg("tof_latency_ms", self.tof_latency_ms)?;
+        nonneg("tof_jitter_ms", self.tof_jitter_ms)?;
+        if self.tof_jitter_ms > self.tof_latency_ms {
+            return Err((
+                "tof_jitter_ms".into(),
+                format!(
+                    "{} ms is more than tof_latency_ms ({} ms): a reading would be stamped before it was measured",
+                    self.tof_jitter_ms, self.tof_latency_ms
+                ),
+            ));
+        }
         Ok(())
     }
 
     /// The scene options of `crhf sim` these settings describe.
     pub fn scene(&self) -> SceneArgs {
+        let d = SceneArgs::default();
         SceneArgs {
             seed: self.seed,
             rate: self.rate_hz,
@@ -164,7 +288,35 @@ impl SimBenchConfig {
             tof_dropout: self.tof_dropout,
             noise: self.noise,
             blur_px: self.blur_px,
-            ..SceneArgs::default()
+            bench: self.bench.map(|b| match b {
+                SimBenchKind::Ideal => "ideal".into(),
+                SimBenchKind::Realistic => "realistic".into(),
+            }),
+            deck: match self.deck {
+                Some(SimDeck::Cluttered) => "cluttered".into(),
+                _ => "plain".into(),
+            },
+            size: self.size.map(|[w, h]| (w, h)),
+            gray: self.gray,
+            distortion: self.distortion.map(|k| k.to_vec()),
+            tof_quantum_mm: self.tof_quantum_mm.unwrap_or(d.tof_quantum_mm),
+            tof_outlier: self.tof_outlier,
+            tof_rate: self.tof_rate_hz.unwrap_or(d.tof_rate),
+            rig_offset_mm: self.rig_offset_mm.unwrap_or(d.rig_offset_mm),
+            beam_tilt_deg: self.beam_tilt_deg.unwrap_or(d.beam_tilt_deg),
+            rig_seed: self.rig_seed.unwrap_or(d.rig_seed),
+            footprint_deg: self.footprint_deg,
+            exposure_ms: self.exposure_ms,
+            camera_stamp_lag_ms: self.camera_stamp_lag_ms,
+            ..d
+        }
+    }
+
+    /// How late the ToF mocks stamp their readings.
+    pub fn timing(&self) -> crhf_runs::synth::TofTimingArgs {
+        crhf_runs::synth::TofTimingArgs {
+            tof_latency_ms: self.tof_latency_ms,
+            tof_jitter_ms: self.tof_jitter_ms,
         }
     }
 }
@@ -679,6 +831,74 @@ dir = "runs/x"
             assert_eq!(e.field.as_deref(), Some(key), "{e}");
         }
         assert!(load(&format!("{GOOD}\n[estimator.crhf]\nrange_sigma_m = 0.02\n")).is_ok());
+    }
+
+    const SIM: &str = r#"
+calib = "calib.toml"
+[sim]
+bench = "realistic"
+deck = "cluttered"
+size = [1280, 720]
+gray = true
+tof_quantum_mm = 10.0
+tof_latency_ms = 15.0
+tof_jitter_ms = 3.0
+beam_tilt_deg = 1.0
+rig_seed = 4
+footprint_deg = 3.0
+"#;
+
+    #[test]
+    fn the_sim_bench_takes_the_realistic_keys_and_names_a_bad_one() {
+        let c = load(SIM).unwrap();
+        let sim = c.sim.as_ref().unwrap();
+        let scene = sim.scene();
+        assert!(scene.realistic());
+        assert_eq!(
+            (scene.deck.as_str(), scene.size, scene.gray),
+            ("cluttered", Some((1280, 720)), true)
+        );
+        assert_eq!((scene.tof_quantum_mm, scene.beam_tilt_deg), (10.0, 1.0));
+        assert_eq!((scene.rig_seed, scene.footprint_deg()), (4, 3.0));
+        // Keys not given keep the bench's own values.
+        assert_eq!(scene.rig_offset_mm, SceneArgs::default().rig_offset_mm);
+        assert_eq!(scene.exposure_ms, None);
+        let t = scene.tof_timing(&sim.timing());
+        assert_eq!((t.tof_latency_ms, t.tof_jitter_ms), (15.0, 3.0));
+        // The realistic bench's latency when none is given; none on the ideal bench.
+        let plain = load("calib = \"c.toml\"\n[sim]\nbench = \"realistic\"\n").unwrap();
+        let p = plain.sim.unwrap();
+        assert_eq!(p.scene().tof_timing(&p.timing()).tof_latency_ms, 20.0);
+        let ideal = load("calib = \"c.toml\"\n[sim]\n").unwrap().sim.unwrap();
+        assert!(!ideal.scene().realistic());
+        assert_eq!(
+            ideal.scene().tof_timing(&ideal.timing()).tof_latency_ms,
+            0.0
+        );
+
+        for (from, to, key) in [
+            (
+                "tof_jitter_ms = 3.0",
+                "tof_jitter_ms = 30.0",
+                "sim.tof_jitter_ms",
+            ),
+            ("size = [1280, 720]", "size = [1280, 0]", "sim.size"),
+            (
+                "beam_tilt_deg = 1.0",
+                "beam_tilt_deg = -1.0",
+                "sim.beam_tilt_deg",
+            ),
+            (
+                "footprint_deg = 3.0",
+                "footprint_deg = 45.0",
+                "sim.footprint_deg",
+            ),
+        ] {
+            let e = load(&SIM.replace(from, to)).unwrap_err();
+            assert_eq!(e.field.as_deref(), Some(key), "{e}");
+        }
+        let e = load(&SIM.replace("\"realistic\"", "\"lab\"")).unwrap_err();
+        assert!(e.to_string().contains("bench") && e.line.is_some(), "{e}");
     }
 
     /// The 1-based line of `text` that contains `needle`.

@@ -111,9 +111,11 @@ pub struct TofLatencySection {
     /// did not pin the lag (standard error over 3 ms) or it is not told from zero.
     pub applied_ms: f64,
     /// RMS residual of the pads' curves at the estimate (px).
+    #[serde(default)]
     pub rms_px: f64,
     /// How much the run's speed changed (std / RMS of the ranges' rate): under
     /// `crhf_estimator::calib_lag::MIN_SPEED_VARIATION` a lag is not told from a range offset.
+    #[serde(default)]
     pub speed_variation: f64,
 }
 

@@ -513,13 +513,8 @@ pub struct TofTimingArgs {
 }
 
 impl TofTimingArgs {
-    /// Arrival stamps for `samples` (measurement times), reproducible from `seed`.
-    fn stamp(
-        &self,
-        samples: &mut [crhf_hw_mocks::world::TofSample],
-        seed: u64,
-    ) -> anyhow::Result<()> {
-        use rand::{Rng, SeedableRng};
+    /// 0 ≤ jitter ≤ latency, both finite (a reading is never stamped before it was measured).
+    pub fn check(&self) -> anyhow::Result<()> {
         let (l, j) = (self.tof_latency_ms, self.tof_jitter_ms);
         if !(l.is_finite() && l >= 0.0 && j.is_finite() && j >= 0.0 && j <= l) {
             return Err(flag_error(
@@ -529,6 +524,18 @@ impl TofTimingArgs {
                 ),
             ));
         }
+        Ok(())
+    }
+
+    /// Arrival stamps for `samples` (measurement times), reproducible from `seed`.
+    fn stamp(
+        &self,
+        samples: &mut [crhf_hw_mocks::world::TofSample],
+        seed: u64,
+    ) -> anyhow::Result<()> {
+        use rand::{Rng, SeedableRng};
+        self.check()?;
+        let (l, j) = (self.tof_latency_ms, self.tof_jitter_ms);
         if l == 0.0 {
             return Ok(());
         }

@@ -118,7 +118,7 @@ pub async fn guided_on_mocks(
     let sim = Arc::new(SimWorld {
         world,
         track,
-        tof_lag_s: crhf_daemon::mock_bench::tof_lag_s(args),
+        tof_lag_s: crhf_daemon::mock_bench::tof_lag_s(args)?,
         camera_stamp_error_s: args.scene.camera_stamp_error_s(),
     });
     let stewart = crhf_devices::probe::load_platform(None)?;

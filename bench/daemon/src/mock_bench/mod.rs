@@ -75,6 +75,10 @@ pub struct MockBenchArgs {
     /// Scene and sensor options (noise, blur, ToF model, seed).
     #[command(flatten)]
     pub scene: SceneArgs,
+    /// How late the PTY ToF mocks stamp their readings (0: the bench's, 20 ± 2 ms on the
+    /// realistic one).
+    #[command(flatten)]
+    pub timing: crhf_runs::synth::TofTimingArgs,
     /// Serve the flight live over the Foxglove WebSocket protocol on HOST:PORT.
     #[arg(long, value_name = "HOST:PORT")]
     pub foxglove: Option<String>,
@@ -102,6 +106,7 @@ impl MockBenchArgs {
             kill_stewart: None,
             status_every: 0.0,
             scene,
+            timing: crhf_runs::synth::TofTimingArgs::default(),
             foxglove: None,
             detector: crhf_estimator::roi::DetectorMode::Roi,
         }
@@ -234,7 +239,7 @@ pub async fn record_tof_calibration_live(
     let sim = Arc::new(SimWorld {
         world,
         track: Arc::new(PlatformTrack::default()),
-        tof_lag_s: tof_lag_s(args),
+        tof_lag_s: tof_lag_s(args)?,
         camera_stamp_error_s: args.scene.camera_stamp_error_s(),
     });
     let mock_world: Arc<dyn MockWorld> = Arc::new(FkWorld::new(
@@ -492,7 +497,7 @@ fn flight_world(
     let sim = Arc::new(SimWorld {
         world,
         track,
-        tof_lag_s: tof_lag_s(args),
+        tof_lag_s: tof_lag_s(args)?,
         camera_stamp_error_s: args.scene.camera_stamp_error_s(),
     });
     let mock_world: Arc<dyn MockWorld> =
@@ -500,12 +505,12 @@ fn flight_world(
     Ok((sim, mock_world))
 }
 
-/// The ToF mocks' latency and jitter (s): the realistic bench's, else none.
-pub fn tof_lag_s(args: &MockBenchArgs) -> (f64, f64) {
-    let t = args
-        .scene
-        .tof_timing(&crhf_runs::synth::TofTimingArgs::default());
-    (t.tof_latency_ms / 1000.0, t.tof_jitter_ms / 1000.0)
+/// The ToF mocks' latency and jitter (s): as `--tof-latency-ms` says, else the realistic
+/// bench's, else none.
+pub fn tof_lag_s(args: &MockBenchArgs) -> anyhow::Result<(f64, f64)> {
+    args.timing.check()?;
+    let t = args.scene.tof_timing(&args.timing);
+    Ok((t.tof_latency_ms / 1000.0, t.tof_jitter_ms / 1000.0))
 }
 
 /// The Stewart controller mock on a PTY, with the real driver on the other end.
