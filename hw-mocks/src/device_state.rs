@@ -8,8 +8,33 @@ pub trait MockWorld: Send + Sync {
     /// True range (m) along sensor `sensor`'s (1..=4) beam at world time `t_s`; `None` = no return.
     fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64>;
 
+    /// The range and, where the world models it, the signal strength of that return (`None`:
+    /// the mock's configured strength). Default: [`MockWorld::tof_range_m`], no strength.
+    fn tof_return(&self, sensor: u8, t_s: f64) -> Option<TofReturn> {
+        self.tof_range_m(sensor, t_s).map(TofReturn::range)
+    }
+
     /// The Stewart mock reports, at each `$FB`, the legs it was told to reach and where they are (m).
     fn platform_legs(&self, _t_s: f64, _commanded_m: [f64; 6], _actual_m: [f64; 6]) {}
+}
+
+/// What a ToF sensor's beam returns: its range and, where the world models it, its strength.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TofReturn {
+    /// Range (m).
+    pub range_m: f64,
+    /// Signal strength the sensor reports (its units, 0..=65535); `None` = the mock's own.
+    pub strength: Option<u16>,
+}
+
+impl TofReturn {
+    /// A return of `range_m` without a modelled strength.
+    pub fn range(range_m: f64) -> Self {
+        Self {
+            range_m,
+            strength: None,
+        }
+    }
 }
 
 /// Platform pose relative to its home frame: x, y, z (m), roll, pitch, yaw (rad).
@@ -20,6 +45,10 @@ pub type PoseArray = [f64; 6];
 pub trait PoseWorld: Send + Sync {
     /// True range (m) along sensor `sensor`'s beam at world time `t_s`; `None` = no return.
     fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64>;
+    /// As [`MockWorld::tof_return`].
+    fn tof_return(&self, sensor: u8, t_s: f64) -> Option<TofReturn> {
+        self.tof_range_m(sensor, t_s).map(TofReturn::range)
+    }
     /// The platform's commanded and actual (FK of the mock's legs) pose at `t_s`.
     fn platform_pose(&self, _t_s: f64, _commanded: PoseArray, _actual: PoseArray) {}
 }

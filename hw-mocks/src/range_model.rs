@@ -142,6 +142,24 @@ impl Default for TofNoise {
     }
 }
 
+impl TofNoise {
+    /// The strength a reading of `d_m` reports: one ray, the strength of the distance read (an
+    /// outlier's too); a footprint, its return's (`ret`).
+    pub fn strength(&self, d_m: f64, ret: &FootprintReturn, one_ray: bool) -> u16 {
+        let s = if one_ray {
+            self.strength_at_1m
+                * if d_m > 0.0 {
+                    d_m.powf(-self.strength_exponent)
+                } else {
+                    1.0
+                }
+        } else {
+            self.strength_at_1m * ret.relative_strength
+        };
+        s.round().clamp(1.0, 65535.0) as u16
+    }
+}
+
 /// Rings of the footprint's ray set.
 pub const FOOTPRINT_RINGS: usize = 4;
 /// Rays on each ring of the footprint (a multiple of 2: the set is symmetric through its axis).
@@ -477,20 +495,9 @@ impl TofSim {
             raw
         };
         let d = d.max(0.0);
-        // One ray: the strength of the distance read (an outlier's too); a footprint: its return's.
-        let strength = if one_ray {
-            nz.strength_at_1m
-                * if d > 0.0 {
-                    d.powf(-nz.strength_exponent)
-                } else {
-                    1.0
-                }
-        } else {
-            nz.strength_at_1m * ret.relative_strength
-        };
         TofReading {
             d_m: Some(d),
-            strength: strength.round().clamp(1.0, 65535.0) as u16,
+            strength: nz.strength(d, &ret, one_ray),
             exact_m: exact,
             outlier,
         }

@@ -21,7 +21,8 @@ pub enum TofWire {
     Benewake {
         /// Millimetre output (the `5A 05 05 06` setting) instead of centimetres.
         mm: bool,
-        /// Signal strength reported for a good return.
+        /// Signal strength reported for a good return whose world gives none
+        /// (`MockWorld::tof_return`).
         strength: u16,
         /// The model's maximum range (m): beyond it the sensor reports its maximum.
         max_range_m: f64,
@@ -476,7 +477,8 @@ fn emit_reading(
     stats: &Arc<Mutex<TofMockStats>>,
 ) {
     let t = clock.now_s();
-    let truth = world.tof_range_m(cfg.sensor, t);
+    let ret = world.tof_return(cfg.sensor, t);
+    let truth = ret.map(|r| r.range_m);
     let dropout = rng.gen::<f64>() < cfg.dropout_prob;
     let outlier = rng.gen::<f64>() < cfg.outlier_prob;
     let corrupt = *corrupt_left > 0;
@@ -501,6 +503,9 @@ fn emit_reading(
                         d + noise.map(|n| n.sample(rng)).unwrap_or(0.0)
                     };
                     let d = d.clamp(0.0, max_range_m);
+                    // The world's strength for its return where it models one (a weak return
+                    // goes out as it is: the driver's floor judges it), else the configured one.
+                    let strength = ret.and_then(|r| r.strength).unwrap_or(strength);
                     (((d / unit).round() as u32).min(0xFFF0) as u16, strength)
                 }
             };

@@ -931,13 +931,26 @@ impl World {
     /// strength-weighted range over the scene (range_model docs), or the axis's exact range
     /// without a footprint; `None` = no return. What the PTY ToF mocks range.
     pub fn noiseless_range(&self, sensor: u8, t_s: f64) -> Option<f64> {
+        self.noiseless_return(sensor, t_s).map(|r| r.0)
+    }
+
+    /// [`World::noiseless_range`] and the strength the sensor reports with it (`TofNoise`'s
+    /// model: over the footprint's reflectance and distance, or the one ray's distance).
+    pub fn noiseless_return(&self, sensor: u8, t_s: f64) -> Option<(f64, u16)> {
         let m = self.rig().get((sensor as usize).checked_sub(1)?)?;
         let pose = self.truth(t_s);
-        if self.tof.noise().footprint_deg == 0.0 {
-            return m.exact_range(&pose);
+        let nz = self.tof.noise();
+        if nz.footprint_deg == 0.0 {
+            let d = m.exact_range(&pose)?;
+            let ret = crate::range_model::FootprintReturn {
+                range_m: d,
+                relative_strength: 1.0,
+                deck_share: 1.0,
+            };
+            return Some((d, nz.strength(d, &ret, true)));
         }
-        self.with_reflectance(&pose, |r| self.tof.footprint_return(m, &pose, r))
-            .map(|r| r.range_m)
+        let ret = self.with_reflectance(&pose, |r| self.tof.footprint_return(m, &pose, r))?;
+        Some((ret.range_m, nz.strength(ret.range_m, &ret, false)))
     }
 
     /// The pad floor with each disc centred where its beam touches the floor at `pose`

@@ -219,6 +219,49 @@ async fn weak_returns_are_readings_without_distance_and_still_time_out() {
     }
 }
 
+/// Ranges fixed per sensor, strength 6000 at 1 m falling as 1/d² (the realistic bench's model).
+struct InverseSquare([f64; 4]);
+
+impl crhf_hw_mocks::device_state::MockWorld for InverseSquare {
+    fn tof_range_m(&self, sensor: u8, _t_s: f64) -> Option<f64> {
+        self.0.get(sensor as usize - 1).copied()
+    }
+    fn tof_return(&self, sensor: u8, t_s: f64) -> Option<crhf_hw_mocks::device_state::TofReturn> {
+        let d = self.tof_range_m(sensor, t_s)?;
+        Some(crhf_hw_mocks::device_state::TofReturn {
+            range_m: d,
+            strength: Some((6000.0 / (d * d)).round() as u16),
+        })
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_wire_carries_the_worlds_strength_and_a_weak_return_is_no_distance() {
+    let world = Arc::new(InverseSquare([0.8, 2.5, 9.0, 1.0]));
+    let wc = MonotonicClock::new();
+    let mut got = vec![];
+    for k in 1..=3u8 {
+        let mock = TofMock::spawn(TofMockConfig::benewake(k), world.clone(), wc).unwrap();
+        let mut d = open(&mock, TofConfig::new(k, TofProtocol::Benewake)).await;
+        let r = read(&mut d).await;
+        got.push((r.status, r.strength, r.distance_m));
+    }
+    // 6000 / 0.8² = 9375 and 6000 / 2.5² = 960: valid, with the world's strength, not the
+    // configured 800; 6000 / 81 = 74, under the driver's floor of 100: weak, no distance.
+    assert_eq!(
+        got[0],
+        (RangeStatus::Valid, Some(9375), Some(0.8)),
+        "{got:?}"
+    );
+    assert_eq!(
+        got[1],
+        (RangeStatus::Valid, Some(960), Some(2.5)),
+        "{got:?}"
+    );
+    assert_eq!(got[2].0, RangeStatus::Weak, "{got:?}");
+    assert_eq!((got[2].1, got[2].2), (Some(74), None), "{got:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn startup_commands_set_rate_and_mm_output() {
     let world = SharedWorld::with_ranges([Some(1.534), None, None, None]);

@@ -242,11 +242,15 @@ impl SimBenchConfig {
         if let Some(r) = self.tof_rate_hz {
             pos("tof_rate_hz", r)?;
         }
-        if self.beam_tilt_deg.is_some_and(|t| t >= 20.0) {
-            return Err(("beam_tilt_deg".into(), "must be under 20°".into()));
+        // The simulator's own limits (crhf synth's flags).
+        if self.rig_offset_mm.is_some_and(|t| t > 50.0) {
+            return Err(("rig_offset_mm".into(), "must be at most 50 mm".into()));
         }
-        if self.footprint_deg.is_some_and(|t| t >= 20.0) {
-            return Err(("footprint_deg".into(), "must be under 20°".into()));
+        if self.beam_tilt_deg.is_some_and(|t| t > 15.0) {
+            return Err(("beam_tilt_deg".into(), "must be at most 15°".into()));
+        }
+        if self.footprint_deg.is_some_and(|t| t > 10.0) {
+            return Err(("footprint_deg".into(), "must be at most 10°".into()));
         }
         if let Some([w, h]) = self.size {
             if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {

@@ -2,7 +2,7 @@
 //! draws it, the ToF mocks range it — so frames, ranges and FK truth agree. No paper equations.
 
 use crhf_estimator::Pose;
-use crhf_hw_mocks::device_state::{PoseArray, PoseWorld};
+use crhf_hw_mocks::device_state::{PoseArray, PoseWorld, TofReturn};
 use crhf_hw_mocks::world::{DeckMotion, World};
 use crhf_platform::stewart::Pose6;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
@@ -115,17 +115,34 @@ fn jitter_unit(sensor: u8, t_s: f64) -> f64 {
 #[derive(Clone)]
 pub struct SimWorldRef(pub Arc<SimWorld>);
 
-impl PoseWorld for SimWorldRef {
-    fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64> {
-        let w = &self.0.world;
+impl SimWorldRef {
+    /// When a reading stamped (sent) at `t_s` was measured.
+    fn measured_at(&self, sensor: u8, t_s: f64) -> f64 {
         let (lat, jit) = self.0.tof_lag_s;
-        let measured = if lat > 0.0 {
+        if lat > 0.0 {
             t_s - lat - jit * jitter_unit(sensor, t_s)
         } else {
             t_s
-        };
-        // The footprint's return over the scene (the axis's exact range without one).
-        w.noiseless_range(sensor, measured)
+        }
+    }
+}
+
+impl PoseWorld for SimWorldRef {
+    fn tof_range_m(&self, sensor: u8, t_s: f64) -> Option<f64> {
+        self.tof_return(sensor, t_s).map(|r| r.range_m)
+    }
+
+    /// The footprint's return over the scene (the axis's exact range without one) and the
+    /// strength the world's ToF model gives it (falling with distance and dark cells).
+    fn tof_return(&self, sensor: u8, t_s: f64) -> Option<TofReturn> {
+        let (range_m, strength) = self
+            .0
+            .world
+            .noiseless_return(sensor, self.measured_at(sensor, t_s))?;
+        Some(TofReturn {
+            range_m,
+            strength: Some(strength),
+        })
     }
 
     fn platform_pose(&self, t_s: f64, _commanded: PoseArray, actual: PoseArray) {

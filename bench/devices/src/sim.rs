@@ -203,6 +203,10 @@ impl<W: PoseWorld> MockWorld for FkWorld<W> {
         self.world.tof_range_m(sensor, t_s)
     }
 
+    fn tof_return(&self, sensor: u8, t_s: f64) -> Option<crhf_hw_mocks::device_state::TofReturn> {
+        self.world.tof_return(sensor, t_s)
+    }
+
     fn platform_legs(&self, t_s: f64, commanded_m: [f64; 6], actual_m: [f64; 6]) {
         let mut last = self.last.lock().unwrap_or_else(|p| p.into_inner());
         let solve = |legs: &[f64; 6], guess: &Pose6| {

@@ -139,6 +139,11 @@ pub const REALISTIC_BEAM_TILT_DEG: f64 = 1.5;
 /// a range offset) gave 0.065 / 0.082 / 0.164°.
 pub const REALISTIC_CALIBRATION_STEPS: u32 = 8;
 
+/// The realistic bench's ToF strength: a white target filling the beam at 1 m reads 6000,
+/// falling as 1/d² and with the reflectance under the footprint (the lab floor's 0.16 reads 240 at
+/// 2 m; a strength under the driver's floor of 100 is no reading, as on a TFmini).
+pub const REALISTIC_TOF_STRENGTH: (f64, f64) = (6000.0, 2.0);
+
 /// The realistic bench's ToF latency and jitter (ms).
 pub const REALISTIC_TOF_LATENCY_MS: (f64, f64) = (20.0, 2.0);
 /// The realistic bench's exposure (ms, unless `--exposure-ms`): motion blur of the deck's own
@@ -415,6 +420,9 @@ impl SceneArgs {
             None => self.realistic().then_some(REALISTIC_FLOOR_M),
         };
         cfg.tof.background_reflectance = crhf_hw_mocks::world::reflectance(cfg.render.background);
+        if self.realistic() {
+            (cfg.tof.strength_at_1m, cfg.tof.strength_exponent) = REALISTIC_TOF_STRENGTH;
+        }
         let drift = flag_within(
             "--exposure-drift",
             self.or_bench(self.exposure_drift, REALISTIC_EXPOSURE_DRIFT),
@@ -1069,6 +1077,35 @@ mod tests {
             e.to_string().contains("field `--camera-stamp-lag-ms`"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_realistic_bench_s_tof_strength_falls_with_distance_the_ideal_one_s_does_not() {
+        use crhf_hw_mocks::world::{StaticDeck, TagConfig, World};
+        let strength = |scene: &SceneArgs, h: f64| {
+            let w = World::flight(
+                &scene.world_config().unwrap(),
+                &TagConfig::default(),
+                Box::new(StaticDeck::level(h)),
+            )
+            .unwrap();
+            (1..=4u8)
+                .map(|k| w.noiseless_return(k, 0.0).unwrap().1 as f64)
+                .collect::<Vec<_>>()
+        };
+        let (near, far) = (strength(&tiny(|_| {}), 1.2), strength(&tiny(|_| {}), 3.0));
+        // 1/d² for the brightest returns: (3 / 1.2)² = 6.25, give or take the cells under each
+        // footprint; one beam on dark cells at 1.2 m reads a third of the others.
+        let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+        assert!(
+            (4.0..9.0).contains(&(max(&near) / max(&far))),
+            "{near:?} {far:?}"
+        );
+        assert!(near.iter().any(|n| *n < 0.5 * max(&near)), "{near:?}");
+        assert!(max(&near) < REALISTIC_TOF_STRENGTH.0 / 1.44, "{near:?}");
+        assert!(far.iter().all(|f| *f > 100.0), "{far:?}");
+        let ideal = SceneArgs::default();
+        assert_eq!(strength(&ideal, 1.2), strength(&ideal, 3.0));
     }
 
     #[test]
