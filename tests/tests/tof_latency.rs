@@ -167,10 +167,10 @@ fn calibrate_tof_estimates_the_latency_of_a_stepped_rise_and_fits_the_tables_wit
     let dir = tempfile::tempdir().unwrap();
     let stepped = late_calibration(dir.path(), 6);
     let l = stepped.tof_latency.expect("a stepped rise has a best lag");
-    assert!((l.estimated_ms - 20.0).abs() <= 2.0, "{l:?}");
-    assert!(l.std_error_ms < 1.5, "{l:?}");
-    assert_eq!(l.applied_ms, l.estimated_ms);
-    assert!(l.speed_variation > 0.5, "{l:?}");
+    let (est, se) = (l.estimated_ms.unwrap(), l.std_error_ms.unwrap());
+    assert!((est - 20.0).abs() <= 2.0 && se < 1.5, "{l:?}");
+    assert_eq!((l.applied_ms, l.given), (est, false));
+    assert!(l.speed_variation.unwrap() > 0.5, "{l:?}");
     let (shift, tilt) = worst_beam(&stepped);
     assert!(shift < 0.3 && tilt < 0.02, "stepped: {shift} mm, {tilt}°");
 
@@ -179,7 +179,7 @@ fn calibrate_tof_estimates_the_latency_of_a_stepped_rise_and_fits_the_tables_wit
     let constant = late_calibration(dir.path(), 0);
     if let Some(l) = constant.tof_latency {
         assert_eq!(l.applied_ms, 0.0, "{l:?}");
-        assert!(l.speed_variation < 0.1, "{l:?}");
+        assert!(l.speed_variation.is_none_or(|v| v < 0.1), "{l:?}");
     }
     let (shift, tilt) = worst_beam(&constant);
     assert!(
@@ -187,15 +187,27 @@ fn calibrate_tof_estimates_the_latency_of_a_stepped_rise_and_fits_the_tables_wit
         "constant speed: {shift} mm, {tilt}°"
     );
 
+    // … which the latency a flight told (`--tof-latency-ms`) takes out again.
+    let given = crhf_calibration::calibrate_tof::calibrate(
+        &crhf_calibration::calibrate_tof::TofCalibArgs {
+            tof_latency_ms: Some(20.0),
+            ..crhf_calibration::calibrate_tof::TofCalibArgs::for_run(&dir.path().join("cal0"))
+        },
+    )
+    .unwrap();
+    let g = given.tof_latency.unwrap();
+    assert_eq!((g.applied_ms, g.given), (20.0, true));
+    let (shift, tilt) = worst_beam(&given);
+    assert!(shift < 0.3 && tilt < 0.02, "given: {shift} mm, {tilt}°");
+
     // The section survives calib.toml and is validated on load.
     let path = dir.path().join("calib.toml");
     stepped.save(&path).unwrap();
     let back = crhf_runs::calib::CalibFile::load(&path).unwrap();
     assert_eq!(back.tof_latency, stepped.tof_latency);
-    let text = std::fs::read_to_string(&path).unwrap().replace(
-        &format!("std_error_ms = {}", l.std_error_ms),
-        "std_error_ms = -1.0",
-    );
+    let text = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace(&format!("std_error_ms = {se}"), "std_error_ms = -1.0");
     std::fs::write(&path, text).unwrap();
     let err = crhf_runs::calib::CalibFile::load(&path)
         .unwrap_err()

@@ -29,6 +29,9 @@ pub struct TofCalibArgs {
     pub range_window_s: f64,
     /// Smallest pad blob accepted (pixels).
     pub min_area_px: u32,
+    /// The ToF latency to take off the stamps (ms), as a flight's `crhf replay` estimated it;
+    /// `None`: what the run itself tells (nothing at constant speed).
+    pub tof_latency_ms: Option<f64>,
 }
 
 impl TofCalibArgs {
@@ -41,6 +44,7 @@ impl TofCalibArgs {
             pads: None,
             range_window_s: 0.05,
             min_area_px: 30,
+            tof_latency_ms: None,
         }
     }
 }
@@ -79,6 +83,11 @@ pub struct TofCalibCli {
     /// Smallest pad blob accepted (pixels); live: `[calibrate_tof]`.
     #[arg(long, default_value_t = 30)]
     pub min_area_px: u32,
+    /// Take this ToF latency (ms) off the stamps before fitting the tables — what `crhf replay`
+    /// estimated on a flight of the same sensors — instead of what the run tells (a rise at
+    /// constant speed tells none). Offline only.
+    #[arg(long, conflicts_with = "live", allow_hyphen_values = true)]
+    pub tof_latency_ms: Option<f64>,
 }
 
 /// Optional per-pad overrides read from `--pads`.
@@ -316,11 +325,12 @@ pub fn estimate_latency(
         && e.lag_s.abs() >= crhf_runs::replay::LATENCY_DEAD_BAND_S
         && e.lag_s.abs() >= 3.0 * e.std_error_s;
     let section = TofLatencySection {
-        estimated_ms: e.lag_s * 1e3,
-        std_error_ms: e.std_error_s * 1e3,
+        estimated_ms: Some(e.lag_s * 1e3),
+        std_error_ms: Some(e.std_error_s * 1e3),
+        rms_px: Some(e.rms_px),
+        speed_variation: Some(e.speed_variation),
         applied_ms: if apply { e.lag_s * 1e3 } else { 0.0 },
-        rms_px: e.rms_px,
-        speed_variation: e.speed_variation,
+        given: false,
     };
     tracing::info!("{}", crhf_runs::calib::tof_latency_line(Some(&section)));
     Some(section)
@@ -391,7 +401,26 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
         pb.inc(1);
     }
     pb.finish_and_clear();
-    let latency = estimate_latency(&run, &cam, &pads_at);
+    let mut latency = estimate_latency(&run, &cam, &pads_at);
+    if let Some(ms) = args.tof_latency_ms {
+        if !(ms.is_finite() && ms.abs() <= 500.0) {
+            return Err(RunDirError::flag(
+                "--tof-latency-ms",
+                format!("--tof-latency-ms {ms}: need a finite latency within ± 500 ms"),
+            )
+            .into());
+        }
+        let l = latency.get_or_insert(TofLatencySection {
+            estimated_ms: None,
+            std_error_ms: None,
+            rms_px: None,
+            speed_variation: None,
+            applied_ms: 0.0,
+            given: true,
+        });
+        (l.applied_ms, l.given) = (ms, true);
+        tracing::info!("{}", crhf_runs::calib::tof_latency_line(Some(l)));
+    }
     let applied_s = latency.map_or(0.0, |l| l.applied_ms * 1e-3);
     // Each centroid paired with its sensor's range measured at the frame: read at the frame's
     // time plus the lag applied.
@@ -474,6 +503,7 @@ pub fn run(cli: TofCalibCli) -> anyhow::Result<()> {
         pads: cli.pads,
         range_window_s: cli.range_window_s,
         min_area_px: cli.min_area_px,
+        tof_latency_ms: cli.tof_latency_ms,
     };
     let c = calibrate(&args)?;
     let out = args

@@ -99,24 +99,30 @@ pub struct CalibFile {
 }
 
 /// `[tof_latency]` of calib.toml: how late the calibration run's ToF readings were stamped
-/// against its frames (`crhf_estimator::calib_lag`).
+/// against its frames (`crhf_estimator::calib_lag`), and what was taken off them.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TofLatencySection {
-    /// The search's best lag (ms): a reading stamped this long after a frame was measured at it.
-    pub estimated_ms: f64,
+    /// The search's best lag (ms): a reading stamped this long after a frame was measured at it;
+    /// absent when the run has no best lag.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimated_ms: Option<f64>,
     /// Its standard error (ms).
-    pub std_error_ms: f64,
-    /// Taken off every ToF stamp before the tables were fitted (ms); 0 when the run's motion
-    /// did not pin the lag (standard error over 3 ms) or it is not told from zero.
-    pub applied_ms: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub std_error_ms: Option<f64>,
     /// RMS residual of the pads' curves at the estimate (px).
-    #[serde(default)]
-    pub rms_px: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rms_px: Option<f64>,
     /// How much the run's speed changed (std / RMS of the ranges' rate): under
     /// `crhf_estimator::calib_lag::MIN_SPEED_VARIATION` a lag is not told from a range offset.
-    #[serde(default)]
-    pub speed_variation: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_variation: Option<f64>,
+    /// Taken off every ToF stamp before the tables were fitted (ms); 0 when the run's motion
+    /// did not pin the lag (standard error over 3 ms, speed too even) or it is not told from zero.
+    pub applied_ms: f64,
+    /// `applied_ms` was given (`crhf calibrate tof --tof-latency-ms`), not estimated.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub given: bool,
 }
 
 /// Rig sensors of a `[rig]` section.
@@ -229,18 +235,20 @@ impl CalibFile {
             }
         }
         if let Some(l) = &self.tof_latency {
-            for (f, v) in [
-                ("estimated_ms", l.estimated_ms),
-                ("std_error_ms", l.std_error_ms),
-                ("applied_ms", l.applied_ms),
-                ("rms_px", l.rms_px),
-                ("speed_variation", l.speed_variation),
+            for (f, v, signed) in [
+                ("estimated_ms", l.estimated_ms, true),
+                ("std_error_ms", l.std_error_ms, false),
+                ("applied_ms", Some(l.applied_ms), true),
+                ("rms_px", l.rms_px, false),
+                ("speed_variation", l.speed_variation, false),
             ] {
-                if !v.is_finite() || (v < 0.0 && f != "estimated_ms" && f != "applied_ms") {
-                    return Err(err(
-                        format!("tof_latency.{f}"),
-                        format!("{v}: needs a finite number (not negative for an error)"),
-                    ));
+                if let Some(v) = v {
+                    if !v.is_finite() || (v < 0.0 && !signed) {
+                        return Err(err(
+                            format!("tof_latency.{f}"),
+                            format!("{v}: needs a finite number (not negative for an error)"),
+                        ));
+                    }
                 }
             }
         }
@@ -410,18 +418,32 @@ pub fn print_summary(c: &CalibFile) {
 /// logged by `crhf calibrate tof`).
 pub fn tof_latency_line(latency: Option<&TofLatencySection>) -> String {
     use crhf_estimator::calib_lag::MIN_SPEED_VARIATION;
+    let none = "ToF latency: not estimated (no best lag within ± 100 ms: too few pad samples, or a rise at constant speed)";
     let Some(l) = latency else {
-        return "ToF latency: not estimated (no best lag within ± 100 ms: too few pad samples, or a rise at constant speed)".into();
+        return none.into();
     };
-    let best = format!("{:.1} ms (± {:.1} ms)", l.estimated_ms, l.std_error_ms);
+    let best = match (l.estimated_ms, l.std_error_ms) {
+        (Some(e), Some(s)) => Some(format!("{e:.1} ms (± {s:.1} ms)")),
+        _ => None,
+    };
+    if l.given {
+        return format!(
+            "ToF latency {:.1} ms as given, taken off the stamps before the tables were fitted (the run's own estimate: {})",
+            l.applied_ms,
+            best.unwrap_or_else(|| "none".into())
+        );
+    }
+    let Some(best) = best else {
+        return none.into();
+    };
+    let speed = l.speed_variation.unwrap_or(0.0);
     if l.applied_ms != 0.0 {
         format!("ToF latency estimated {best}, taken off the stamps before the tables were fitted")
-    } else if l.speed_variation < MIN_SPEED_VARIATION {
+    } else if speed < MIN_SPEED_VARIATION {
         format!(
-            "ToF latency not told by this run (best {best}): its speed hardly changes (variation {:.2} < {MIN_SPEED_VARIATION}), and at constant speed a lag is a range offset; stamps used as recorded — rise in steps to tell it",
-            l.speed_variation
+            "ToF latency not told by this run (best {best}): its speed hardly changes (variation {speed:.2} < {MIN_SPEED_VARIATION}), and at constant speed a lag is a range offset; stamps used as recorded — rise in steps, or give --tof-latency-ms from a flight's `crhf replay`"
         )
-    } else if l.std_error_ms > 3.0 {
+    } else if l.std_error_ms.unwrap_or(f64::INFINITY) > 3.0 {
         format!("ToF latency not told by this run (best {best}, over the 3 ms bar); stamps used as recorded")
     } else {
         format!("ToF latency estimated {best}: not told from zero, stamps used as recorded")

@@ -401,6 +401,7 @@ mod tests {
             pads: None,
             range_window_s: 0.05,
             min_area_px: 30,
+            tof_latency_ms: None,
         };
         let e = format!("{:#}", run_live(&cli).unwrap_err());
         assert!(e.contains("missing.toml") && e.contains("[rig]"), "{e}");
