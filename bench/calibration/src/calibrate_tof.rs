@@ -352,6 +352,15 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
         }
         .into());
     }
+    if let Some(ms) = args.tof_latency_ms {
+        if !(ms.is_finite() && ms.abs() <= 500.0) {
+            return Err(RunDirError::flag(
+                "--tof-latency-ms",
+                format!("--tof-latency-ms {ms}: need a finite latency within ± 500 ms"),
+            )
+            .into());
+        }
+    }
     let (cam, intrinsics_from) = camera_for_run(&run, args.camera.as_deref())?;
     let rig_sec = run.meta.rig.clone().context("run has no [rig]")?;
     let rig = rig_sensors(&rig_sec);
@@ -403,13 +412,6 @@ pub fn calibrate(args: &TofCalibArgs) -> anyhow::Result<CalibFile> {
     pb.finish_and_clear();
     let mut latency = estimate_latency(&run, &cam, &pads_at);
     if let Some(ms) = args.tof_latency_ms {
-        if !(ms.is_finite() && ms.abs() <= 500.0) {
-            return Err(RunDirError::flag(
-                "--tof-latency-ms",
-                format!("--tof-latency-ms {ms}: need a finite latency within ± 500 ms"),
-            )
-            .into());
-        }
         let l = latency.get_or_insert(TofLatencySection {
             estimated_ms: None,
             std_error_ms: None,
