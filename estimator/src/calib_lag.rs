@@ -436,6 +436,21 @@ mod tests {
     }
 
     #[test]
+    fn a_constant_speed_rise_between_holds_tells_the_lag_by_its_starts_and_stops() {
+        // Still for 0.5 s at each end: the abrupt start and stop are where the lag shows.
+        let held = |t: f64| 0.3 + 1.7 * ((t - 0.5) / 3.75).clamp(0.0, 1.0);
+        for (i, lag) in [0.0, 0.02].into_iter().enumerate() {
+            let e = calibration_lag(
+                &tracks(held, 4.75, lag, 20 + i as u64),
+                &LagOptions::default(),
+            )
+            .expect("a best lag");
+            assert!(e.told(&LagOptions::default()), "lag {lag}: {e:?}");
+            assert!((e.lag_s - lag).abs() < 0.001, "lag {lag}: {e:?}");
+        }
+    }
+
+    #[test]
     fn a_constant_speed_rise_cannot_tell_a_lag_from_a_range_offset() {
         let e = calibration_lag(
             &tracks(|t| 0.3 + 1.7 * t / 3.75, 3.75, 0.02, 7),
