@@ -14,7 +14,7 @@
 //! pause) tells the lag by the curve's shape.
 
 use crate::time_offset::{
-    best_of, jackknife, median, median_interval, smooth, without_outliers, LagOptions,
+    best_of, clean_readings, jackknife, lag_table, median, median_interval, smooth, LagOptions,
     JACKKNIFE_BLOCKS, TRIM_SIGMAS,
 };
 
@@ -208,8 +208,8 @@ fn best_lag(
 /// error (the caller holds it to `opts.max_std_error_s`); `None` when too few samples, or the
 /// best lag at the edge of the search.
 ///
-/// As [`crate::time_offset::lag_search`]: stray readings removed ([`without_outliers`], 5 mm
-/// floor), the readings smoothed at each frame's time + each lag of the grid, two passes (the
+/// As [`crate::time_offset::lag_search`]: stray readings removed
+/// ([`crate::time_offset::without_outliers`], 5 mm floor), the readings smoothed at each frame's time + each lag of the grid, two passes (the
 /// second weighing each sensor by the inverse of its residual variance at the first pass's lag
 /// and leaving out pad samples beyond [`TRIM_SIGMAS`] robust σ: a pad cut by the image edge),
 /// the best grid lag refined by a parabola, the standard error the larger of the curvature's and
@@ -221,12 +221,7 @@ pub fn calibration_lag(tracks: &[PadTrack], opts: &LagOptions) -> Option<CalibLa
     let k = (opts.max_lag_s / opts.step_s).round() as usize;
     let measured: Vec<Vec<(f64, f64)>> = tracks
         .iter()
-        .map(|tr| {
-            without_outliers(&tr.measured, 0.005)
-                .into_iter()
-                .filter(|p| p.0.is_finite() && p.1.is_finite())
-                .collect()
-        })
+        .map(|tr| clean_readings(&tr.measured))
         .collect();
     let mut ts: Vec<Track> = tracks
         .iter()
@@ -238,21 +233,10 @@ pub fn calibration_lag(tracks: &[PadTrack], opts: &LagOptions) -> Option<CalibLa
                 .copied()
                 .filter(|p| p.0.is_finite() && p.1.is_finite() && p.2.is_finite())
                 .collect();
-            let sigma_s = 2.0 * median_interval(measured).unwrap_or(0.01);
-            let rows: Vec<Option<Vec<f64>>> = pixels
-                .iter()
-                .map(|&(t, ..)| {
-                    (0..=2 * k)
-                        .map(|j| {
-                            let lag = (j as f64 - k as f64) * opts.step_s;
-                            smooth(measured, t + lag, sigma_s, opts.max_gap_s)
-                        })
-                        .collect()
-                })
-                .collect();
+            let (table, counted) = lag_table(pixels.iter().map(|p| p.0), measured, opts, k);
             Track {
-                counted: rows.iter().map(Option::is_some).collect(),
-                table: rows.into_iter().map(Option::unwrap_or_default).collect(),
+                counted,
+                table,
                 pixels,
                 weight: 1.0,
             }

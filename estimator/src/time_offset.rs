@@ -207,6 +207,42 @@ fn cost(chs: &[Chan], j: usize, keep: &dyn Fn(f64) -> bool) -> Option<(f64, usiz
     (wn > 0.0).then(|| (sum / wn, samples))
 }
 
+/// A sensor's readings without stray returns ([`without_outliers`], 5 mm floor) or non-finite
+/// values.
+pub(crate) fn clean_readings(measured: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    without_outliers(measured, 0.005)
+        .into_iter()
+        .filter(|p| p.0.is_finite() && p.1.is_finite())
+        .collect()
+}
+
+/// The readings smoothed ([`smooth`], σ two median reading intervals) at each of `times` plus
+/// each lag of the grid (`table[i][j]` at lag (j − k) steps), and whether row i is complete (a
+/// row with a gap anywhere is not counted and left empty).
+pub(crate) fn lag_table(
+    times: impl Iterator<Item = f64>,
+    measured: &[(f64, f64)],
+    opts: &LagOptions,
+    k: usize,
+) -> (Vec<Vec<f64>>, Vec<bool>) {
+    let sigma_s = 2.0 * median_interval(measured).unwrap_or(0.01);
+    let rows: Vec<Option<Vec<f64>>> = times
+        .map(|t| {
+            (0..=2 * k)
+                .map(|j| {
+                    let lag = (j as f64 - k as f64) * opts.step_s;
+                    smooth(measured, t + lag, sigma_s, opts.max_gap_s)
+                })
+                .collect()
+        })
+        .collect();
+    let counted = rows.iter().map(Option::is_some).collect();
+    (
+        rows.into_iter().map(Option::unwrap_or_default).collect(),
+        counted,
+    )
+}
+
 /// [`best_of`] the channels' cost curve (curvature in m²/s²) over the samples `keep` allows.
 fn best_lag(
     chs: &[Chan],
@@ -287,25 +323,11 @@ pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstim
                 .into_iter()
                 .filter(|p| p.0.is_finite() && p.1.is_finite())
                 .collect();
-            let measured: Vec<(f64, f64)> = without_outliers(&c.measured, 0.005)
-                .into_iter()
-                .filter(|p| p.0.is_finite() && p.1.is_finite())
-                .collect();
-            let sigma_s = 2.0 * median_interval(&measured).unwrap_or(0.01);
-            let rows: Vec<Option<Vec<f64>>> = reference
-                .iter()
-                .map(|&(t, _)| {
-                    (0..=2 * k)
-                        .map(|j| {
-                            let lag = (j as f64 - k as f64) * opts.step_s;
-                            smooth(&measured, t + lag, sigma_s, opts.max_gap_s)
-                        })
-                        .collect()
-                })
-                .collect();
+            let measured = clean_readings(&c.measured);
+            let (table, counted) = lag_table(reference.iter().map(|p| p.0), &measured, opts, k);
             Chan {
-                counted: rows.iter().map(Option::is_some).collect(),
-                table: rows.into_iter().map(Option::unwrap_or_default).collect(),
+                counted,
+                table,
                 reference,
                 weight: 1.0,
             }

@@ -289,9 +289,10 @@ pub fn estimate_latency(
 ) -> Option<TofLatencySection> {
     use crhf_estimator::calib_lag::{calibration_lag, PadTrack};
     use crhf_estimator::time_offset::LagOptions;
-    let mut tracks: Vec<PadTrack> = pads_at
+    let tracks: Vec<PadTrack> = pads_at
         .iter()
-        .map(|track| PadTrack {
+        .zip(run.readings_by_sensor(pads_at.len()))
+        .map(|(track, measured)| PadTrack {
             pixels: track
                 .iter()
                 .map(|(t, c)| {
@@ -299,22 +300,9 @@ pub fn estimate_latency(
                     (*t, p.x, p.y)
                 })
                 .collect(),
-            measured: Vec::new(),
+            measured,
         })
         .collect();
-    for r in &run.ranges {
-        if let (Some(tr), Some(d)) = (
-            (r.sensor as usize)
-                .checked_sub(1)
-                .and_then(|i| tracks.get_mut(i)),
-            r.d_m,
-        ) {
-            tr.measured.push((r.t_s, d));
-        }
-    }
-    for tr in &mut tracks {
-        tr.measured.sort_by(|a, b| a.0.total_cmp(&b.0));
-    }
     let opts = LagOptions::default();
     let Some(e) = calibration_lag(&tracks, &opts) else {
         tracing::info!("{}", crhf_runs::calib::tof_latency_line(None));

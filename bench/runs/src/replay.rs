@@ -186,18 +186,11 @@ pub fn estimate_tof_latency(
             }
         }
     }
-    for r in &run.ranges {
-        if let (Some(c), Some(d)) = (
-            (r.sensor as usize)
-                .checked_sub(1)
-                .and_then(|i| channels.get_mut(i)),
-            r.d_m,
-        ) {
-            c.measured.push((r.t_s, d));
-        }
-    }
-    for c in &mut channels {
-        c.measured.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for (c, m) in channels
+        .iter_mut()
+        .zip(run.readings_by_sensor(calib.rig.len()))
+    {
+        c.measured = m;
     }
     lag_search(&channels, &LagOptions::default())
 }

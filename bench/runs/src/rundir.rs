@@ -115,6 +115,26 @@ pub struct RunDir {
 }
 
 impl RunDir {
+    /// Each of `n` sensors' readings with a distance, `(t_s, d_m)` in time order (index 0 =
+    /// sensor 1; rows of other sensors left out).
+    pub fn readings_by_sensor(&self, n: usize) -> Vec<Vec<(f64, f64)>> {
+        let mut out = vec![Vec::new(); n];
+        for r in &self.ranges {
+            if let (Some(s), Some(d)) = (
+                (r.sensor as usize)
+                    .checked_sub(1)
+                    .and_then(|i| out.get_mut(i)),
+                r.d_m,
+            ) {
+                s.push((r.t_s, d));
+            }
+        }
+        for s in &mut out {
+            s.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+        out
+    }
+
     /// Read run.toml and the CSV files, validating every line.
     pub fn open(path: &Path) -> Result<Self, RunDirError> {
         if !path.is_dir() {
