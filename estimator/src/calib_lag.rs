@@ -14,8 +14,8 @@
 //! pause) tells the lag by the curve's shape.
 
 use crate::time_offset::{
-    best_of, clean_readings, jackknife, lag_table, median, median_interval, smooth, LagOptions,
-    JACKKNIFE_BLOCKS, TRIM_SIGMAS,
+    best_of, block_jackknife, clean_readings, lag_table, median, median_interval, smooth,
+    LagOptions, TRIM_SIGMAS,
 };
 
 /// One sensor's pad and readings in a ToF-calibration run.
@@ -284,21 +284,9 @@ pub fn calibration_lag(tracks: &[PadTrack], opts: &LagOptions) -> Option<CalibLa
     let (lag_s, curvature, c_best, samples) = best_lag(&ts, opts, k, &all)?;
     // Two residuals (u, v) per sample: σ² per residual is c/2 over 2n residuals.
     let curvature_se = (c_best.max(0.0) / (2.0 * samples as f64 * curvature)).sqrt();
-    let (t0, t1) = ts
-        .iter()
-        .flat_map(|t| t.pixels.iter().map(|p| p.0))
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| {
-            (a.min(t), b.max(t))
-        });
-    let span = (t1 - t0).max(1e-9);
-    let mut lags = Vec::with_capacity(JACKKNIFE_BLOCKS);
-    for blk in 0..JACKKNIFE_BLOCKS {
-        let lo = t0 + span * blk as f64 / JACKKNIFE_BLOCKS as f64;
-        let hi = t0 + span * (blk + 1) as f64 / JACKKNIFE_BLOCKS as f64;
-        let keep = move |t: f64| !(t >= lo && t <= hi);
-        lags.push(best_lag(&ts, opts, k, &keep)?.0);
-    }
-    let std_error_s = curvature_se.max(jackknife(&lags));
+    let times = ts.iter().flat_map(|t| t.pixels.iter().map(|p| p.0));
+    let jack = block_jackknife(times, |keep| Some(best_lag(&ts, opts, k, keep)?.0))?;
+    let std_error_s = curvature_se.max(jack);
     if !std_error_s.is_finite() {
         return None;
     }

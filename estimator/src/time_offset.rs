@@ -153,7 +153,7 @@ pub fn without_outliers(series: &[(f64, f64)], floor_m: f64) -> Vec<(f64, f64)> 
 }
 
 /// Blocks of the reference's time span left out one at a time for the jackknife error.
-pub(crate) const JACKKNIFE_BLOCKS: usize = 8;
+const JACKKNIFE_BLOCKS: usize = 8;
 
 /// Reference samples further than this many robust σ from their channel's median residual are
 /// left out after the first pass.
@@ -371,23 +371,9 @@ pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstim
     }
     let (lag_s, curvature, c_best, samples) = best_lag(&chs, opts, k, &all)?;
     let curvature_se = (c_best.max(0.0) / (samples as f64 * curvature)).sqrt();
-    // Block jackknife over time.
-    let (t0, t1) = chs
-        .iter()
-        .flat_map(|c| c.reference.iter().map(|q| q.0))
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| {
-            (a.min(t), b.max(t))
-        });
-    let span = (t1 - t0).max(1e-9);
-    let mut lags = Vec::with_capacity(JACKKNIFE_BLOCKS);
-    for b in 0..JACKKNIFE_BLOCKS {
-        let lo = t0 + span * b as f64 / JACKKNIFE_BLOCKS as f64;
-        let hi = t0 + span * (b + 1) as f64 / JACKKNIFE_BLOCKS as f64;
-        let keep = move |t: f64| !(t >= lo && t <= hi);
-        // A block whose absence leaves nothing to tell the lag: the run cannot vouch for it.
-        lags.push(best_lag(&chs, opts, k, &keep)?.0);
-    }
-    let std_error_s = curvature_se.max(jackknife(&lags));
+    let times = chs.iter().flat_map(|c| c.reference.iter().map(|q| q.0));
+    let jack = block_jackknife(times, |keep| Some(best_lag(&chs, opts, k, keep)?.0))?;
+    let std_error_s = curvature_se.max(jack);
     if !std_error_s.is_finite() {
         return None;
     }
@@ -399,11 +385,27 @@ pub fn lag_search(channels: &[LagChannel], opts: &LagOptions) -> Option<LagEstim
     })
 }
 
-/// The jackknife standard error of estimates each made with one block left out.
-pub(crate) fn jackknife(lags: &[f64]) -> f64 {
+/// The block jackknife standard error of a lag over the span of `times`: the span in
+/// [`JACKKNIFE_BLOCKS`] blocks, `best(keep)` the lag with the samples `keep` allows (one block
+/// left out). `None` when a block's absence leaves nothing to tell the lag: the run cannot vouch
+/// for it.
+pub(crate) fn block_jackknife(
+    times: impl Iterator<Item = f64>,
+    best: impl Fn(&dyn Fn(f64) -> bool) -> Option<f64>,
+) -> Option<f64> {
+    let (t0, t1) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| {
+        (a.min(t), b.max(t))
+    });
+    let span = (t1 - t0).max(1e-9);
+    let mut lags = Vec::with_capacity(JACKKNIFE_BLOCKS);
+    for b in 0..JACKKNIFE_BLOCKS {
+        let lo = t0 + span * b as f64 / JACKKNIFE_BLOCKS as f64;
+        let hi = t0 + span * (b + 1) as f64 / JACKKNIFE_BLOCKS as f64;
+        lags.push(best(&move |t: f64| !(t >= lo && t <= hi))?);
+    }
     let n = lags.len() as f64;
     let mean = lags.iter().sum::<f64>() / n;
-    ((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt()
+    Some(((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt())
 }
 
 /// The range a beam from `position` along `direction` (camera frame) reads on the plane z = 0 of
