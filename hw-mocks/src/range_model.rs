@@ -143,21 +143,26 @@ impl Default for TofNoise {
 }
 
 impl TofNoise {
-    /// The strength a reading of `d_m` reports: one ray, the strength of the distance read (an
-    /// outlier's too); a footprint, its return's (`ret`).
-    pub fn strength(&self, d_m: f64, ret: &FootprintReturn, one_ray: bool) -> u16 {
-        let s = if one_ray {
-            self.strength_at_1m
-                * if d_m > 0.0 {
-                    d_m.powf(-self.strength_exponent)
-                } else {
-                    1.0
-                }
+    /// The strength one ray reports for a reading of `d_m` (an outlier's too): falling as
+    /// d^−exponent.
+    pub fn ray_strength(&self, d_m: f64) -> u16 {
+        let fall = if d_m > 0.0 {
+            d_m.powf(-self.strength_exponent)
         } else {
-            self.strength_at_1m * ret.relative_strength
+            1.0
         };
-        s.round().clamp(1.0, 65535.0) as u16
+        clamp_strength(self.strength_at_1m * fall)
     }
+
+    /// The strength a footprint reports for its return `ret`.
+    pub fn footprint_strength(&self, ret: &FootprintReturn) -> u16 {
+        clamp_strength(self.strength_at_1m * ret.relative_strength)
+    }
+}
+
+/// A strength as the sensor's 16-bit field carries it, at least 1.
+fn clamp_strength(s: f64) -> u16 {
+    s.round().clamp(1.0, 65535.0) as u16
 }
 
 /// Rings of the footprint's ray set.
@@ -497,7 +502,11 @@ impl TofSim {
         let d = d.max(0.0);
         TofReading {
             d_m: Some(d),
-            strength: nz.strength(d, &ret, one_ray),
+            strength: if one_ray {
+                nz.ray_strength(d)
+            } else {
+                nz.footprint_strength(&ret)
+            },
             exact_m: exact,
             outlier,
         }

@@ -942,15 +942,10 @@ impl World {
         let nz = self.tof.noise();
         if nz.footprint_deg == 0.0 {
             let d = m.exact_range(&pose)?;
-            let ret = crate::range_model::FootprintReturn {
-                range_m: d,
-                relative_strength: 1.0,
-                deck_share: 1.0,
-            };
-            return Some((d, nz.strength(d, &ret, true)));
+            return Some((d, nz.ray_strength(d)));
         }
         let ret = self.with_reflectance(&pose, |r| self.tof.footprint_return(m, &pose, r))?;
-        Some((ret.range_m, nz.strength(ret.range_m, &ret, false)))
+        Some((ret.range_m, nz.footprint_strength(&ret)))
     }
 
     /// The pad floor with each disc centred where its beam touches the floor at `pose`

@@ -96,11 +96,7 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
     let calib_path = cal_dir.join("calib.toml");
     // Stepped on the realistic bench, so the calibration tells its ToF latency.
     let rise = RisingCamera {
-        steps: if args.bench.scene.realistic() {
-            crhf_runs::synth::REALISTIC_CALIBRATION_STEPS
-        } else {
-            0
-        },
+        steps: args.bench.scene.calibration_steps(),
         ..RisingCamera::default()
     };
     if args.live_cal.calibrate_live {

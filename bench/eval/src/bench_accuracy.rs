@@ -569,12 +569,7 @@ pub fn shared_calibration_on(
             start_m: 0.3,
             end_m: 3.5,
             duration_s: 4.0,
-            // The ideal bench stamps ranges when measured and keeps its constant-speed rise.
-            steps: if scene.realistic() {
-                crhf_runs::synth::REALISTIC_CALIBRATION_STEPS
-            } else {
-                0
-            },
+            steps: scene.calibration_steps(),
         },
     )?;
     let args = crhf_calibration::calibrate_tof::TofCalibArgs {

@@ -316,6 +316,17 @@ impl SceneArgs {
         given.unwrap_or(if self.realistic() { realistic } else { 0.0 })
     }
 
+    /// Moves of this bench's ToF-calibration rise (`RisingCamera::steps`):
+    /// [`REALISTIC_CALIBRATION_STEPS`] on the realistic bench; the ideal one stamps ranges when
+    /// measured and keeps its constant-speed rise (0).
+    pub fn calibration_steps(&self) -> u32 {
+        if self.realistic() {
+            REALISTIC_CALIBRATION_STEPS
+        } else {
+            0
+        }
+    }
+
     /// The ToF footprint's full angle (degrees): `--footprint-deg`, else the bench's.
     pub fn footprint_deg(&self) -> f64 {
         self.or_bench(self.footprint_deg, REALISTIC_FOOTPRINT_DEG)
