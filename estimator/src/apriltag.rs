@@ -268,6 +268,9 @@ pub struct TagDetection {
     /// The reflectance under each rig sensor's beam footprint in this frame, where the finder
     /// was told the rig (crate::footprint; `None` otherwise).
     pub footprint: Option<std::sync::Arc<FootprintSamples>>,
+    /// Where the tag was not itself seen but placed from its pad's other tags
+    /// (crate::pad::main_detection): those tags as detected. `None` for a tag seen itself.
+    pub pad: Option<std::sync::Arc<Vec<crate::pad::PadSource>>>,
 }
 
 /// Per rig sensor, the reflectance under each ray of its footprint cone
@@ -504,6 +507,7 @@ impl Detector {
                 center: Point2::new(d.c[0] + ox, d.c[1] + oy),
                 homography: shift * h,
                 footprint: None,
+                pad: None,
             });
         }
         sys::apriltag_detections_destroy(zs);
@@ -716,6 +720,7 @@ mod tests {
             center: cam.project(&Vector3::new(0.0, 0.0, 1.0)).unwrap(),
             homography: homography_from_corners(&corners).unwrap(),
             footprint: None,
+            pad: None,
         };
         let good = atda_pose(&det, &cam, 0.2).expect("a clean view has a pose");
         assert!((good.pose.translation.vector.z - 1.0).abs() < 1e-3);

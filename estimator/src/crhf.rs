@@ -458,6 +458,31 @@ pub fn solve_frame(
     tag_size_m: f64,
     opts: &CrhfOptions,
 ) -> CrhfSolution {
+    solve_frame_on_pad(cam, rig, tables, ranges, corners, tag_size_m, None, opts)
+}
+
+/// [`solve_frame`] for a main tag placed from its pad's other tags (`pad`: those tags as
+/// detected, crate::pad): every source corner is back-projected on the plane and Kabsch
+/// (eq. 54–62) fits the pad's layout to all of them — the ToF plane fixes depth and tilt, so a
+/// small tag's weak tilt is not carried over the lever to the main tag — and the normal
+/// cross-check takes the largest source tag. Without `pad`, exactly [`solve_frame`].
+#[allow(clippy::too_many_arguments)]
+pub fn solve_frame_on_pad(
+    cam: &CameraModel,
+    rig: &[RigSensor],
+    tables: &[Option<TofTable>],
+    ranges: &[Option<f64>],
+    corners: Option<&[Point2<f64>; 4]>,
+    tag_size_m: f64,
+    pad: Option<&[crate::pad::PadSource]>,
+    opts: &CrhfOptions,
+) -> CrhfSolution {
+    let pad = pad.filter(|p| !p.is_empty());
+    // The tag whose corners cross-check the plane: the largest seen.
+    let (check_corners, check_size) = match pad.and_then(crate::pad::largest) {
+        Some((t, c)) => (Some(c), t.size_m),
+        None => (corners, tag_size_m),
+    };
     let plane = deck_plane(rig, ranges, opts.plane_outlier_m, &opts.plane_noise());
     let tof_k = tof_intrinsics(rig, ranges, tables, Some(cam));
     let (plane, used) = match plane {
@@ -469,9 +494,9 @@ pub fn solve_frame(
         .filter(|(i, _)| used.contains(i))
         .map(|(_, p)| p)
         .collect();
-    let check = match (&plane, corners) {
+    let check = match (&plane, check_corners) {
         (Some(pf), Some(c)) if opts.tag_normal_check => {
-            normal_check(cam, &pf.plane, &tp, c, tag_size_m, opts)
+            normal_check(cam, &pf.plane, &tp, c, check_size, opts)
         }
         _ => None,
     };
@@ -490,9 +515,18 @@ pub fn solve_frame(
                 (IntrinsicsSource::Tof, None) => None,
                 (IntrinsicsSource::Calibrated, _) => Some(*cam),
             };
-            bp_cam
-                .and_then(|bc| backproject_corners(&bc, &pf.plane, c))
-                .and_then(|pts| kabsch(&tag_square(tag_size_m), &pts))
+            bp_cam.and_then(|bc| match pad {
+                Some(src) => {
+                    let pts: Option<Vec<Vector3<f64>>> = src
+                        .iter()
+                        .flat_map(|(_, c)| c.iter())
+                        .map(|p| pf.plane.intersect_ray(&bc.pixel_ray(*p)))
+                        .collect();
+                    kabsch(&crate::pad::model_points(src), &pts?)
+                }
+                None => backproject_corners(&bc, &pf.plane, c)
+                    .and_then(|pts| kabsch(&tag_square(tag_size_m), &pts)),
+            })
         }
         _ => None,
     };

@@ -3,7 +3,7 @@
 
 use crate::apriltag::{atda_pose, Detector, DetectorOptions, TagDetection, TagError};
 use crate::camera::CameraModel;
-use crate::crhf::{solve_frame, CrhfOptions, RigSensor, TofIntrinsics};
+use crate::crhf::{CrhfOptions, RigSensor, TofIntrinsics};
 use crate::fusion::{FusedMode, Fusion, FusionOptions, Geometry};
 use crate::image::Image;
 use crate::kalman::{CornerSource, CornerTracker, CornerTrackerOptions};
@@ -21,6 +21,10 @@ pub struct TagSpec {
     pub id: u32,
     /// Edge of the black border square (m).
     pub size_m: f64,
+    /// Other tags on the pad (`[[tag.extra]]`; crate::pad): found in its place when the main
+    /// tag is not. Empty for a pad with one tag.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extra: Vec<crate::pad::PadTag>,
 }
 
 /// Everything calibrated about the rig.
@@ -217,13 +221,17 @@ impl FrameEstimator {
         self.fusion.push_range(idx, t_s, d_m);
     }
 
-    /// Detect the tracked tag (best decision margin among detections with its id).
+    /// Detect the tracked tag: best decision margin among detections with its id, else placed
+    /// from the pad's other tags (crate::pad::main_detection).
     pub fn detect(&mut self, img: &Image) -> Option<TagDetection> {
-        self.detector
+        let ids = self.tag.ids();
+        let found = self
+            .detector
             .detect(img)
             .into_iter()
-            .filter(|d| d.id == self.tag.id)
-            .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
+            .filter(|d| ids.contains(&d.id))
+            .collect();
+        crate::pad::main_detection(found, &self.tag, &self.calib.camera)
     }
 
     /// Process a frame captured at `t_s` with the ranges aligned to it (one per rig sensor).
@@ -285,6 +293,13 @@ impl FrameEstimator {
         let corrected = less(raw_ranges, &bias);
         let ranges = &corrected[..];
         let tracked = self.tracker.step(t_s, det.as_ref().map(|d| &d.corners));
+        // A main tag placed from its pad's other tags: CRHF fits the pad to those tags' own
+        // corners (crate::crhf::solve_frame_on_pad); the sensor blame looks at the largest.
+        let pad = det.as_ref().and_then(|d| d.pad.clone());
+        let blame_tag = match pad.as_deref().and_then(|p| crate::pad::largest(p)) {
+            Some((t, c)) => Some((*c, t.size_m)),
+            None => tracked.as_ref().map(|(c, _)| (*c, self.tag.size_m)),
+        };
         // The tag cross-check's corner σ: as configured, else what the fused solve has learned
         // from its reprojection residuals (floored at 0.1 px).
         let mut crhf_opts = self.opts.crhf;
@@ -296,18 +311,10 @@ impl FrameEstimator {
         // A sensor the tag blames (a footprint across the deck's edge) is left out of the plane,
         // and its frame out of the learning: a sensor off the deck for most of a minute must not
         // teach the test that such residuals are noise (which would let it through).
-        let blamed = tracked
-            .as_ref()
+        let blamed = blame_tag
             .filter(|_| crhf_opts.tag_blame)
-            .and_then(|(c, _)| {
-                crate::crhf::tag_blamed_sensor(
-                    &cam,
-                    &self.calib.rig,
-                    ranges,
-                    c,
-                    self.tag.size_m,
-                    &crhf_opts,
-                )
+            .and_then(|(c, size)| {
+                crate::crhf::tag_blamed_sensor(&cam, &self.calib.rig, ranges, &c, size, &crhf_opts)
             });
         let mut kept: Vec<Option<f64>> = ranges.to_vec();
         if let Some(k) = blamed {
@@ -325,13 +332,14 @@ impl FrameEstimator {
                 crhf_opts.range_sigma_m = crhf_opts.range_sigma_m.max(s);
             }
         }
-        let sol = solve_frame(
+        let sol = crate::crhf::solve_frame_on_pad(
             &cam,
             &self.calib.rig,
             &self.calib.tables,
             &kept,
             tracked.as_ref().map(|(c, _)| c),
             self.tag.size_m,
+            pad.as_deref().map(|p| &p[..]),
             &crhf_opts,
         );
         let n_used = sol.sensors_used.len();
@@ -360,6 +368,14 @@ impl FrameEstimator {
                 mode: EstimateMode::NoTag,
             },
         };
+        // The fused method sees a placed main tag where CRHF's pad fit puts it (consistent with
+        // the ToF plane), not where the small tags' homography extrapolates it.
+        let placed = match (&det, &sol.pose) {
+            (Some(d), Some(p)) if d.pad.is_some() => {
+                crate::pad::project_main(d, p, &cam, &self.tag)
+            }
+            _ => None,
+        };
         let f = self.fusion.step(
             t_s,
             &Geometry {
@@ -367,7 +383,7 @@ impl FrameEstimator {
                 rig: &self.calib.rig,
                 tag_size_m: self.tag.size_m,
             },
-            det.as_ref(),
+            placed.as_ref().or(det.as_ref()),
             sol.pose.as_ref(),
             raw_ranges,
             &bias,
@@ -426,7 +442,7 @@ pub fn footprint_probe(
         rig: calib.rig.clone(),
         full_angle_rad: opts.tof_footprint_deg.to_radians(),
         rays: crate::footprint::rig_cones(&calib.rig, opts.tof_footprint_deg),
-        tag_size_m: tag.size_m,
+        tag: tag.clone(),
     })
 }
 
@@ -456,6 +472,7 @@ mod tests {
             family: "tag36h11".into(),
             id: 0,
             size_m: 0.2,
+            extra: Vec::new(),
         };
         assert_eq!(footprint_probe(&calib, &tag, &with(0.0)), None);
         let p = footprint_probe(&calib, &tag, &with(2.3)).unwrap();

@@ -491,6 +491,7 @@ mod tests {
                     center: cam.project(&p.translation.vector).unwrap(),
                     homography: homography_from_corners(&corners).unwrap(),
                     footprint: None,
+                    pad: None,
                 }
             });
             let e = f.step(t, &geo, det.as_ref(), None, &ranges, &[]);

@@ -20,6 +20,7 @@ pub mod kabsch;
 pub mod kalman;
 pub mod lens_corners;
 pub mod lm;
+pub mod pad;
 pub mod pchip;
 pub mod plane;
 pub mod pose;

@@ -177,8 +177,8 @@ pub struct FootprintProbe {
     pub full_angle_rad: f64,
     /// Each sensor's footprint cone (`crate::footprint::cone_rays`), cast for every frame.
     pub rays: Vec<Vec<nalgebra::Vector3<f64>>>,
-    /// The tag's edge (m).
-    pub tag_size_m: f64,
+    /// The pad's tags: each detection's plane comes from its own tag's size.
+    pub tag: crate::frame::TagSpec,
 }
 
 impl TagFinder {
@@ -346,6 +346,28 @@ impl TagFinder {
         found
     }
 
+    /// The main tag of `tag`'s pad in `img` captured at `t_s` (every pad id searched, as
+    /// [`Self::find`]): best decision margin, else placed from the pad's other tags through the
+    /// finder's lens (crate::pad::main_detection; without a lens, in pixels).
+    pub fn find_main(
+        &mut self,
+        img: &Image,
+        t_s: f64,
+        tag: &crate::frame::TagSpec,
+    ) -> Option<TagDetection> {
+        let found = self.find(img, t_s, &tag.ids());
+        let cam = self.lens.unwrap_or(crate::camera::CameraModel {
+            width: img.width,
+            height: img.height,
+            fx: 1.0,
+            fy: 1.0,
+            cx: 0.0,
+            cy: 0.0,
+            dist: [0.0; 5],
+        });
+        crate::pad::main_detection(found, tag, &cam)
+    }
+
     /// `found` with corners measured again through the lens (when the finder has one).
     fn through_lens(&self, img: &Image, found: Vec<TagDetection>) -> Vec<TagDetection> {
         let found: Vec<TagDetection> = match &self.lens {
@@ -359,20 +381,20 @@ impl TagFinder {
             Some(p) => found
                 .into_iter()
                 .map(|mut d| {
-                    d.footprint =
-                        crate::apriltag::atda_pose(&d, &p.camera, p.tag_size_m).map(|a| {
-                            std::sync::Arc::new(
-                                p.rig
-                                    .iter()
-                                    .zip(&p.rays)
-                                    .map(|(s, rays)| {
-                                        crate::footprint::sample_reflectance(
-                                            img, &p.camera, &a.pose, s, rays,
-                                        )
-                                    })
-                                    .collect(),
-                            )
-                        });
+                    let size = p.tag.size_of(d.id).unwrap_or(p.tag.size_m);
+                    d.footprint = crate::apriltag::atda_pose(&d, &p.camera, size).map(|a| {
+                        std::sync::Arc::new(
+                            p.rig
+                                .iter()
+                                .zip(&p.rays)
+                                .map(|(s, rays)| {
+                                    crate::footprint::sample_reflectance(
+                                        img, &p.camera, &a.pose, s, rays,
+                                    )
+                                })
+                                .collect(),
+                        )
+                    });
                     d
                 })
                 .collect(),

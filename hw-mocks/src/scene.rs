@@ -112,6 +112,81 @@ pub enum SceneError {
     /// A colour name is not one of the pad colours.
     #[error("unknown pad colour {0:?} (known: blue, green, yellow, red, white, black, gray)")]
     UnknownColour(String),
+    /// A pad tag's printed image leaves the board or overlaps another tag's.
+    #[error("tag id {id}'s image (incl. quiet zone) at ({x_m}, {y_m}) m {why}")]
+    PadTagPlace {
+        /// The pad tag's id.
+        id: u32,
+        /// Its centre's x on the board (m).
+        x_m: f64,
+        /// Its centre's y on the board (m).
+        y_m: f64,
+        /// What is wrong with the place.
+        why: String,
+    },
+}
+
+/// Another tag printed on a [`TagBoard`] (a pad tag: crhf_estimator::pad::PadTag), its code
+/// image centred at (`cx`, `cy`) of the board, the same orientation as the main tag.
+#[derive(Debug, Clone, PartialEq)]
+struct PrintedTag {
+    code: TagCodeImage,
+    cell_m: f64,
+    half_image_m: f64,
+    cx: f64,
+    cy: f64,
+}
+
+impl PrintedTag {
+    /// Whether board point (x, y) lies on its code image.
+    #[inline]
+    fn contains(&self, x: f64, y: f64) -> bool {
+        (x - self.cx).abs() < self.half_image_m && (y - self.cy).abs() < self.half_image_m
+    }
+
+    /// Cell (col, row) under board point (x, y), which must lie on the image.
+    #[inline]
+    fn cell(&self, x: f64, y: f64) -> (usize, usize) {
+        let i = |v: f64, c: f64| {
+            (((v - c + self.half_image_m) / self.cell_m) as usize).min(self.code.total_width - 1)
+        };
+        (i(x, self.cx), i(y, self.cy))
+    }
+
+    #[inline]
+    fn colour(&self, x: f64, y: f64, colours: &TagBoardColours) -> Colour {
+        let (c, r) = self.cell(x, y);
+        if self.code.cell(c, r) >= 128 {
+            colours.white
+        } else {
+            colours.black
+        }
+    }
+
+    /// What the box [x0, x1] × [y0, y1] sees of it: `None` when the box misses the image.
+    fn coverage(
+        &self,
+        x0: f64,
+        y0: f64,
+        x1: f64,
+        y1: f64,
+        colours: &TagBoardColours,
+    ) -> Option<Coverage> {
+        let h = self.half_image_m;
+        let (l, r, t, b) = (self.cx - h, self.cx + h, self.cy - h, self.cy + h);
+        if x1 <= l || x0 >= r || y1 <= t || y0 >= b {
+            return None;
+        }
+        if x0 <= l || x1 >= r || y0 <= t || y1 >= b {
+            return Some(Coverage::Mixed);
+        }
+        let (a, z) = (self.cell(x0, y0), self.cell(x1, y1));
+        Some(if a == z {
+            Coverage::Uniform(Some(self.colour(x0, y0, colours)))
+        } else {
+            Coverage::Mixed
+        })
+    }
 }
 
 /// Colours of a [`TagBoard`].
@@ -152,6 +227,8 @@ pub struct TagBoard {
     colours: TagBoardColours,
     /// What lies around the board (`None`: nothing, the renderer's background).
     deck: Option<crate::clutter::ClutterTexture>,
+    /// The pad's other tags printed on the board.
+    extra: Vec<PrintedTag>,
 }
 
 impl TagBoard {
@@ -209,7 +286,63 @@ impl TagBoard {
             code,
             colours,
             deck: None,
+            extra: Vec::new(),
         })
+    }
+
+    /// The same board with the pad's other tags of `family` printed on it, each centred at
+    /// its (`x_m`, `y_m`): refused where an image (quiet zone included) leaves the board or
+    /// overlaps another tag's.
+    pub fn with_extra(
+        mut self,
+        family: &TagFamily,
+        extra: &[crhf_estimator::pad::PadTag],
+    ) -> Result<Self, SceneError> {
+        for e in extra {
+            positive("extra.size_m", e.size_m)?;
+            let code = family.code_image(e.id)?;
+            let cell_m = e.size_m / code.width_at_border as f64;
+            let half = cell_m * code.total_width as f64 / 2.0;
+            let place = |why: String| SceneError::PadTagPlace {
+                id: e.id,
+                x_m: e.x_m,
+                y_m: e.y_m,
+                why,
+            };
+            if !(e.x_m.is_finite() && e.y_m.is_finite()) {
+                return Err(place("is not a place".into()));
+            }
+            if e.x_m.abs() + half > self.half_board_m || e.y_m.abs() + half > self.half_board_m {
+                return Err(place(format!(
+                    "leaves the {} m board",
+                    2.0 * self.half_board_m
+                )));
+            }
+            let clash = |cx: f64, cy: f64, h: f64| {
+                (e.x_m - cx).abs() < half + h && (e.y_m - cy).abs() < half + h
+            };
+            if clash(0.0, 0.0, self.half_image_m) {
+                return Err(place("overlaps the main tag's".into()));
+            }
+            if let Some(o) = self
+                .extra
+                .iter()
+                .find(|o| clash(o.cx, o.cy, o.half_image_m))
+            {
+                return Err(place(format!(
+                    "overlaps the tag's at ({}, {}) m",
+                    o.cx, o.cy
+                )));
+            }
+            self.extra.push(PrintedTag {
+                code,
+                cell_m,
+                half_image_m: half,
+                cx: e.x_m,
+                cy: e.y_m,
+            });
+        }
+        Ok(self)
     }
 
     /// The same board lying on a cluttered deck (`None`: on nothing).
@@ -253,6 +386,9 @@ impl PlanarTexture for TagBoard {
         if x.abs() > self.half_board_m || y.abs() > self.half_board_m {
             return self.deck.as_ref().and_then(|d| d.colour(x, y));
         }
+        if let Some(e) = self.extra.iter().find(|e| e.contains(x, y)) {
+            return Some(e.colour(x, y, &self.colours));
+        }
         if x.abs() >= self.half_image_m || y.abs() >= self.half_image_m {
             return Some(self.colours.board);
         }
@@ -270,6 +406,13 @@ impl PlanarTexture for TagBoard {
         }
         if x0 < -hb || x1 > hb || y0 < -hb || y1 > hb {
             return Coverage::Mixed;
+        }
+        if let Some(c) = self
+            .extra
+            .iter()
+            .find_map(|e| e.coverage(x0, y0, x1, y1, &self.colours))
+        {
+            return c;
         }
         if x0 >= hi || x1 <= -hi || y0 >= hi || y1 <= -hi {
             return Coverage::Uniform(Some(self.colours.board));
@@ -516,6 +659,37 @@ fn positive(field: &'static str, value: f64) -> Result<(), SceneError> {
 mod tests {
     use super::*;
 
+    #[test]
+    fn a_pad_tag_off_the_board_or_over_another_is_refused() {
+        use crhf_estimator::pad::PadTag;
+        let fam = TagFamily::new("tag36h11").unwrap();
+        let b = || TagBoard::from_family_name("tag36h11", 3, 0.2, 0.6, Default::default()).unwrap();
+        let at = |id, x_m, y_m| PadTag {
+            id,
+            size_m: 0.08,
+            x_m,
+            y_m,
+        };
+        let why = |e: SceneError| match e {
+            SceneError::PadTagPlace { why, .. } => why,
+            e => panic!("{e}"),
+        };
+        // 0.25 + 0.05 (half the image incl. quiet zone) leaves the 0.3 m half-board.
+        assert!(why(b().with_extra(&fam, &[at(5, 0.26, 0.0)]).unwrap_err()).contains("leaves"));
+        assert!(why(b().with_extra(&fam, &[at(5, 0.15, 0.0)]).unwrap_err()).contains("main"));
+        let two = [at(5, 0.22, 0.0), at(6, 0.22, 0.09)];
+        assert!(why(b().with_extra(&fam, &two).unwrap_err()).contains("(0.22, 0)"));
+        let ok = b()
+            .with_extra(&fam, &[at(5, 0.22, 0.0), at(6, 0.22, 0.2)])
+            .unwrap();
+        // A point on tag 5's image is its colour, not the board's.
+        assert_ne!(ok.colour(0.22, 0.0), Some(TagBoardColours::default().board));
+        assert_eq!(
+            b().colour(0.22, 0.0),
+            Some(TagBoardColours::default().board)
+        );
+    }
+
     fn board() -> TagBoard {
         TagBoard::from_family_name("tag36h11", 3, 0.2, 0.6, TagBoardColours::default()).unwrap()
     }
@@ -601,6 +775,18 @@ mod tests {
             .unwrap();
         assert!(check_coverage(&on_deck, 3, 0.05) > 100);
         assert!(on_deck.colour(0.31, 0.0).is_some());
+        // A board carrying two more tags: their cells agree too.
+        let fam = TagFamily::new("tag36h11").unwrap();
+        let at = |id, x_m, y_m| crhf_estimator::pad::PadTag {
+            id,
+            size_m: 0.08,
+            x_m,
+            y_m,
+        };
+        let pad = board()
+            .with_extra(&fam, &[at(5, 0.22, 0.0), at(6, -0.05, 0.22)])
+            .unwrap();
+        check_coverage(&pad, 4, 0.05);
         let pads = PadFloor::new(
             crate::range_model::paper_rig()
                 .iter()

@@ -313,6 +313,7 @@ impl Default for TagConfig {
                 family: "tag36h11".into(),
                 id: 3,
                 size_m: 0.2,
+                extra: Vec::new(),
             },
             board_size_m: default_board_size_m(),
             colours: TagBoardColours::default(),
@@ -641,6 +642,11 @@ impl World {
             tag.spec.size_m,
             tag.board_size_m,
             tag.colours,
+        )?
+        .with_extra(
+            &crhf_estimator::apriltag::TagFamily::new(&tag.spec.family)
+                .map_err(SceneError::from)?,
+            &tag.spec.extra,
         )?
         .with_deck(tag.deck)?;
         Self::new(cfg, SceneTexture::Tag(board), motion)
@@ -1148,7 +1154,8 @@ mod tests {
             TagSpec {
                 family: "tag36h11".into(),
                 id: 5,
-                size_m: 0.1
+                size_m: 0.1,
+                extra: Vec::new(),
             }
         );
         assert_eq!((small.board_size_m, small.colours), (0.6, t.colours));

@@ -226,3 +226,53 @@ fn worlds_are_deterministic_in_their_seed() {
     // Consecutive frames differ (the deck moves and the noise is fresh).
     assert_ne!(seq[6].image, seq[7].image);
 }
+
+#[test]
+fn a_pads_other_tags_are_printed_where_its_layout_puts_them() {
+    use crhf_estimator::pad::PadTag;
+    let extra = [
+        PadTag {
+            id: 5,
+            size_m: 0.1,
+            x_m: 0.25,
+            y_m: -0.05,
+        },
+        PadTag {
+            id: 6,
+            size_m: 0.06,
+            x_m: -0.05,
+            y_m: 0.22,
+        },
+    ];
+    let family = crhf_estimator::apriltag::TagFamily::new("tag36h11").unwrap();
+    let b = TagBoard::from_family_name("tag36h11", 3, 0.2, 0.8, TagBoardColours::default())
+        .unwrap()
+        .with_extra(&family, &extra)
+        .unwrap();
+    let r = gray(CameraModel::paper_default());
+    let cam = *r.camera();
+    let mut det = Detector::new("tag36h11", &DetectorOptions::default()).unwrap();
+    let mut worst = 0.0f64;
+    for pose in poses_at(1.0, 6, 11) {
+        let found = det.detect(&r.render(&pose, &b, 0));
+        // The main tag is where it always was; each pad tag at its place, its own size.
+        let tags = std::iter::once((3, 0.2, 0.0, 0.0))
+            .chain(extra.iter().map(|e| (e.id, e.size_m, e.x_m, e.y_m)));
+        for (id, size, x, y) in tags {
+            let d = found
+                .iter()
+                .find(|d| d.id == id)
+                .unwrap_or_else(|| panic!("tag {id} not detected at {pose:?}"));
+            for (k, [u, v]) in crhf_estimator::apriltag::CORNER_TAG_UNITS
+                .iter()
+                .enumerate()
+            {
+                let p = pose * Point3::new(x + u * size / 2.0, y + v * size / 2.0, 0.0);
+                worst = worst.max((d.corners[k] - cam.project(&p.coords).unwrap()).norm());
+            }
+        }
+        assert_eq!(found.len(), 3, "only the pad's three tags: {found:?}");
+    }
+    println!("pad tags at 1 m: worst corner {worst:.3} px");
+    assert!(worst < 0.35, "worst corner {worst} px");
+}

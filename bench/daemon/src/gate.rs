@@ -578,6 +578,7 @@ mod tests {
             center: Point2::new(320.0, 220.0),
             homography: nalgebra::Matrix3::identity(),
             footprint: None,
+            pad: None,
         }
     }
 
@@ -843,6 +844,7 @@ mod tests {
                 center: c,
                 homography: crhf_estimator::apriltag::homography_from_corners(&corners).unwrap(),
                 footprint: None,
+                pad: None,
             }
         }
 
@@ -1003,6 +1005,7 @@ mod tests {
             family: "tag36h11".into(),
             id: 0,
             size_m: s.size_m,
+            extra: Vec::new(),
         };
         let run = |camera: CameraModel| {
             let calib = Calibration {

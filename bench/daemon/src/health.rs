@@ -158,15 +158,23 @@ pub(crate) enum JumpVerdict {
 pub(crate) struct CornerGate {
     track: Vec<(f64, [nalgebra::Point2<f64>; 4])>,
     refused: u32,
+    /// The tag id the track follows.
+    id: Option<u32>,
 }
 
 impl CornerGate {
     pub(crate) fn check(
         &mut self,
         t: f64,
+        id: u32,
         c: &[nalgebra::Point2<f64>; 4],
         tag_size_m: f64,
     ) -> JumpVerdict {
+        if self.id != Some(id) {
+            self.track.clear();
+            self.refused = 0;
+            self.id = Some(id);
+        }
         self.track
             .retain(|(ti, _)| t - ti <= JUMP_TRACK_S && *ti < t);
         let verdict = match self.track.as_slice() {
@@ -329,13 +337,13 @@ mod tests {
         let at = |k: u32| 256.0 + 200.0 * 0.05 * k as f64;
         for k in 0..5 {
             assert_eq!(
-                g.check(0.05 * k as f64, &square(at(k), 256.0, 50.0), 0.1),
+                g.check(0.05 * k as f64, 3, &square(at(k), 256.0, 50.0), 0.1),
                 JumpVerdict::Accepted,
                 "frame {k}"
             );
         }
         // Frame 5 torn: the previous exposure's tag shifted 32 px (1/16 of 512).
-        let v = g.check(0.25, &square(at(4) + 32.0, 256.0, 50.0), 0.1);
+        let v = g.check(0.25, 3, &square(at(4) + 32.0, 256.0, 50.0), 0.1);
         let JumpVerdict::Refused { off_px, gate_px } = v else {
             panic!("{v:?}")
         };
@@ -344,25 +352,37 @@ mod tests {
         assert!((gate_px - (3.0 + 0.5 * 3.0 * 1000.0 * 0.05 * 0.1)).abs() < 1e-9);
         // The next good frame is on the extrapolated track again.
         assert_eq!(
-            g.check(0.30, &square(at(6), 256.0, 50.0), 0.1),
+            g.check(0.30, 3, &square(at(6), 256.0, 50.0), 0.1),
             JumpVerdict::Accepted
         );
         // A real jump (a new track) is taken after three refusals.
         let far = |k: u32| square(at(6) + 200.0 + 10.0 * k as f64, 256.0, 50.0);
         assert!(matches!(
-            g.check(0.35, &far(0), 0.1),
+            g.check(0.35, 3, &far(0), 0.1),
             JumpVerdict::Refused { .. }
         ));
         assert!(matches!(
-            g.check(0.40, &far(1), 0.1),
+            g.check(0.40, 3, &far(1), 0.1),
             JumpVerdict::Refused { .. }
         ));
-        assert_eq!(g.check(0.45, &far(2), 0.1), JumpVerdict::Reanchored(3));
+        assert_eq!(g.check(0.45, 3, &far(2), 0.1), JumpVerdict::Reanchored(3));
         // After a gap longer than the track is kept, anything starts a new track.
         assert_eq!(
-            g.check(2.0, &square(10.0, 10.0, 50.0), 0.1),
+            g.check(2.0, 3, &square(10.0, 10.0, 50.0), 0.1),
             JumpVerdict::Accepted
         );
+        // Another tag of the pad (the main one placed from it) starts its own track at once.
+        let other = square(400.0, 400.0, 20.0);
+        assert_eq!(
+            g.check(2.05, 3, &square(10.0, 10.0, 50.0), 0.1),
+            JumpVerdict::Accepted
+        );
+        assert_eq!(g.check(2.10, 5, &other, 0.04), JumpVerdict::Accepted);
+        assert_eq!(g.check(2.15, 5, &other, 0.04), JumpVerdict::Accepted);
+        assert!(matches!(
+            g.check(2.20, 5, &square(450.0, 400.0, 20.0), 0.04),
+            JumpVerdict::Refused { .. }
+        ));
     }
 
     #[test]

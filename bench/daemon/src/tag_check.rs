@@ -24,18 +24,12 @@ pub const SIZE_TOLERANCE: f64 = 0.05;
 /// Size samples [`TagSize`] takes the median of.
 const SIZE_SAMPLES: usize = 15;
 
-/// The tracked tag among a frame's detections: the configured id with the best decision margin.
-pub fn tracked(all: Vec<TagDetection>, id: u32) -> Option<TagDetection> {
-    all.into_iter()
-        .filter(|d| d.id == id)
-        .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
-}
-
 /// Watches for tags in view that are not the configured one.
 #[derive(Debug, Clone)]
 pub struct WrongTag {
     family: String,
-    id: u32,
+    /// The pad's ids, the main tag's first.
+    ids: Vec<u32>,
     /// Since when only other ids have been seen.
     since_s: Option<f64>,
     /// When the warning was last given, and for which ids.
@@ -43,11 +37,11 @@ pub struct WrongTag {
 }
 
 impl WrongTag {
-    /// Watch for `family` tags other than `id`.
-    pub fn new(family: &str, id: u32) -> Self {
+    /// Watch for `family` tags other than the pad's `ids` (the main tag's first).
+    pub fn new(family: &str, ids: Vec<u32>) -> Self {
         WrongTag {
             family: family.to_string(),
-            id,
+            ids,
             since_s: None,
             warned: None,
         }
@@ -55,9 +49,10 @@ impl WrongTag {
 
     /// One frame's detections (every id) at capture time `t_s`: the warning to give, if any.
     pub fn observe(&mut self, t_s: f64, all: &[TagDetection]) -> Option<String> {
-        if all.is_empty() || all.iter().any(|d| d.id == self.id) {
+        let ours = all.iter().any(|d| self.ids.contains(&d.id));
+        if all.is_empty() || ours {
             self.since_s = None;
-            if all.iter().any(|d| d.id == self.id) {
+            if ours {
                 self.warned = None;
             }
             return None;
@@ -82,7 +77,7 @@ impl WrongTag {
             "seeing {} id {}, configured id {} ([tag] id): is the right tag on the deck?",
             self.family,
             list.join(", "),
-            self.id
+            self.ids.first().copied().unwrap_or_default()
         ))
     }
 }
@@ -131,9 +126,10 @@ impl TagSize {
 
     /// One estimated frame: the warning to give, if any. Uses frames with a detection and a
     /// ToF range; the plane's tilt is the CRHF pose's (the ToF plane's, eq. 36–39) when there
-    /// is one, else level.
+    /// is one, else level. A main tag placed from its pad's other tags (crhf_estimator::pad)
+    /// is not measured: its corners are where the layout says, not where the print is.
     pub fn observe(&mut self, e: &FrameEstimate) -> Option<String> {
-        let d = e.detection.as_ref()?;
+        let d = e.detection.as_ref().filter(|d| d.pad.is_none())?;
         let range = e.range_m.filter(|r| r.is_finite() && *r > 0.0)?;
         let n = e
             .crhf
@@ -182,12 +178,13 @@ mod tests {
             center: Point2::new(0.0, 0.0),
             homography: nalgebra::Matrix3::identity(),
             footprint: None,
+            pad: None,
         }
     }
 
     #[test]
     fn another_tag_in_view_is_named_within_a_second_and_not_repeated() {
-        let mut w = WrongTag::new("tag36h11", 0);
+        let mut w = WrongTag::new("tag36h11", vec![0]);
         let mut first = None;
         for k in 0..40 {
             let t = 10.0 + 0.05 * k as f64;
@@ -215,7 +212,7 @@ mod tests {
 
     #[test]
     fn the_configured_tag_or_an_empty_view_is_no_warning() {
-        let mut w = WrongTag::new("tag36h11", 0);
+        let mut w = WrongTag::new("tag36h11", vec![0]);
         for k in 0..40 {
             let t = 0.05 * k as f64;
             // The configured tag beside another: fine. Nothing seen at all: not this check's business.

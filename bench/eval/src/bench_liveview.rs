@@ -60,7 +60,7 @@ fn round(
             }));
             next += 1;
         }
-        let d = detect_tag(&mut det, img, tag.id);
+        let d = detect_tag(&mut det, img, tag, &calib.camera);
         let r = aligner.all_at(*t);
         let e = est.process_detection(*t, d, &r);
         let row = FrameRow {

@@ -80,7 +80,7 @@ fn full_round(
     let t0 = Instant::now();
     let found: Vec<_> = frames
         .iter()
-        .map(|(t, f)| find_tag(&mut det, f, *t, tag.id))
+        .map(|(t, f)| find_tag(&mut det, f, *t, tag))
         .collect();
     Ok((frames.len() as f64 / t0.elapsed().as_secs_f64(), found))
 }
@@ -100,7 +100,7 @@ fn roi_round(
     let found: Vec<_> = frames
         .iter()
         .map(|(t, f)| {
-            let d = find_tag(&mut det, f, *t, tag.id);
+            let d = find_tag(&mut det, f, *t, tag);
             full += det.last_search().full as usize;
             d
         })
@@ -145,7 +145,7 @@ fn pipeline_round(
         let det_thread = scope.spawn(move || -> anyhow::Result<()> {
             let mut det = TagFinder::new(&tag.family, &opts.detector)?;
             for f in frx0.iter() {
-                let d = find_tag(&mut det, &f.1, f.0, tag.id);
+                let d = find_tag(&mut det, &f.1, f.0, tag);
                 if dtx.send((f, d)).is_err() {
                     break;
                 }

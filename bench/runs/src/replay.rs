@@ -297,7 +297,6 @@ fn detect_in_order(
     mut sink: impl FnMut(usize, Option<TagDetection>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     let family = tag.family.clone();
-    let tag_id = tag.id;
     let roi = det_opts.mode == crhf_estimator::roi::DetectorMode::Roi;
     let threads = if roi { 1 } else { threads.clamp(1, 16) };
     let frames = &run.frames;
@@ -315,11 +314,9 @@ fn detect_in_order(
                     Err(_) => return,
                 };
                 for i in (w..frames.len()).step_by(threads) {
-                    let res = run.load_frame(&frames[i]).map(|img| {
-                        det.find(&img, frames[i].t_s, &[tag_id])
-                            .into_iter()
-                            .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
-                    });
+                    let res = run
+                        .load_frame(&frames[i])
+                        .map(|img| det.find_main(&img, frames[i].t_s, tag));
                     if tx.send((i, res)).is_err() {
                         return;
                     }

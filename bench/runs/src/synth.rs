@@ -113,6 +113,27 @@ pub struct SceneArgs {
     /// a user who read the docs); 0 shows what happens when they do not.
     #[arg(long, allow_hyphen_values = true)]
     pub camera_timestamp_offset_ms: Option<f64>,
+    /// Another tag on the pad (repeatable): `ID,SIZE_M,X_M,Y_M`, the main tag's family and
+    /// orientation, centred at (X, Y) of the main tag's frame; run.toml lists it under
+    /// `[[tag.extra]]` and the board grows to carry it (docs/run-directory.md).
+    #[arg(long = "extra-tag", value_parser = parse_pad_tag, allow_hyphen_values = true)]
+    pub extra_tag: Vec<crhf_estimator::pad::PadTag>,
+}
+
+/// Parse `ID,SIZE_M,X_M,Y_M` (e.g. `5,0.1,0.8,0`).
+pub fn parse_pad_tag(s: &str) -> Result<crhf_estimator::pad::PadTag, String> {
+    let f: Vec<&str> = s.split(',').map(str::trim).collect();
+    let bad = || format!("pad tag {s:?} is not ID,SIZE_M,X_M,Y_M (e.g. 5,0.1,0.8,0)");
+    let [id, size, x, y] = f[..] else {
+        return Err(bad());
+    };
+    let num = |v: &str| v.parse::<f64>().map_err(|_| bad());
+    Ok(crhf_estimator::pad::PadTag {
+        id: id.parse().map_err(|_| bad())?,
+        size_m: num(size)?,
+        x_m: num(x)?,
+        y_m: num(y)?,
+    })
 }
 
 /// The realistic bench's ToF beam: a TFmini's 2.3° full angle.
@@ -276,6 +297,7 @@ impl Default for SceneArgs {
             exposure_drift: None,
             camera_stamp_lag_ms: None,
             camera_timestamp_offset_ms: None,
+            extra_tag: Vec::new(),
         }
     }
 }
@@ -509,12 +531,21 @@ impl SceneArgs {
 }
 
 impl SceneArgs {
-    /// The flight tag (the default tag) on the deck `--deck` names.
+    /// The flight tag (the default tag, with `--extra-tag`'s pad tags) on the deck `--deck`
+    /// names; the board grows to carry every pad tag with a margin.
     pub fn tag_config(&self) -> TagConfig {
-        TagConfig {
+        let mut t = TagConfig {
             deck: (self.deck == "cluttered").then(crhf_hw_mocks::clutter::DeckClutter::default),
             ..TagConfig::default()
+        };
+        // tag36h11's image with its quiet zone is 10/8 of the border: 0.625 of the edge each
+        // side of the centre, and a margin of a tenth of the edge.
+        for e in &self.extra_tag {
+            let reach = e.x_m.abs().max(e.y_m.abs()) + 0.725 * e.size_m;
+            t.board_size_m = t.board_size_m.max(2.0 * reach);
         }
+        t.spec.extra = self.extra_tag.clone();
+        t
     }
 }
 
@@ -912,6 +943,8 @@ pub fn flight_timed(
     let timing = &scene.tof_timing(timing);
     let cfg = scene.world_config()?;
     let tag = scene.tag_config();
+    crate::rundir::validate_tag(Path::new("--extra-tag"), "tag", &tag.spec)
+        .map_err(|e| flag_error("--extra-tag", e.to_string()))?;
     let world = World::flight(&cfg, &tag, motion).context("building the flight scene")?;
     let colours: Vec<&str> = crhf_hw_mocks::range_model::PAPER_RIG_COLOURS.to_vec();
     let meta = meta_for(

@@ -9,34 +9,38 @@ use crate::health::{CornerGate, HealthKind, JumpVerdict};
 use crhf_clock::SharedClock;
 use crhf_devices::CapturedFrame;
 use crhf_estimator::apriltag::{Detector, DetectorOptions, TagDetection};
+use crhf_estimator::frame::TagSpec;
 use crhf_estimator::roi::TagFinder;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-/// The tracked tag in one image: best decision margin among detections with its id (as replay).
+/// The tracked tag in one image: best decision margin among detections with its id, else
+/// placed from the pad's other tags through `cam` (as replay).
 pub fn detect_tag(
     det: &mut Detector,
     img: &crhf_estimator::Image,
-    id: u32,
+    tag: &TagSpec,
+    cam: &crhf_estimator::CameraModel,
 ) -> Option<TagDetection> {
-    det.detect(img)
+    let ids = tag.ids();
+    let found = det
+        .detect(img)
         .into_iter()
-        .filter(|d| d.id == id)
-        .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
+        .filter(|d| ids.contains(&d.id))
+        .collect();
+    crhf_estimator::pad::main_detection(found, tag, cam)
 }
 
 /// The tracked tag found by `finder` in a frame captured at `t_s` (`[estimator.detector]
-/// mode`: the whole frame, or a window around the tracked corners): best decision margin.
+/// mode`: the whole frame, or a window around the tracked corners; every tag of the pad):
+/// `TagFinder::find_main`.
 pub fn find_tag(
     finder: &mut TagFinder,
     img: &crhf_estimator::Image,
     t_s: f64,
-    id: u32,
+    tag: &TagSpec,
 ) -> Option<TagDetection> {
-    finder
-        .find(img, t_s, &[id])
-        .into_iter()
-        .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
+    finder.find_main(img, t_s, tag)
 }
 
 /// One detected frame: number, frame, the tag's detection, the time detection took.
@@ -47,21 +51,20 @@ pub(super) type Detected = (u64, CapturedFrame, Option<TagDetection>, Duration);
 /// luma is taken from the frame here too, so the estimator never waits on a conversion.
 pub(super) fn run_detector(
     latest: &FrameSlot,
-    family: &str,
+    tag: &TagSpec,
     opts: &DetectorOptions,
-    tag_id: u32,
     lens: crhf_estimator::CameraModel,
     probe: Option<crhf_estimator::roi::FootprintProbe>,
     out: mpsc::SyncSender<Detected>,
 ) -> anyhow::Result<()> {
-    let mut finder = TagFinder::new(family, opts)?
+    let mut finder = TagFinder::new(&tag.family, opts)?
         .with_lens(lens)
         .with_footprint(probe);
-    let mut wrong_tag = crate::tag_check::WrongTag::new(family, tag_id);
+    let mut wrong_tag = crate::tag_check::WrongTag::new(&tag.family, tag.ids());
     while let Some((n, f)) = latest.take() {
         let t0 = Instant::now();
         // The capture time as frames.csv stores it: a replay predicts the same windows.
-        let d = find_tag(&mut finder, &f.image, super::q6(f.t_s), tag_id);
+        let d = find_tag(&mut finder, &f.image, super::q6(f.t_s), tag);
         let mut seen = finder.others().to_vec();
         seen.extend(d.clone());
         if let Some(w) = wrong_tag.observe(f.t_s, &seen) {
@@ -93,7 +96,18 @@ impl Screen {
         clock: &SharedClock,
     ) -> Option<TagDetection> {
         let d = det?;
-        match self.gate.check(t, &d.corners, tag_size_m) {
+        // A main tag placed from its pad's other tags is gated on the largest tag seen (its
+        // own corners, its own size); the gate starts a new track when the tag it follows
+        // changes.
+        let (id, corners, size) = match d
+            .pad
+            .as_deref()
+            .and_then(|p| crhf_estimator::pad::largest(p))
+        {
+            Some((t, c)) => (t.id, *c, t.size_m),
+            None => (d.id, d.corners, tag_size_m),
+        };
+        match self.gate.check(t, id, &corners, size) {
             JumpVerdict::Accepted => {
                 if self.dropping {
                     stats.health.push(

@@ -65,7 +65,7 @@ fn estimator_thread(
         opts,
         tof_latency,
     } = setup;
-    let (family, det_opts, tag_id) = (tag.family.clone(), opts.detector, tag.id);
+    let (pad, det_opts) = (tag.clone(), opts.detector);
     let tag_size_m = tag.size_m;
     let mut est = FrameEstimator::new(calib, tag, opts)?;
     let mut size_check = crate::tag_check::TagSize::new(est.calib.camera, tag_size_m);
@@ -85,7 +85,7 @@ fn estimator_thread(
         let detector = std::thread::Builder::new()
             .name("detector".into())
             .spawn_scoped(sc, move || {
-                run_detector(latest, &family, &det_opts, tag_id, lens, probe, dtx)
+                run_detector(latest, &pad, &det_opts, lens, probe, dtx)
             })?;
         let mut screen = Screen::default();
         for (n, f, det, det_time) in drx.iter() {

@@ -241,7 +241,8 @@ impl RigSection {
 }
 
 /// Check a `[tag]` table (`prefix` names it, e.g. `tag`): a family the AprilTag library has,
-/// an id inside that family and a finite, positive size of at most 10 m.
+/// an id inside that family and a finite, positive size of at most 10 m; its `[[tag.extra]]`
+/// pad tags (crhf_estimator::pad) with ids of the family, distinct, and not overlapping.
 pub fn validate_tag(file: &Path, prefix: &str, t: &TagSection) -> Result<(), RunDirError> {
     use crhf_estimator::apriltag::TagFamily;
     let err = |field: &str, msg: String| RunDirError {
@@ -274,6 +275,15 @@ pub fn validate_tag(file: &Path, prefix: &str, t: &TagSection) -> Result<(), Run
             "size_m",
             format!("{} m is not a tag edge (mm written as m?)", t.size_m),
         ));
+    }
+    t.check_extra().map_err(|(k, m)| err(&k, m))?;
+    for (k, e) in t.extra.iter().enumerate() {
+        if e.id >= family.ncodes() {
+            return Err(err(
+                &format!("extra[{}].id", k + 1),
+                format!("{} is outside {}", e.id, t.family),
+            ));
+        }
     }
     Ok(())
 }

@@ -256,6 +256,7 @@ mod tests {
                 family: "tag36h11".into(),
                 id: 3,
                 size_m: 0.2,
+                extra: Vec::new(),
             }),
             rig: Some(RigSection {
                 sensors: (0..4)
