@@ -47,7 +47,8 @@ pub struct RoiOptions {
     pub full_every: u32,
     /// Fixed margin around the predicted corners (px).
     pub margin_px: f64,
-    /// Margin as a fraction of the tag's edge in pixels.
+    /// Margin as a fraction of the tag's edge in pixels (0.15: past the tag's one-cell quiet
+    /// zone, 0.125 of its edge, with `margin_px` beyond it for the threshold tiles).
     pub margin_tag: f64,
     /// Margin per pixel the corners are predicted to move (× speed × time since seen).
     pub margin_motion: f64,
@@ -61,7 +62,7 @@ impl Default for RoiOptions {
             full_decimate: 2.0,
             full_every: 0,
             margin_px: 12.0,
-            margin_tag: 0.25,
+            margin_tag: 0.15,
             margin_motion: 1.5,
             max_age_s: 0.5,
         }

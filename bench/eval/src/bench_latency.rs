@@ -113,8 +113,12 @@ pub fn measure(a: &LatencyArgs, out: &Path) -> anyhow::Result<[Flight; 2]> {
         std::fs::remove_dir_all(&cal_dir)?;
     }
     eprintln!("latency [1/3]: ToF calibration (synthetic rise over the four pads)");
-    let calib_path =
-        crhf_calibration::calibrate_tof::synthetic(&cal_dir, &sim.scene, RisingCamera::default())?;
+    // Stepped on the realistic bench, as `crhf sim` calibrates, so the tables carry no lag.
+    let rise = RisingCamera {
+        steps: sim.scene.calibration_steps(),
+        ..RisingCamera::default()
+    };
+    let calib_path = crhf_calibration::calibrate_tof::synthetic(&cal_dir, &sim.scene, rise)?;
     eprintln!(
         "latency [2/3]: {} s at {} Hz in real time, look-ahead alignment",
         a.duration, a.rate

@@ -312,8 +312,10 @@ fn soak_in(args: &SoakArgs, kind: AutopilotKind, out: &Path) -> anyhow::Result<S
         }
     }
     eprintln!("soak [1/3]: ToF calibration through the mocked bench ({LIVE_RISE_S} s rise)");
+    // Stepped on the realistic bench, as `crhf sim` calibrates, so the tables carry no lag.
     let rise = RisingCamera {
         duration_s: LIVE_RISE_S,
+        steps: sim.scene.calibration_steps(),
         ..RisingCamera::default()
     };
     crhf_daemon::runtime()?.block_on(record_tof_calibration_live(&sim, &cal_dir, rise))?;
