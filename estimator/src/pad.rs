@@ -4,12 +4,12 @@
 //! on the final approach, under the drone's shadow or a leg — any other pad tag in view gives its
 //! corners: every detected pad tag's corners fix the pad plane's homography, through which the
 //! main tag's corners are placed where they would be seen. Downstream (tracker, CRHF, ATDA, fused)
-//! nothing changes. No paper equations (a plane's homography, Hartley & Zisserman §4.1).
+//! nothing changes. No paper equations (a plane's homography by the normalised DLT, crate::ippe).
 
 use crate::apriltag::{homography_from_corners, TagDetection, CORNER_TAG_UNITS};
 use crate::camera::CameraModel;
 use crate::frame::TagSpec;
-use nalgebra::{DMatrix, Matrix3, Point2, Vector2, Vector3};
+use nalgebra::{Point2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// One of a pad's tags as detected: its place on the pad and its corners (pixels, detector
@@ -141,20 +141,23 @@ pub fn main_detection(
 /// The main tag's corners placed through the pad-plane homography of `others` (each a pad
 /// tag of `tag`, one detection per id).
 fn placed_main(others: &[TagDetection], tag: &TagSpec, cam: &CameraModel) -> Option<TagDetection> {
-    let mut plane: Vec<[f64; 2]> = Vec::new();
+    let mut plane: Vec<Vector2<f64>> = Vec::new();
     let mut image: Vec<Vector2<f64>> = Vec::new();
     for d in others {
         let p = tag.pad_tag(d.id)?;
-        for (k, xy) in p.corners_m().iter().enumerate() {
-            plane.push(*xy);
+        for (k, [x, y]) in p.corners_m().into_iter().enumerate() {
+            plane.push(Vector2::new(x, y));
             image.push(cam.undistort_to_normalized(d.corners[k]));
         }
     }
-    let h = plane_homography(&plane, &image)?;
+    // The normalised DLT over every corner. It scales w to 1 at the pad's origin (the main
+    // tag's centre), which needs that point off the camera's horizon plane only, not in the
+    // image; one behind the camera fails the sign checks below.
+    let h = crate::ippe::homography(&plane, &image)?;
     // Every observed corner in front of the camera fixes the sign of w for the plane.
-    let w = |xy: [f64; 2]| (h * Vector3::new(xy[0], xy[1], 1.0)).z;
-    let sign = w(plane[0]).signum();
-    if plane.iter().any(|xy| w(*xy) * sign <= 0.0) {
+    let w = |xy: &Vector2<f64>| (h * Vector3::new(xy.x, xy.y, 1.0)).z;
+    let sign = w(&plane[0]).signum();
+    if plane.iter().any(|xy| w(xy) * sign <= 0.0) {
         return None;
     }
     let place = |xy: [f64; 2]| -> Option<Point2<f64>> {
@@ -234,66 +237,6 @@ pub fn model_points(sources: &[PadSource]) -> Vec<Vector3<f64>> {
         .iter()
         .flat_map(|(t, _)| t.corners_m().map(|[x, y]| Vector3::new(x, y, 0.0)))
         .collect()
-}
-
-/// Homography from pad-plane points (m) to normalised image points, by the normalised DLT
-/// (Hartley & Zisserman Alg. 4.2) over every correspondence; `None` below four points or when
-/// degenerate.
-fn plane_homography(plane: &[[f64; 2]], image: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
-    let n = plane.len();
-    if n < 4 || image.len() != n {
-        return None;
-    }
-    let pts_a: Vec<Vector2<f64>> = plane.iter().map(|p| Vector2::new(p[0], p[1])).collect();
-    let ta = normaliser(&pts_a)?;
-    let tb = normaliser(image)?;
-    let mut a = DMatrix::<f64>::zeros(2 * n, 9);
-    for k in 0..n {
-        let p = ta * Vector3::new(pts_a[k].x, pts_a[k].y, 1.0);
-        let q = tb * Vector3::new(image[k].x, image[k].y, 1.0);
-        let (x, y) = (p.x / p.z, p.y / p.z);
-        let (u, v) = (q.x / q.z, q.y / q.z);
-        let r1 = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, -u];
-        let r2 = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, -v];
-        for c in 0..9 {
-            a[(2 * k, c)] = r1[c];
-            a[(2 * k + 1, c)] = r2[c];
-        }
-    }
-    let ata = a.transpose() * &a;
-    let eig = nalgebra::SymmetricEigen::new(ata);
-    let (imin, _) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))?;
-    let h = eig.eigenvectors.column(imin);
-    let hn = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
-    let m = tb.try_inverse()? * hn * ta;
-    let scale = m.norm();
-    (scale > 0.0 && scale.is_finite()).then(|| m / scale)
-}
-
-/// The similarity taking `pts` to zero mean and mean distance √2 (Hartley's normalisation).
-fn normaliser(pts: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
-    let n = pts.len() as f64;
-    let c = pts.iter().sum::<Vector2<f64>>() / n;
-    let d = pts.iter().map(|p| (p - c).norm()).sum::<f64>() / n;
-    if !(d > 0.0 && d.is_finite()) {
-        return None;
-    }
-    let s = std::f64::consts::SQRT_2 / d;
-    Some(Matrix3::new(
-        s,
-        0.0,
-        -s * c.x,
-        0.0,
-        s,
-        -s * c.y,
-        0.0,
-        0.0,
-        1.0,
-    ))
 }
 
 #[cfg(test)]

@@ -24,6 +24,22 @@ fn method(run: &Path, poses: &str, m: &str) -> MethodAccuracy {
     .unwrap_or_else(|| panic!("no {m} rows"))
 }
 
+/// `secs` of the dynamic deck at 1.2 m, its centre 0.8 m off the optical axis: the main tag
+/// never in the frame, a pad tag at (0.8, 0) of its frame under the camera.
+fn off_axis_flight(run: &Path, scene: &SceneArgs, secs: f64) {
+    let mut deck = dynamic_deck(1.2, 1.0);
+    deck.nominal_m[0] -= 0.8;
+    flight_timed(
+        run,
+        scene,
+        &TofTimingArgs::default(),
+        Box::new(deck),
+        secs,
+        "pad tags, the deck off axis".into(),
+    )
+    .unwrap();
+}
+
 #[test]
 fn a_main_tag_out_of_the_frame_is_placed_from_its_pads_other_tags() {
     let dir = tempfile::tempdir().unwrap();
@@ -46,18 +62,8 @@ fn a_main_tag_out_of_the_frame_is_placed_from_its_pads_other_tags() {
         ],
         ..ideal
     };
-    let mut deck = dynamic_deck(1.2, 1.0);
-    deck.nominal_m[0] -= 0.8;
     let run = dir.path().join("flight");
-    flight_timed(
-        &run,
-        &scene,
-        &TofTimingArgs::default(),
-        Box::new(deck),
-        6.0,
-        "pad tags".into(),
-    )
-    .unwrap();
+    off_axis_flight(&run, &scene, 6.0);
     let meta = read_run_toml(&run.join("run.toml")).unwrap();
     assert_eq!(meta.tag.as_ref().unwrap().ids(), vec![3, 5, 6]);
 
@@ -156,18 +162,8 @@ fn the_daemon_places_the_main_tag_from_its_pad_as_replay_does() {
         }],
         ..SceneArgs::default()
     };
-    let mut deck = dynamic_deck(1.2, 1.0);
-    deck.nominal_m[0] -= 0.8;
     let run = dir.path().join("flight");
-    flight_timed(
-        &run,
-        &scene,
-        &TofTimingArgs::default(),
-        Box::new(deck),
-        2.0,
-        "pad tags".into(),
-    )
-    .unwrap();
+    off_axis_flight(&run, &scene, 2.0);
     let calib = synthetic(
         &dir.path().join("cal"),
         &SceneArgs::default(),
