@@ -155,6 +155,10 @@ pub struct TagFinder {
     mode: DetectorMode,
     roi: RoiOptions,
     tracks: Vec<Track>,
+    /// Where the main tag of a pad was last placed from its other tags (crate::pad): its
+    /// window is searched too, so the tag is found again as it comes back into the frame,
+    /// but a miss there calls for no whole-frame search (it was not seen).
+    placed: Option<Track>,
     since_full: u32,
     last: SearchReport,
     /// The last search's detections whose id was not asked for.
@@ -205,6 +209,7 @@ impl TagFinder {
             mode: opts.mode,
             roi: opts.roi,
             tracks: Vec::new(),
+            placed: None,
             since_full: 0,
             last: SearchReport::default(),
             others: Vec::new(),
@@ -240,12 +245,13 @@ impl TagFinder {
     /// Forget every track: the next frame is searched whole.
     pub fn reset(&mut self) {
         self.tracks.clear();
+        self.placed = None;
     }
 
     /// The windows the next frame at `t_s` would be searched in (empty: the whole frame).
     pub fn windows(&self, t_s: f64, width: u32, height: u32) -> Vec<Window> {
         let mut out: Vec<Window> = Vec::new();
-        for tr in &self.tracks {
+        for tr in self.tracks.iter().chain(&self.placed) {
             let w = predict_window(
                 &tr.corners,
                 tr.velocity.as_ref(),
@@ -302,6 +308,9 @@ impl TagFinder {
         }
         self.tracks
             .retain(|tr| t_s - tr.t_s <= self.roi.max_age_s && t_s >= tr.t_s);
+        if self.tracks.is_empty() {
+            self.placed = None;
+        }
         let periodic = self.roi.full_every > 0 && self.since_full + 1 >= self.roi.full_every;
         let mut found: Vec<TagDetection> = Vec::new();
         let mut complete = false;
@@ -366,7 +375,18 @@ impl TagFinder {
             cy: 0.0,
             dist: [0.0; 5],
         });
-        crate::pad::main_detection(found, tag, &cam)
+        let main = crate::pad::main_detection(found, tag, &cam);
+        // A placed main tag is looked for where it was placed on the next frame.
+        self.placed = main
+            .as_ref()
+            .filter(|d| d.pad.is_some() && self.mode == DetectorMode::Roi)
+            .map(|d| Track {
+                id: d.id,
+                t_s,
+                corners: d.corners,
+                velocity: None,
+            });
+        main
     }
 
     /// `found` with corners measured again through the lens (when the finder has one).

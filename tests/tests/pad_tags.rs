@@ -239,3 +239,75 @@ fn the_daemon_places_the_main_tag_from_its_pad_as_replay_does() {
         "nothing placed without the pad"
     );
 }
+
+#[test]
+fn a_tracked_window_finds_the_main_tag_again_as_it_comes_back_into_the_frame() {
+    // The deck sways 0.25 m across the frame's edge: the main tag leaves and comes back twice
+    // while a pad tag stays in view. Searching windows only, the finder must see the main tag
+    // again on the frames a whole-frame search sees it (not stay on the placed one).
+    use crhf_estimator::apriltag::DetectorOptions;
+    use crhf_estimator::roi::TagFinder;
+    use crhf_hw_mocks::world::Sine;
+    let dir = tempfile::tempdir().unwrap();
+    let scene = SceneArgs {
+        extra_tag: vec![PadTag {
+            id: 5,
+            size_m: 0.1,
+            x_m: 0.55,
+            y_m: 0.0,
+        }],
+        ..SceneArgs::default()
+    };
+    let mut deck = dynamic_deck(1.2, 1.0);
+    deck.nominal_m[0] -= 0.55;
+    deck.x.push(Sine {
+        amplitude: 0.25,
+        period_s: 4.0,
+        phase_rad: 0.0,
+    });
+    let run = dir.path().join("flight");
+    flight_timed(
+        &run,
+        &scene,
+        &TofTimingArgs::default(),
+        Box::new(deck),
+        8.0,
+        "the main tag in and out of the frame".into(),
+    )
+    .unwrap();
+    let rd = crhf_runs::rundir::RunDir::open(&run).unwrap();
+    let tag = rd.meta.tag.clone().unwrap();
+    let seen = |mode: DetectorMode| -> Vec<bool> {
+        let opts = DetectorOptions {
+            mode,
+            ..DetectorOptions::default()
+        };
+        let mut f = TagFinder::new(&tag.family, &opts).unwrap();
+        rd.frames
+            .iter()
+            .map(|fr| {
+                let img = rd.load_frame(fr).unwrap();
+                let d = f
+                    .find_main(&img, fr.t_s, &tag)
+                    .expect("the pad is always in view");
+                d.pad.is_none()
+            })
+            .collect()
+    };
+    let (full, roi) = (seen(DetectorMode::Full), seen(DetectorMode::Roi));
+    let n = full.len();
+    let main_full = full.iter().filter(|s| **s).count();
+    let main_roi = roi.iter().filter(|s| **s).count();
+    println!("main tag seen in {main_full} (full) and {main_roi} (ROI) of {n} frames");
+    assert!(
+        main_full * 5 > n && main_full * 5 < 4 * n,
+        "{main_full} of {n}"
+    );
+    // A frame may differ where the tag is half in the frame (a window's edge against the
+    // whole frame's decimated search), not more.
+    let differ = full.iter().zip(&roi).filter(|(a, b)| a != b).count();
+    assert!(
+        differ <= 4,
+        "{differ} frames differ: full {full:?} roi {roi:?}"
+    );
+}
