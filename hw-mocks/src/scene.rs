@@ -126,8 +126,9 @@ pub enum SceneError {
     },
 }
 
-/// Another tag printed on a [`TagBoard`] (a pad tag: crhf_estimator::pad::PadTag), its code
-/// image centred at (`cx`, `cy`) of the board, the same orientation as the main tag.
+/// A tag printed on a [`TagBoard`] — the main one at the centre, or a pad tag
+/// (crhf_estimator::pad::PadTag) — its code image centred at (`cx`, `cy`) of the board, all in
+/// the same orientation.
 #[derive(Debug, Clone, PartialEq)]
 struct PrintedTag {
     code: TagCodeImage,
@@ -138,6 +139,33 @@ struct PrintedTag {
 }
 
 impl PrintedTag {
+    /// `code` printed with a black border of edge `size_m`, centred at (`cx`, `cy`).
+    fn new(code: TagCodeImage, size_m: f64, cx: f64, cy: f64) -> Self {
+        let cell_m = size_m / code.width_at_border as f64;
+        Self {
+            half_image_m: cell_m * code.total_width as f64 / 2.0,
+            cell_m,
+            code,
+            cx,
+            cy,
+        }
+    }
+
+    /// Cell index along one axis of a coordinate `offset` from its centre, inside the image.
+    #[inline]
+    fn index(&self, offset: f64) -> usize {
+        (((offset + self.half_image_m) / self.cell_m) as usize).min(self.code.total_width - 1)
+    }
+
+    #[inline]
+    fn cell_colour(&self, col: usize, row: usize, colours: &TagBoardColours) -> Colour {
+        if self.code.cell(col, row) >= 128 {
+            colours.white
+        } else {
+            colours.black
+        }
+    }
+
     /// Whether board point (x, y) lies on its code image.
     #[inline]
     fn contains(&self, x: f64, y: f64) -> bool {
@@ -147,20 +175,13 @@ impl PrintedTag {
     /// Cell (col, row) under board point (x, y), which must lie on the image.
     #[inline]
     fn cell(&self, x: f64, y: f64) -> (usize, usize) {
-        let i = |v: f64, c: f64| {
-            (((v - c + self.half_image_m) / self.cell_m) as usize).min(self.code.total_width - 1)
-        };
-        (i(x, self.cx), i(y, self.cy))
+        (self.index(x - self.cx), self.index(y - self.cy))
     }
 
     #[inline]
     fn colour(&self, x: f64, y: f64, colours: &TagBoardColours) -> Colour {
         let (c, r) = self.cell(x, y);
-        if self.code.cell(c, r) >= 128 {
-            colours.white
-        } else {
-            colours.black
-        }
+        self.cell_colour(c, r, colours)
     }
 
     /// What the box [x0, x1] × [y0, y1] sees of it: `None` when the box misses the image.
@@ -219,10 +240,9 @@ impl Default for TagBoardColours {
 /// in cells. The code image carries its own white quiet zone (tag36h11: one cell).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TagBoard {
-    code: TagCodeImage,
-    cell_m: f64,
+    /// The main tag, at the board's centre.
+    main: PrintedTag,
     tag_size_m: f64,
-    half_image_m: f64,
     half_board_m: f64,
     colours: TagBoardColours,
     /// What lies around the board (`None`: nothing, the renderer's background).
@@ -270,8 +290,8 @@ impl TagBoard {
     ) -> Result<Self, SceneError> {
         positive("tag_size_m", tag_size_m)?;
         positive("board_size_m", board_size_m)?;
-        let cell_m = tag_size_m / code.width_at_border as f64;
-        let image_m = cell_m * code.total_width as f64;
+        let main = PrintedTag::new(code, tag_size_m, 0.0, 0.0);
+        let image_m = 2.0 * main.half_image_m;
         if board_size_m < image_m {
             return Err(SceneError::BoardTooSmall {
                 board: board_size_m,
@@ -279,11 +299,9 @@ impl TagBoard {
             });
         }
         Ok(Self {
-            cell_m,
+            main,
             tag_size_m,
-            half_image_m: image_m / 2.0,
             half_board_m: board_size_m / 2.0,
-            code,
             colours,
             deck: None,
             extra: Vec::new(),
@@ -300,9 +318,8 @@ impl TagBoard {
     ) -> Result<Self, SceneError> {
         for e in extra {
             positive("extra.size_m", e.size_m)?;
-            let code = family.code_image(e.id)?;
-            let cell_m = e.size_m / code.width_at_border as f64;
-            let half = cell_m * code.total_width as f64 / 2.0;
+            let printed = PrintedTag::new(family.code_image(e.id)?, e.size_m, e.x_m, e.y_m);
+            let half = printed.half_image_m;
             let place = |why: String| SceneError::PadTagPlace {
                 id: e.id,
                 x_m: e.x_m,
@@ -321,7 +338,7 @@ impl TagBoard {
             let clash = |cx: f64, cy: f64, h: f64| {
                 (e.x_m - cx).abs() < half + h && (e.y_m - cy).abs() < half + h
             };
-            if clash(0.0, 0.0, self.half_image_m) {
+            if clash(0.0, 0.0, self.main.half_image_m) {
                 return Err(place("overlaps the main tag's".into()));
             }
             if let Some(o) = self
@@ -334,13 +351,7 @@ impl TagBoard {
                     o.cx, o.cy
                 )));
             }
-            self.extra.push(PrintedTag {
-                code,
-                cell_m,
-                half_image_m: half,
-                cx: e.x_m,
-                cy: e.y_m,
-            });
+            self.extra.push(printed);
         }
         Ok(self)
     }
@@ -369,7 +380,7 @@ impl TagBoard {
 
     /// Edge of one code cell, metres.
     pub fn cell_m(&self) -> f64 {
-        self.cell_m
+        self.main.cell_m
     }
 
     /// The tag's four outer corners in plane coordinates, in the detector's order:
@@ -389,7 +400,7 @@ impl PlanarTexture for TagBoard {
         if let Some(e) = self.extra.iter().find(|e| e.contains(x, y)) {
             return Some(e.colour(x, y, &self.colours));
         }
-        if x.abs() >= self.half_image_m || y.abs() >= self.half_image_m {
+        if x.abs() >= self.main.half_image_m || y.abs() >= self.main.half_image_m {
             return Some(self.colours.board);
         }
         let (col, row) = (self.cell_index(x), self.cell_index(y));
@@ -397,7 +408,7 @@ impl PlanarTexture for TagBoard {
     }
 
     fn coverage(&self, x0: f64, y0: f64, x1: f64, y1: f64) -> Coverage {
-        let (hb, hi) = (self.half_board_m, self.half_image_m);
+        let (hb, hi) = (self.half_board_m, self.main.half_image_m);
         if x0 > hb || x1 < -hb || y0 > hb || y1 < -hb {
             return match &self.deck {
                 Some(d) => d.coverage(x0, y0, x1, y1),
@@ -430,7 +441,7 @@ impl PlanarTexture for TagBoard {
             } else {
                 Coverage::Edge {
                     vertical,
-                    at: k as f64 * self.cell_m - hi,
+                    at: k as f64 * self.main.cell_m - hi,
                     below: Some(below),
                     above: Some(above),
                 }
@@ -457,16 +468,12 @@ impl TagBoard {
     /// Cell index along one axis of a coordinate inside the code image.
     #[inline]
     fn cell_index(&self, x: f64) -> usize {
-        (((x + self.half_image_m) / self.cell_m) as usize).min(self.code.total_width - 1)
+        self.main.index(x)
     }
 
     #[inline]
     fn cell_colour(&self, col: usize, row: usize) -> Colour {
-        if self.code.cell(col, row) >= 128 {
-            self.colours.white
-        } else {
-            self.colours.black
-        }
+        self.main.cell_colour(col, row, &self.colours)
     }
 }
 
