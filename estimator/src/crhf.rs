@@ -517,12 +517,11 @@ pub fn solve_frame_on_pad(
             };
             bp_cam.and_then(|bc| match pad {
                 Some(src) => {
-                    let pts: Option<Vec<Vector3<f64>>> = src
+                    let pts: Option<Vec<[Vector3<f64>; 4]>> = src
                         .iter()
-                        .flat_map(|(_, c)| c.iter())
-                        .map(|p| pf.plane.intersect_ray(&bc.pixel_ray(*p)))
+                        .map(|(_, c)| backproject_corners(&bc, &pf.plane, c))
                         .collect();
-                    kabsch(&crate::pad::model_points(src), &pts?)
+                    kabsch(&crate::pad::model_points(src), &pts?.concat())
                 }
                 None => backproject_corners(&bc, &pf.plane, c)
                     .and_then(|pts| kabsch(&tag_square(tag_size_m), &pts)),

@@ -224,13 +224,7 @@ impl FrameEstimator {
     /// Detect the tracked tag: best decision margin among detections with its id, else placed
     /// from the pad's other tags (crate::pad::main_detection).
     pub fn detect(&mut self, img: &Image) -> Option<TagDetection> {
-        let ids = self.tag.ids();
-        let found = self
-            .detector
-            .detect(img)
-            .into_iter()
-            .filter(|d| ids.contains(&d.id))
-            .collect();
+        let found = self.detector.detect(img);
         crate::pad::main_detection(found, &self.tag, &self.calib.camera)
     }
 

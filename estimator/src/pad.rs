@@ -47,15 +47,20 @@ impl TagSpec {
             .collect()
     }
 
+    /// The main tag as a [`PadTag`]: at the origin of its own frame.
+    pub fn main(&self) -> PadTag {
+        PadTag {
+            id: self.id,
+            size_m: self.size_m,
+            x_m: 0.0,
+            y_m: 0.0,
+        }
+    }
+
     /// The pad tag with this id as a [`PadTag`] (the main tag at the origin).
     pub fn pad_tag(&self, id: u32) -> Option<PadTag> {
         if id == self.id {
-            return Some(PadTag {
-                id,
-                size_m: self.size_m,
-                x_m: 0.0,
-                y_m: 0.0,
-            });
+            return Some(self.main());
         }
         self.extra.iter().copied().find(|e| e.id == id)
     }
@@ -69,8 +74,9 @@ impl TagSpec {
     /// (`extra[2].size_m`): distinct ids, positive sizes, finite places, black borders that
     /// do not overlap each other or the main tag's.
     pub fn check_extra(&self) -> Result<(), (String, String)> {
-        let main = self.pad_tag(self.id).into_iter();
-        let all: Vec<PadTag> = main.chain(self.extra.iter().copied()).collect();
+        let all: Vec<PadTag> = std::iter::once(self.main())
+            .chain(self.extra.iter().copied())
+            .collect();
         for (k, e) in self.extra.iter().enumerate() {
             let key = |f: &str| format!("extra[{}].{f}", k + 1);
             if !(e.size_m > 0.0 && e.size_m.is_finite() && e.size_m <= 10.0) {
@@ -107,34 +113,30 @@ impl TagSpec {
     }
 }
 
-/// The main tag's detection among a frame's `found` detections: the main tag itself where it
-/// was found (best decision margin), else its corners placed through the homography of every
-/// other pad tag found (see the module doc), `None` when no pad tag was found or their corners
-/// cannot place it (behind the camera, beyond where the lens model inverts).
+/// The main tag's detection among a frame's `found` detections (any ids; those not on the pad
+/// are ignored): the main tag itself where it was found (best decision margin), else its
+/// corners placed through the homography of every other pad tag found (the best detection of
+/// each; see the module doc), `None` when no pad tag was found or their corners cannot place it
+/// (behind the camera, beyond where the lens model inverts).
 pub fn main_detection(
     found: Vec<TagDetection>,
     tag: &TagSpec,
     cam: &CameraModel,
 ) -> Option<TagDetection> {
-    let best = |it: &mut dyn Iterator<Item = TagDetection>| {
-        it.max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
+    let best = |id: u32| {
+        found
+            .iter()
+            .filter(|d| d.id == id)
+            .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
     };
-    let mut others: Vec<TagDetection> = Vec::new();
-    let mut main: Vec<TagDetection> = Vec::new();
-    for d in found {
-        if d.id == tag.id {
-            main.push(d);
-        } else if tag.pad_tag(d.id).is_some() && !others.iter().any(|o| o.id == d.id) {
-            others.push(d);
-        } else if let Some(o) = others.iter_mut().find(|o| o.id == d.id) {
-            if d.decision_margin > o.decision_margin {
-                *o = d;
-            }
-        }
+    if let Some(m) = best(tag.id) {
+        return Some(m.clone());
     }
-    if let Some(m) = best(&mut main.into_iter()) {
-        return Some(m);
-    }
+    let others: Vec<TagDetection> = tag
+        .extra
+        .iter()
+        .filter_map(|e| best(e.id).cloned())
+        .collect();
     placed_main(&others, tag, cam)
 }
 
@@ -173,11 +175,8 @@ fn placed_main(others: &[TagDetection], tag: &TagSpec, cam: &CameraModel) -> Opt
         ((back - n).norm() <= 1e-6 * (1.0 + n.norm()) && px.x.is_finite() && px.y.is_finite())
             .then_some(px)
     };
-    let h2 = tag.size_m / 2.0;
-    let corners = [0, 1, 2, 3]
-        .map(|k| CORNER_TAG_UNITS[k])
-        .map(|[u, v]| place([u * h2, v * h2]));
-    let corners = [corners[0]?, corners[1]?, corners[2]?, corners[3]?];
+    let c = tag.main().corners_m().map(place);
+    let corners = [c[0]?, c[1]?, c[2]?, c[3]?];
     let center = place([0.0, 0.0])?;
     let source = others
         .iter()
@@ -212,14 +211,13 @@ pub fn project_main(
     cam: &CameraModel,
     tag: &TagSpec,
 ) -> Option<TagDetection> {
-    let h = tag.size_m / 2.0;
-    let px = |x: f64, y: f64| cam.project(&(pose * nalgebra::Point3::new(x, y, 0.0)).coords);
-    let c = CORNER_TAG_UNITS.map(|[u, v]| px(u * h, v * h));
+    let px = |[x, y]: [f64; 2]| cam.project(&(pose * nalgebra::Point3::new(x, y, 0.0)).coords);
+    let c = tag.main().corners_m().map(px);
     let corners = [c[0]?, c[1]?, c[2]?, c[3]?];
     Some(TagDetection {
         homography: homography_from_corners(&corners)?,
         corners,
-        center: px(0.0, 0.0)?,
+        center: px([0.0, 0.0])?,
         ..det.clone()
     })
 }

@@ -22,13 +22,7 @@ pub fn detect_tag(
     tag: &TagSpec,
     cam: &crhf_estimator::CameraModel,
 ) -> Option<TagDetection> {
-    let ids = tag.ids();
-    let found = det
-        .detect(img)
-        .into_iter()
-        .filter(|d| ids.contains(&d.id))
-        .collect();
-    crhf_estimator::pad::main_detection(found, tag, cam)
+    crhf_estimator::pad::main_detection(det.detect(img), tag, cam)
 }
 
 /// The tracked tag found by `finder` in a frame captured at `t_s` (`[estimator.detector]
