@@ -1,5 +1,6 @@
 //! Cross-crate integration tests live in `tests/tests/`; this library holds what several of them
-//! share: running the independent Python peers (tests/peers/) and reading what they print.
+//! share: running the independent Python peers (tests/peers/) and reading what they print, and
+//! scoring a replayed run against its truth.
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use std::io::{BufRead, BufReader};
@@ -184,6 +185,18 @@ pub fn json_number(json: &str, key: &str) -> Option<f64> {
     let rest = json[at..].trim_start();
     let end = rest.find([',', '}']).unwrap_or(rest.len());
     rest[..end].trim().parse().ok()
+}
+
+/// The accuracy of method `m` in `run`'s poses file `poses` against its truth.csv (panics,
+/// naming the method, when it has no rows).
+pub fn scored(run: &Path, poses: &str, m: &str) -> crhf_runs::report::MethodAccuracy {
+    crhf_runs::report::accuracy(
+        &crhf_runs::rundir::read_poses(&run.join(poses)).unwrap(),
+        &crhf_runs::rundir::read_truth(&run.join("truth.csv")).unwrap(),
+    )
+    .into_iter()
+    .find(|a| a.method == m)
+    .unwrap_or_else(|| panic!("no {m} rows"))
 }
 
 #[cfg(test)]

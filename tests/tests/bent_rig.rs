@@ -8,10 +8,8 @@ use crhf_calibration::calibrate_tof::synthetic;
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::calib::CalibFile;
 use crhf_runs::replay::{replay_to_file_with, ReplayOverrides, TofLatency};
-use crhf_runs::report::{accuracy, MethodAccuracy};
-use crhf_runs::rundir::{read_poses, read_truth};
 use crhf_runs::synth::{dynamic_deck, flight_timed, SceneArgs, TofTimingArgs};
-use std::path::Path;
+use crhf_tests::scored as method;
 
 fn bent(seed: u64) -> SceneArgs {
     SceneArgs {
@@ -21,16 +19,6 @@ fn bent(seed: u64) -> SceneArgs {
         rig_seed: 5,
         ..SceneArgs::default()
     }
-}
-
-fn method(run: &Path, poses: &str, m: &str) -> MethodAccuracy {
-    accuracy(
-        &read_poses(&run.join(poses)).unwrap(),
-        &read_truth(&run.join("truth.csv")).unwrap(),
-    )
-    .into_iter()
-    .find(|a| a.method == m)
-    .unwrap_or_else(|| panic!("no {m} rows"))
 }
 
 fn as_recorded() -> ReplayOverrides {

@@ -9,20 +9,10 @@ use crhf_estimator::pad::PadTag;
 use crhf_estimator::roi::DetectorMode;
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::replay::{replay_to_file, replay_to_file_with, ReplayOverrides};
-use crhf_runs::report::{accuracy, MethodAccuracy};
 use crhf_runs::rundir::{read_poses, read_run_toml, read_truth, write_toml};
 use crhf_runs::synth::{dynamic_deck, flight_timed, SceneArgs, TofTimingArgs};
+use crhf_tests::scored as method;
 use std::path::Path;
-
-fn method(run: &Path, poses: &str, m: &str) -> MethodAccuracy {
-    accuracy(
-        &read_poses(&run.join(poses)).unwrap(),
-        &read_truth(&run.join("truth.csv")).unwrap(),
-    )
-    .into_iter()
-    .find(|a| a.method == m)
-    .unwrap_or_else(|| panic!("no {m} rows"))
-}
 
 /// `secs` of the dynamic deck at 1.2 m, its centre 0.8 m off the optical axis: the main tag
 /// never in the frame, a pad tag at (0.8, 0) of its frame under the camera.

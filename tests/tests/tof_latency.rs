@@ -5,23 +5,12 @@
 use crhf_calibration::calibrate_tof::synthetic;
 use crhf_hw_mocks::world::RisingCamera;
 use crhf_runs::replay::{replay_to_file, replay_to_file_with, ReplayOverrides, TofLatency};
-use crhf_runs::report::{accuracy, MethodAccuracy};
-use crhf_runs::rundir::{read_poses, read_truth};
 use crhf_runs::synth::{dynamic_deck, flight_timed, SceneArgs, TofTimingArgs};
+use crhf_tests::scored as method;
 use std::path::{Path, PathBuf};
 
 fn calibrated(dir: &Path, scene: &SceneArgs) -> PathBuf {
     synthetic(&dir.join("cal"), scene, RisingCamera::default()).unwrap()
-}
-
-fn method(run: &Path, poses: &str, m: &str) -> MethodAccuracy {
-    accuracy(
-        &read_poses(&run.join(poses)).unwrap(),
-        &read_truth(&run.join("truth.csv")).unwrap(),
-    )
-    .into_iter()
-    .find(|a| a.method == m)
-    .unwrap_or_else(|| panic!("no {m} rows"))
 }
 
 fn heaving_flight(run: &Path, scene: &SceneArgs, latency_ms: f64, jitter_ms: f64) {
