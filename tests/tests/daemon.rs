@@ -141,6 +141,13 @@ fn daemon_on_the_mocked_bench() {
         );
     }
     assert_eq!(r.homed, Some(true), "platform homed at the end");
+    // The camera turned off for the shutdown (while the platform homes) is not a stalled camera.
+    let stalls: Vec<_> = r
+        .health
+        .iter()
+        .filter(|e| e.source == "camera" && e.detail.contains("no frame"))
+        .collect();
+    assert!(stalls.is_empty(), "camera stalls reported: {stalls:?}");
     // Every estimate is accounted for: sent, not sent by the bridge, or refused as stale here
     // (the cores are shared, so how many go stale under load is counted, not asserted).
     assert_eq!(

@@ -116,8 +116,13 @@ fn report_flat(
 
 /// Start the camera watch: a camera whose frames simply stop coming is a health event (unless the
 /// source already reported an error for it, which the camera task turned into one); it also ticks
-/// the run-clock step guard. Runs until aborted.
-pub(super) fn spawn_watch(stats: Arc<Stats>, clock: SharedClock) -> JoinHandle<()> {
+/// the run-clock step guard. Once `camera_off` turns true (the shutdown turned the camera off on
+/// purpose) frames are no longer expected: no stall is reported. Runs until aborted.
+pub(super) fn spawn_watch(
+    stats: Arc<Stats>,
+    clock: SharedClock,
+    camera_off: watch::Receiver<bool>,
+) -> JoinHandle<()> {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_millis(20));
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -136,6 +141,11 @@ pub(super) fn spawn_watch(stats: Arc<Stats>, clock: SharedClock) -> JoinHandle<(
             // The watchdog's view (crate::notify): alive while frames come, or before the first
             // one as long as the camera reports no error.
             let live = crate::notify::daemon_liveness();
+            if *camera_off.borrow() {
+                // Shutting down (the platform homing can take seconds): alive, nothing stalled.
+                live.beat();
+                continue;
+            }
             if n != last_n || (!stalled && (n > 0 || errors == 0)) {
                 live.beat();
             } else {

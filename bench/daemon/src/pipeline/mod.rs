@@ -226,7 +226,7 @@ pub async fn run<P: Platform + 'static>(
     let camera = capture::spawn(
         devices.frames,
         latest.clone(),
-        stop_cam,
+        stop_cam.clone(),
         end_tx.clone(),
         stats.clone(),
         clock.clone(),
@@ -273,7 +273,7 @@ pub async fn run<P: Platform + 'static>(
             },
         )
     });
-    let camera_watch = capture::spawn_watch(stats.clone(), clock.clone());
+    let camera_watch = capture::spawn_watch(stats.clone(), clock.clone(), stop_cam);
     let status_task = (cfg.status_interval_s > 0.0).then(|| {
         stats::spawn_status(
             stats.clone(),
