@@ -679,18 +679,29 @@ pub async fn fly_live_with(
     Ok((report, received))
 }
 
-/// A progress bar over the flight, moved by each status line (printed above it); call what it
-/// returns to clear it.
+/// A progress bar over the flight in tenths of a second, moved on the flight clock (also with
+/// `--status-every 0`), the status lines printed above it; call what it returns to clear it.
 fn show_progress(cfg: &mut PipelineConfig, epoch: Instant, duration_s: f64) -> impl FnOnce() {
     let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
     let pb = crhf_runs::progress::bar((duration_s * 10.0).round() as u64, "flying");
-    let bar = pb.clone();
     let t0 = clock.now_s();
+    let (bar, tick_clock) = (pb.clone(), clock.clone());
+    let ticker = tokio::spawn(async move {
+        let mut every = tokio::time::interval(Duration::from_millis(200));
+        loop {
+            every.tick().await;
+            bar.set_position(((tick_clock.now_s() - t0) * 10.0).max(0.0) as u64);
+        }
+    });
+    let bar = pb.clone();
     cfg.on_status = Some(Box::new(move |l: &str| {
         bar.set_position(((clock.now_s() - t0) * 10.0).max(0.0) as u64);
         bar.suspend(|| eprintln!("{l}"));
     }));
-    move || pb.finish_and_clear()
+    move || {
+        ticker.abort();
+        pb.finish_and_clear()
+    }
 }
 
 /// The `--kill-tof` and `--kill-stewart` drills: each pulls its cable at its time into the flight.
