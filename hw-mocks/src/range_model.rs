@@ -165,10 +165,13 @@ fn clamp_strength(s: f64) -> u16 {
     s.round().clamp(1.0, 65535.0) as u16
 }
 
-/// Rings of the footprint's ray set.
-pub const FOOTPRINT_RINGS: usize = 4;
+/// Rings of the footprint's ray set. A sensor integrates its cone continuously: with 4 rings of
+/// 12 the sum of point samples over a tag's sharp cells jittered as cells crossed rays (at 3 m a
+/// 2.3° cone spans six 2 cm cells; 1.4 mm on a deck pitched 8°), a noise of the simulator's
+/// (docs/fusion.md); the error falls as 1 / rays, 0.05 mm with 24 × 72.
+pub const FOOTPRINT_RINGS: usize = 24;
 /// Rays on each ring of the footprint (a multiple of 2: the set is symmetric through its axis).
-pub const FOOTPRINT_RAYS_PER_RING: usize = 12;
+pub const FOOTPRINT_RAYS_PER_RING: usize = 72;
 
 /// The footprint's rays as (off-axis angle, azimuth) pairs (rad) for a cone of full angle
 /// `full_rad`: ring k at θ_half·√((k + ½)/K) (equal-area rings, equal rays per ring, so each ray
@@ -310,6 +313,8 @@ pub struct TofSim {
     mounts: Vec<SensorMount>,
     noise: TofNoise,
     seed: u64,
+    /// The footprint's rays as (tan θ, cos φ, sin φ), fixed by `noise.footprint_deg`.
+    cone: Vec<(f64, f64, f64)>,
 }
 
 /// SplitMix64 finaliser: spreads (seed, sensor, index) into independent RNG seeds.
@@ -338,10 +343,19 @@ impl TofSim {
                 });
             }
         }
+        let cone = if noise.footprint_deg > 0.0 {
+            footprint_rays(noise.footprint_deg.to_radians())
+                .into_iter()
+                .map(|(theta, phi)| (theta.tan(), phi.cos(), phi.sin()))
+                .collect()
+        } else {
+            Vec::new()
+        };
         Ok(Self {
             mounts,
             noise,
             seed,
+            cone,
         })
     }
 
@@ -409,11 +423,9 @@ impl TofSim {
         let origin = Vector3::from(m.pos);
         let inv = plane_to_camera.inverse();
         let nz = &self.noise;
-        let rays = footprint_rays(nz.footprint_deg.to_radians());
         let (mut sw, mut swd, mut deck_w, mut strength) = (0.0, 0.0, 0.0, 0.0);
-        for &(theta, phi) in &rays {
-            let (sp, cp) = phi.sin_cos();
-            let d = (axis + (u * cp + v * sp) * theta.tan()).normalize();
+        for &(tan_theta, cp, sp) in &self.cone {
+            let d = (axis + (u * cp + v * sp) * tan_theta).normalize();
             // The deck plane first (it lies between the sensor and the floor) …
             let nd = n.dot(&d);
             let s_deck = n.dot(&(t - origin)) / nd;
@@ -439,11 +451,16 @@ impl TofSim {
             if deck {
                 deck_w += w;
             }
-            strength += rho * cos_g * dist.powf(-nz.strength_exponent);
+            let fall = if nz.strength_exponent == 2.0 {
+                1.0 / (dist * dist)
+            } else {
+                dist.powf(-nz.strength_exponent)
+            };
+            strength += rho * cos_g * fall;
         }
         (sw > 0.0).then(|| FootprintReturn {
             range_m: swd / sw,
-            relative_strength: strength / rays.len() as f64,
+            relative_strength: strength / self.cone.len() as f64,
             deck_share: deck_w / sw,
         })
     }
@@ -710,6 +727,70 @@ mod tests {
         assert_eq!(
             sim.measure_scene(0, 0, &level(1.5), &|_, _| Some(1.0)),
             sim.measure(0, 0, &level(1.5))
+        );
+    }
+
+    /// The cone's return Σ w d / Σ w by a fine midpoint rule (equal solid angle cells in
+    /// (1 − cos θ, φ)), independent of the simulator's ray set: the continuous integral.
+    fn fine_return(full_deg: f64, plane: &Pose, rho: &dyn Fn(f64, f64) -> f64) -> f64 {
+        let (nt, np) = (300, 600);
+        let c_half = 1.0 - (full_deg.to_radians() / 2.0).cos();
+        let n = plane.rotation * Vector3::z();
+        let t = plane.translation.vector;
+        let inv = plane.inverse();
+        let (mut sw, mut swd) = (0.0, 0.0);
+        for i in 0..nt {
+            let theta = (1.0 - (i as f64 + 0.5) / nt as f64 * c_half).acos();
+            for j in 0..np {
+                let phi = (j as f64 + 0.5) / np as f64 * std::f64::consts::TAU;
+                let d = Vector3::new(
+                    theta.sin() * phi.cos(),
+                    theta.sin() * phi.sin(),
+                    theta.cos(),
+                );
+                let s = n.dot(&t) / n.dot(&d);
+                let q = inv * Point3::from(d * s);
+                let w = rho(q.x, q.y) * n.dot(&d).abs() / (s * s);
+                sw += w;
+                swd += w * s;
+            }
+        }
+        swd / sw
+    }
+
+    #[test]
+    fn footprint_over_sharp_cells_reads_the_cones_integral() {
+        // A deck pitched 8° at 3 m printed with 2 cm black (0.05) and white cells, slid across
+        // the beam in 2 mm steps: the return's centroid moves with the cells under the cone, and
+        // the reading must follow the cone's continuous integral, as a sensor does, not a few
+        // point samples stepping across cell edges (4 × 12 rays were 1.4 mm off here, 12 × 36
+        // 0.28 mm; 24 × 72 0.05 mm).
+        let sim = footprint_sim(2.3, None, 2.0);
+        let plane = Pose::from_parts(
+            Translation3::new(0.0, 0.0, 3.0),
+            UnitQuaternion::from_euler_angles(0.0, 8f64.to_radians(), 0.0),
+        );
+        let mut worst: f64 = 0.0;
+        for k in 0..10 {
+            let off = k as f64 * 0.002;
+            let rho = move |x: f64, y: f64| {
+                let (i, j) = (((x + off) / 0.02).floor() as i64, (y / 0.02).floor() as i64);
+                if (i + j).rem_euclid(2) == 0 {
+                    1.0
+                } else {
+                    0.05
+                }
+            };
+            let got = sim
+                .footprint_return(&sim.mounts()[0], &plane, &|x, y| Some(rho(x, y)))
+                .unwrap()
+                .range_m;
+            worst = worst.max((got - fine_return(2.3, &plane, &rho)).abs());
+        }
+        assert!(
+            worst < 0.08e-3,
+            "{:.3} mm from the cone's integral",
+            worst * 1e3
         );
     }
 
