@@ -295,6 +295,10 @@ async fn range_task(
     }
 }
 
+/// Bytes a ToF driver may drop before its first frame without a health event: the partial
+/// frame a port opened mid-stream joins (a Benewake frame is 9 bytes, an ASCII line ≤ 16).
+const JOIN_SLACK: u64 = 16;
+
 /// One ToF sensor: readings to the aligner, health events (silent, resynchronising, lost,
 /// back), and a lost port reopened at its configured path with exponential backoff.
 async fn tof_task(
@@ -309,6 +313,8 @@ async fn tof_task(
     let health = &stats.health;
     let mut degraded = false;
     let mut resync = src.resync_count().unwrap_or(0);
+    // Until the first frame: a port opened mid-stream drops the partial frame it joined.
+    let mut joined = false;
     loop {
         let r = tokio::select! {
             biased;
@@ -325,6 +331,15 @@ async fn tof_task(
         match r {
             Ok(r) => {
                 let n = src.resync_count().unwrap_or(0);
+                if n > resync && !joined && n - resync <= JOIN_SLACK {
+                    // The tail of a frame sent before the port opened: counted, not a fault.
+                    tracing::debug!(
+                        "{name}: joined the stream mid-frame, {} bytes skipped",
+                        n - resync
+                    );
+                    resync = n;
+                }
+                joined = true;
                 if n > resync {
                     health.push(
                         &clock,
@@ -373,6 +388,7 @@ async fn tof_task(
                 };
                 src = reopened;
                 resync = src.resync_count().unwrap_or(0);
+                joined = false;
                 // Back once a valid reading comes (the port alone proves nothing).
                 degraded = true;
                 health.push(
@@ -421,6 +437,97 @@ async fn reopen(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A sensor that delivers scripted readings, each with the resync count after it, then
+    /// nothing.
+    struct Scripted {
+        script: std::collections::VecDeque<(u64, RangeStatus)>,
+        resync: u64,
+    }
+
+    impl RangeSource for Scripted {
+        fn device(&self) -> &str {
+            "scripted"
+        }
+        fn next_reading(
+            &mut self,
+        ) -> futures::future::BoxFuture<'_, Result<RangeReading, crhf_devices::DeviceError>>
+        {
+            Box::pin(async move {
+                let Some((resync, status)) = self.script.pop_front() else {
+                    return std::future::pending().await;
+                };
+                self.resync = resync;
+                Ok(RangeReading {
+                    t_s: 0.0,
+                    sensor: 1,
+                    distance_m: (status == RangeStatus::Valid).then_some(1.0),
+                    strength: None,
+                    status,
+                })
+            })
+        }
+        fn resync_count(&self) -> Option<u64> {
+            Some(self.resync)
+        }
+    }
+
+    /// The health events of tof1 over `script`.
+    fn resync_events(script: &[(u64, RangeStatus)]) -> Vec<String> {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let stats = Arc::new(Stats::default());
+        let clock: SharedClock = Arc::new(crhf_clock::MockClock::new(0.0));
+        let src = Box::new(Scripted {
+            script: script.iter().copied().collect(),
+            resync: 0,
+        });
+        let (rtx, mut rrx) = tokio::sync::mpsc::unbounded_channel();
+        let (stop_tx, stop) = watch::channel(false);
+        let st = stats.clone();
+        rt.block_on(async move {
+            let task = tokio::spawn(tof_task(1, src, rtx, stop, st, clock));
+            let mut readings = 0;
+            while readings < script.len() {
+                if let Some(RangeMsg::Reading(..)) = rrx.recv().await {
+                    readings += 1;
+                }
+            }
+            let _ = stop_tx.send(true);
+            let _ = task.await;
+        });
+        stats
+            .health
+            .events()
+            .iter()
+            .map(|e| format!("{} {}: {}", e.source, e.kind.name(), e.detail))
+            .collect()
+    }
+
+    #[test]
+    fn joining_a_stream_mid_frame_is_counted_not_a_fault_garbage_later_is() {
+        use RangeStatus::Valid;
+        // The tail of a frame before the first: no event.
+        assert_eq!(
+            resync_events(&[(8, Valid), (8, Valid)]),
+            Vec::<String>::new()
+        );
+        // The same 8 bytes after a frame: degraded, then recovered.
+        let later = resync_events(&[(0, Valid), (8, Valid), (8, Valid)]);
+        assert!(
+            later[0].contains("degraded: 8 bytes/frames dropped"),
+            "{later:?}"
+        );
+        // More than a partial frame before the first (garbage on the line, a wrong baud rate)
+        // is a fault even then.
+        let garbage = resync_events(&[(200, Valid)]);
+        assert!(
+            garbage[0].contains("degraded: 200 bytes/frames dropped"),
+            "{garbage:?}"
+        );
+    }
 
     fn state() -> AlignState {
         AlignState::new(2, 0.05, 0.012, &[1, 2])
