@@ -685,19 +685,16 @@ fn show_progress(cfg: &mut PipelineConfig, epoch: Instant, duration_s: f64) -> i
     let clock: SharedClock = Arc::new(MonotonicClock::since(epoch));
     let pb = crhf_runs::progress::bar((duration_s * 10.0).round() as u64, "flying");
     let t0 = clock.now_s();
-    let (bar, tick_clock) = (pb.clone(), clock.clone());
+    let bar = pb.clone();
     let ticker = tokio::spawn(async move {
         let mut every = tokio::time::interval(Duration::from_millis(200));
         loop {
             every.tick().await;
-            bar.set_position(((tick_clock.now_s() - t0) * 10.0).max(0.0) as u64);
+            bar.set_position(((clock.now_s() - t0) * 10.0).max(0.0) as u64);
         }
     });
     let bar = pb.clone();
-    cfg.on_status = Some(Box::new(move |l: &str| {
-        bar.set_position(((clock.now_s() - t0) * 10.0).max(0.0) as u64);
-        bar.suspend(|| eprintln!("{l}"));
-    }));
+    cfg.on_status = Some(Box::new(move |l: &str| bar.suspend(|| eprintln!("{l}"))));
     move || {
         ticker.abort();
         pb.finish_and_clear()
