@@ -212,8 +212,9 @@ pub fn miss_reason(m: &PadMiss) -> &'static str {
     }
 }
 
-/// Fit each sensor's table from its samples (samples at one distance are averaged): PCHIP table,
-/// robust `a/d + c` fits with residuals, and the touch-point intrinsics (eq. 36–45). A sensor
+/// Fit each sensor's table from its samples (`TofTable::from_calibration_samples`: stray ranges
+/// left out, the track smoothed and held monotone): PCHIP table, robust `a/d + c` fits with
+/// residuals, and the touch-point intrinsics (eq. 36–45). A sensor
 /// without a table is warned about and left out; no table at all is an error.
 pub fn fit_tables(
     specs: &[(String, PadSpec)],
@@ -226,16 +227,23 @@ pub fn fit_tables(
     let mut tables: Vec<Option<TofTable>> = vec![None; rig.len()];
     for (k, (color, _)) in specs.iter().enumerate() {
         let Some(sk) = samples.get(k) else { continue };
-        match TofTable::from_samples(k as u8 + 1, sk, 1e-6) {
-            Ok(t) => {
-                // A reversal within the samples' noise is noise (a moving rig's range stamps jitter).
-                if t.reversal_px() > t.reversal_tolerance_px() {
-                    tracing::warn!(
-                        "sensor {} ({color}): pixel is not monotone in distance (a {:.2} px step back, noise {:.2} px) — check the pad",
+        match TofTable::from_calibration_samples(k as u8 + 1, sk, 1e-6) {
+            Ok((t, c)) => {
+                // A stray range puts a pad's centroid at a distance it was not seen at; a few
+                // are a sensor's outliers, many a pad mistaken or a sensor that moved.
+                if c.off_track > 0 {
+                    let msg = format!(
+                        "sensor {} ({color}): {} of {} samples left out, their range off the track \
+                         the others draw (stray readings)",
                         k + 1,
-                        t.reversal_px(),
-                        t.reversal_tolerance_px() / 3.0
+                        c.off_track,
+                        c.samples
                     );
+                    if c.off_track * 10 > c.samples {
+                        tracing::warn!("{msg} — check the pad and the sensor");
+                    } else {
+                        tracing::info!("{msg}");
+                    }
                 }
                 entries.push(TofTableEntry {
                     sensor: k as u8 + 1,
@@ -260,15 +268,15 @@ pub fn fit_tables(
     // Touch points on each beam as its table found it (estimator::beam), the drawing where the
     // table cannot tell the line.
     let (beams, _) = crhf_estimator::beam::calibrated_rig(cam, rig, &tables);
+    // Observed at the tables' knots: the samples less their stray ranges, smoothed along the
+    // track.
     let mut obs = Vec::new();
-    for (k, sk) in samples.iter().enumerate() {
-        if !matches!(tables.get(k), Some(Some(_))) {
-            continue;
-        }
-        for s in sk {
-            let pix = cam.undistort_pixel(Point2::new(s.u_px, s.v_px));
+    for (k, t) in tables.iter().enumerate() {
+        let Some(t) = t else { continue };
+        for i in 0..t.d_m.len() {
+            let pix = cam.undistort_pixel(Point2::new(t.u_px[i], t.v_px[i]));
             obs.push(TouchObservation {
-                point: beams[k].touch_point(s.d_m),
+                point: beams[k].touch_point(t.d_m[i]),
                 pixel: pix,
             });
         }
