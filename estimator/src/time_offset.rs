@@ -408,6 +408,24 @@ pub(crate) fn block_jackknife(
     Some(((n - 1.0) / n * lags.iter().map(|l| (l - mean).powi(2)).sum::<f64>()).sqrt())
 }
 
+/// A run's lag `(lag_s, std_error_s)` joined with an earlier estimate of the same sensors'
+/// (`prior`, the ToF calibration's): their inverse-variance mean and its standard error where the
+/// two agree (differ by at most three standard errors of their difference), `None` where they do
+/// not — then the run's own tells what the sensors do now. A prior without a standard error
+/// (given, not estimated) is not joined.
+pub fn join_prior(run: (f64, f64), prior: (f64, Option<f64>)) -> Option<(f64, f64)> {
+    let (l1, s1) = run;
+    let (l2, s2) = (prior.0, prior.1?);
+    if !(s1 > 0.0 && s2 > 0.0 && l1.is_finite() && l2.is_finite()) {
+        return None;
+    }
+    let (w1, w2) = (1.0 / (s1 * s1), 1.0 / (s2 * s2));
+    if (l1 - l2).abs() > 3.0 * (s1 * s1 + s2 * s2).sqrt() {
+        return None;
+    }
+    Some(((w1 * l1 + w2 * l2) / (w1 + w2), (1.0 / (w1 + w2)).sqrt()))
+}
+
 /// The range a beam from `position` along `direction` (camera frame) reads on the plane z = 0 of
 /// `plane_to_camera`, `None` when it misses (parallel or behind).
 pub fn beam_range(
@@ -428,6 +446,21 @@ pub fn beam_range(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_prior_is_joined_by_inverse_variance_only_where_it_agrees() {
+        // 17.9 ± 1.2 and 20.3 ± 0.6 ms: weights 1/1.44 and 1/0.36.
+        let (l, se) = super::join_prior((0.0179, 0.0012), (0.0203, Some(0.0006))).unwrap();
+        assert!((l - 0.01982).abs() < 1e-6, "{l}");
+        assert!((se - (1.0f64 / (1.0 / 1.44e-6 + 1.0 / 0.36e-6)).sqrt()).abs() < 1e-9);
+        // 5 ms apart at ± 1 ms each: 3.5 σ of the difference, not the same sensors' latency.
+        assert_eq!(
+            super::join_prior((0.015, 0.001), (0.020, Some(0.001))),
+            None
+        );
+        // A given latency has no standard error: not joined.
+        assert_eq!(super::join_prior((0.018, 0.001), (0.020, None)), None);
+    }
+
     use super::*;
     use rand::{Rng, SeedableRng};
 

@@ -114,7 +114,8 @@ fn replay_to_peer(
         fly: fly.into(),
         mavlink_config,
     };
-    let (summary, stats) = replay_and_stream(run, Some(calib), None, poses, 2, &args).unwrap();
+    let (summary, stats) =
+        replay_and_stream(run, Some(calib), None, poses, 2, None, &args).unwrap();
     println!("{stats}");
     let got: Vec<String> = lines.map_while(Result::ok).collect();
     assert!(peer.wait().unwrap().success());

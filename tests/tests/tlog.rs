@@ -72,8 +72,16 @@ fn replay_writes_a_tlog_that_pymavlink_reads_back() {
         mavlink_config: None,
     };
     let t_start = wall_s();
-    let (_, stats) =
-        replay_and_stream(&run, Some(&calib), None, &out.join("poses.csv"), 2, &args).unwrap();
+    let (_, stats) = replay_and_stream(
+        &run,
+        Some(&calib),
+        None,
+        &out.join("poses.csv"),
+        2,
+        None,
+        &args,
+    )
+    .unwrap();
     let t_end = wall_s();
     println!("{stats}");
     let received: BTreeSet<u64> = lines

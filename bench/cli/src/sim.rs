@@ -157,9 +157,10 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
             "[3/4] flight (offline): built-in dynamic deck at {:.2} m for {:.0} s at {} Hz",
             args.bench.height, duration, args.bench.scene.rate
         );
-        let frames = crhf_runs::synth::flight(
+        let frames = crhf_runs::synth::flight_timed(
             &flight_dir,
             &args.bench.scene,
+            &args.bench.timing,
             Box::new(dynamic_deck(args.bench.height, 1.0)),
             duration,
             format!(
@@ -172,13 +173,16 @@ pub fn simulate(args: &SimArgs) -> anyhow::Result<SimOutcome> {
         // beside the flight as a live recording keeps them.
         let est_path = flight_dir.join("estimator.toml");
         crhf_runs::rundir::write_toml(&est_path, &args.bench.estimator_options())?;
-        crhf_runs::replay::replay_to_file(
+        let s = crhf_runs::replay::replay_to_file(
             &flight_dir,
             Some(&calib_path),
             Some(&est_path),
             &poses_path,
             crhf_runs::replay::default_threads(),
         )?;
+        if let Some(line) = s.tof_latency.describe(true) {
+            eprintln!("      flight: {line}");
+        }
         (frames, None, None)
     } else {
         eprintln!(

@@ -183,13 +183,15 @@ impl fmt::Display for ReplayStreamStats {
 }
 
 /// Replay `run_path` into `out` (poses.csv) and stream the `args.fly` targets to `args.mavlink`
-/// through the gate, each stamped with its frame's recorded capture time.
+/// through the gate, each stamped with its frame's recorded capture time; the ToF stamps less
+/// `tof_latency_s` when given, else less the calibration's latency (calib.toml `[tof_latency]`).
 pub fn replay_and_stream(
     run_path: &Path,
     calib: Option<&Path>,
     options: Option<&Path>,
     out: &Path,
     threads: usize,
+    tof_latency_s: Option<f64>,
     args: &StreamArgs,
 ) -> anyhow::Result<(ReplaySummary, ReplayStreamStats)> {
     let address: Address = args
@@ -230,7 +232,13 @@ pub fn replay_and_stream(
         Some(p) => load_mavlink_config(p)?,
         None => MavlinkConfig::default(),
     };
-    let s = setup(&run, calib, options)?;
+    let mut s = setup(&run, calib, options)?;
+    // Streamed, the frames go out as they are estimated: the latency must be known before the
+    // run (given, or the calibration's), not estimated from all of it.
+    s.tof_latency = match tof_latency_s {
+        Some(l) => crhf_runs::replay::TofLatency::Fixed(l),
+        None => crhf_runs::replay::TofLatency::Calibration,
+    };
     let mut gate = TargetGate::new(
         GateConfig {
             fly,
@@ -297,6 +305,11 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| args.run.join("poses.csv"));
     let threads = args.threads.unwrap_or_else(default_threads);
+    let given_s = match args.tof_latency_ms {
+        Some(ms) if ms.is_finite() => Some(ms / 1000.0),
+        Some(ms) => anyhow::bail!("--tof-latency-ms {ms}: not a number of milliseconds"),
+        None => None,
+    };
     let s = if args.stream.mavlink.is_some() {
         let (s, stats) = replay_and_stream(
             &args.run,
@@ -304,14 +317,14 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             args.options.as_deref(),
             &out,
             threads,
+            given_s,
             &args.stream,
         )?;
         println!("{stats}");
         s
     } else {
-        let latency = match args.tof_latency_ms {
-            Some(ms) if ms.is_finite() => crhf_runs::replay::TofLatency::Fixed(ms / 1000.0),
-            Some(ms) => anyhow::bail!("--tof-latency-ms {ms}: not a number of milliseconds"),
+        let latency = match given_s {
+            Some(l) => crhf_runs::replay::TofLatency::Fixed(l),
             None => crhf_runs::replay::TofLatency::Estimate,
         };
         crhf_runs::replay::replay_to_file_with(
@@ -326,30 +339,9 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             },
         )?
     };
-    let l = s.tof_latency;
-    match l.estimated_s {
-        Some(e) => println!(
-            "ToF latency estimated {:.1} ms (± {:.1} ms), applied {:.1} ms",
-            e * 1000.0,
-            l.std_error_s.unwrap_or(0.0) * 1000.0,
-            l.applied_s * 1000.0
-        ),
-        None if l.applied_s != 0.0 => {
-            println!("ToF latency {:.1} ms (given)", l.applied_s * 1000.0)
-        }
-        None if args.tof_latency_ms.is_none() && args.stream.mavlink.is_none() => {
-            match l.rejected {
-                Some((lag, se)) => println!(
-                "ToF latency not estimated: the run's motion tells {:.1} ms ± {:.1} ms, over the \
-                     {:.1} ms an estimate needs (a longer or livelier run, or --tof-latency-ms)",
-                lag * 1000.0,
-                se * 1000.0,
-                crhf_estimator::time_offset::LagOptions::default().max_std_error_s * 1000.0
-            ),
-                None => println!("ToF latency not estimated (the run's motion does not tell it)"),
-            }
-        }
-        None => {}
+    let wanted = args.tof_latency_ms.is_none() && args.stream.mavlink.is_none();
+    if let Some(line) = s.tof_latency.describe(wanted) {
+        println!("{line}");
     }
     let pct = |n: usize| 100.0 * n as f64 / s.frames.max(1) as f64;
     println!(
@@ -421,13 +413,21 @@ mod tests {
         let out = d.path().join("poses.csv");
         let run = d.path().join("no-such-run");
         for p in ["px4", "px4-vte"] {
-            let e = replay_and_stream(&run, None, None, &out, 1, &args(p, false, "daemon"))
+            let e = replay_and_stream(&run, None, None, &out, 1, None, &args(p, false, "daemon"))
                 .unwrap_err();
             assert!(format!("{e:#}").contains("--realtime"), "{e:#}");
         }
         // With --realtime it gets as far as the run directory.
-        let e =
-            replay_and_stream(&run, None, None, &out, 1, &args("px4", true, "daemon")).unwrap_err();
+        let e = replay_and_stream(
+            &run,
+            None,
+            None,
+            &out,
+            1,
+            None,
+            &args("px4", true, "daemon"),
+        )
+        .unwrap_err();
         assert!(format!("{e:#}").contains("no-such-run"), "{e:#}");
         let e = replay_and_stream(
             &run,
@@ -435,6 +435,7 @@ mod tests {
             None,
             &out,
             1,
+            None,
             &args("ardupilot", false, "plane"),
         )
         .unwrap_err();
@@ -445,6 +446,7 @@ mod tests {
             None,
             &out,
             1,
+            None,
             &args("betaflight", false, "crhf"),
         )
         .unwrap_err();

@@ -629,9 +629,18 @@ pub fn shared_latency(
     Ok(match (l.estimated_s, l.std_error_s) {
         (Some(e), Some(se)) => {
             println!(
-                "ToF latency from the {LATENCY_FLIGHT_S} s calibration flight: {:.1} ms (± {:.1} ms), given to every scene",
+                "ToF latency from the {LATENCY_FLIGHT_S} s calibration flight: {:.1} ms (± {:.1} ms){}, {:.1} ms given to every scene",
                 e * 1e3,
-                se * 1e3
+                se * 1e3,
+                match l.joined {
+                    Some((c, cs)) => format!(
+                        ", joined with the ToF calibration's {:.1} ms (± {:.1} ms)",
+                        c * 1e3,
+                        cs * 1e3
+                    ),
+                    None => String::new(),
+                },
+                l.applied_s * 1e3
             );
             TofLatency::Fixed(l.applied_s)
         }

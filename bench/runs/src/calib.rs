@@ -125,6 +125,18 @@ pub struct TofLatencySection {
     pub given: bool,
 }
 
+impl TofLatencySection {
+    /// The latency taken off (s) and, when estimated rather than given, its standard error (s):
+    /// what a flight starts from and joins its own estimate with. `None` when nothing was taken
+    /// off.
+    pub fn prior_s(&self) -> Option<(f64, Option<f64>)> {
+        (self.applied_ms != 0.0).then(|| {
+            let se = (!self.given).then_some(self.std_error_ms).flatten();
+            (self.applied_ms / 1000.0, se.map(|s| s / 1000.0))
+        })
+    }
+}
+
 /// Rig sensors of a `[rig]` section.
 pub fn rig_sensors(rig: &RigSection) -> Vec<RigSensor> {
     rig.sensors

@@ -9,6 +9,7 @@ use crhf_estimator::frame::{
     Calibration, EstimatorOptions, FrameEstimate, FrameEstimator, TagSpec,
 };
 use crhf_estimator::roi::TagFinder;
+use crhf_estimator::time_offset;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::mpsc;
@@ -42,6 +43,11 @@ pub struct ReplaySetup {
     pub opts: EstimatorOptions,
     /// ToF stamps: as recorded (the default of [`setup`]), estimated or a given latency.
     pub tof_latency: TofLatency,
+    /// The latency the ToF calibration took off its stamps (s; calib.toml `[tof_latency]
+    /// applied_ms`), when it took one, and its standard error (s; none when it was given): the
+    /// sensors' latency as far as the calibration knew it, joined with a run's own estimate
+    /// where the two agree and used where the run's motion does not tell one.
+    pub calib_latency: Option<(f64, Option<f64>)>,
 }
 
 /// Resolve calibration and options for a run (`calib` = explicit file or RUN/calib.toml).
@@ -115,11 +121,16 @@ pub fn setup(
         }
         None => EstimatorOptions::default(),
     };
+    let calib_latency = cf
+        .as_ref()
+        .and_then(|c| c.tof_latency)
+        .and_then(|l| l.prior_s());
     Ok(ReplaySetup {
         calib: calibration,
         tag,
         opts,
         tof_latency: TofLatency::AsRecorded,
+        calib_latency,
     })
 }
 
@@ -128,11 +139,16 @@ pub fn setup(
 pub enum TofLatency {
     /// Use the stamps as recorded.
     AsRecorded,
-    /// Estimate the ToF–camera lag from the run (estimator::time_offset) and apply it.
+    /// Estimate the ToF–camera lag from the run (estimator::time_offset) and apply it; where
+    /// the run's motion does not tell it, apply the calibration's
+    /// ([`ReplaySetup::calib_latency`]).
     #[default]
     Estimate,
     /// The readings were stamped this long after they were measured (s); 0 = as recorded.
     Fixed(f64),
+    /// The calibration's latency ([`ReplaySetup::calib_latency`]; as recorded without one),
+    /// known before the run: what a replay streamed in real time applies.
+    Calibration,
 }
 
 /// An estimate below this (s), or below three of its standard errors, is not told from zero and
@@ -153,6 +169,67 @@ pub struct LatencyReport {
     /// The search's best lag and its standard error (s) when that error was over the bar an
     /// estimate needs (`LagOptions::max_std_error_s`): why nothing was estimated.
     pub rejected: Option<(f64, f64)>,
+    /// `applied_s` is the ToF calibration's latency (calib.toml `[tof_latency]`), the run's own
+    /// motion not telling one.
+    pub from_calibration: bool,
+    /// The calibration's latency and standard error (s) the run's estimate was joined with
+    /// (`time_offset::join_prior`): `applied_s` is their inverse-variance mean.
+    pub joined: Option<(f64, f64)>,
+}
+
+impl LatencyReport {
+    /// What the replay did about the ToF latency, as one line for the user; `estimate_wanted`
+    /// false (a latency given, or a stream that cannot estimate) says nothing where nothing was
+    /// estimated and nothing applied.
+    pub fn describe(&self, estimate_wanted: bool) -> Option<String> {
+        let ms = |s: f64| s * 1000.0;
+        let bar_ms = ms(time_offset::LagOptions::default().max_std_error_s);
+        Some(match (self.estimated_s, self.rejected) {
+            (Some(e), _) => {
+                let se = ms(self.std_error_s.unwrap_or(0.0));
+                match self.joined {
+                    Some((c, cs)) => format!(
+                        "ToF latency estimated {:.1} ms (± {se:.1} ms), joined with the \
+                         calibration's {:.1} ms (± {:.1} ms): applied {:.1} ms",
+                        ms(e),
+                        ms(c),
+                        ms(cs),
+                        ms(self.applied_s)
+                    ),
+                    None => format!(
+                        "ToF latency estimated {:.1} ms (± {se:.1} ms), applied {:.1} ms",
+                        ms(e),
+                        ms(self.applied_s)
+                    ),
+                }
+            }
+            (None, Some((lag, se))) if self.from_calibration => format!(
+                "ToF latency {:.1} ms from the calibration (calib.toml [tof_latency]) applied: \
+                 the run's own motion tells {:.1} ms ± {:.1} ms, over the {bar_ms:.1} ms an \
+                 estimate needs",
+                ms(self.applied_s),
+                ms(lag),
+                ms(se)
+            ),
+            (None, None) if self.from_calibration => format!(
+                "ToF latency {:.1} ms from the calibration (calib.toml [tof_latency]) applied",
+                ms(self.applied_s)
+            ),
+            (None, _) if self.applied_s != 0.0 => {
+                format!("ToF latency {:.1} ms (given)", ms(self.applied_s))
+            }
+            (None, Some((lag, se))) if estimate_wanted => format!(
+                "ToF latency not estimated: the run's motion tells {:.1} ms ± {:.1} ms, over the \
+                 {bar_ms:.1} ms an estimate needs (a longer or livelier run, or --tof-latency-ms)",
+                ms(lag),
+                ms(se)
+            ),
+            (None, None) if estimate_wanted => {
+                "ToF latency not estimated (the run's motion does not tell it)".into()
+            }
+            _ => return None,
+        })
+    }
 }
 
 /// The ToF–camera lag of `run`: each sensor's readings against the range its beam would read on
@@ -378,12 +455,28 @@ pub fn replay_frames(
                     report.estimated_s = Some(e.lag_s);
                     report.rms_m = Some(e.rms_m);
                     report.std_error_s = Some(e.std_error_s);
-                    if e.lag_s.abs() >= LATENCY_DEAD_BAND_S.max(3.0 * e.std_error_s) {
-                        report.applied_s = e.lag_s;
+                    let (mut lag, mut se) = (e.lag_s, e.std_error_s);
+                    let prior = setup.calib_latency;
+                    if let Some(j) =
+                        prior.and_then(|p| time_offset::join_prior((e.lag_s, e.std_error_s), p))
+                    {
+                        (lag, se) = j;
+                        report.joined = prior.map(|(l, s)| (l, s.unwrap_or(0.0)));
+                    }
+                    if lag.abs() >= LATENCY_DEAD_BAND_S.max(3.0 * se) {
+                        report.applied_s = lag;
                     }
                 }
                 Some(e) => report.rejected = Some((e.lag_s, e.std_error_s)),
                 None => {}
+            }
+            // The sensors' latency does not change between the calibration and a flight: where
+            // the flight cannot tell it (too short, too still, too noisy), the calibration's.
+            if report.estimated_s.is_none() {
+                if let Some((l, _)) = setup.calib_latency {
+                    report.applied_s = l;
+                    report.from_calibration = true;
+                }
             }
             let mut stage = Stage::new(setup, &run.ranges, report.applied_s)?;
             for (f, d) in frames.iter().zip(dets) {
@@ -397,6 +490,10 @@ pub fn replay_frames(
         policy => {
             let shift = match policy {
                 TofLatency::Fixed(l) => l,
+                TofLatency::Calibration => {
+                    report.from_calibration = setup.calib_latency.is_some();
+                    setup.calib_latency.map_or(0.0, |c| c.0)
+                }
                 _ => 0.0,
             };
             report.applied_s = shift;

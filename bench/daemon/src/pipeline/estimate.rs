@@ -31,6 +31,9 @@ pub(super) struct EstimatorSetup {
     pub(super) tag: TagSpec,
     pub(super) opts: EstimatorOptions,
     pub(super) tof_latency: super::latency::TofLatencyMode,
+    /// The ToF calibration's latency and its standard error (s; calib.toml `[tof_latency]`), if
+    /// it took one.
+    pub(super) calib_latency: Option<(f64, Option<f64>)>,
 }
 
 /// Start the detect and estimate stages: frames from `latest` until it closes, estimates to the
@@ -64,6 +67,7 @@ fn estimator_thread(
         tag,
         opts,
         tof_latency,
+        calib_latency,
     } = setup;
     let (pad, det_opts) = (tag.clone(), opts.detector);
     let tag_size_m = tag.size_m;
@@ -73,6 +77,7 @@ fn estimator_thread(
         est.calib.rig.clone(),
         est.opts.tof_footprint_deg,
         tof_latency,
+        calib_latency,
         &align,
     );
     let lens = est.calib.camera;

@@ -80,22 +80,55 @@ pub(super) struct LatencyTracker {
     pub(super) last: Option<LagEstimate>,
     /// The estimate last logged without applying it.
     last_said: Option<f64>,
+    /// The ToF calibration's latency and its standard error (s), applied while no estimate is
+    /// significant, joined with one that agrees.
+    calibrated: Option<(f64, Option<f64>)>,
+}
+
+/// The shift before any estimate: the fixed latency; in `"apply"` mode the calibration's.
+fn initial_shift(mode: TofLatencyMode, calibrated: Option<(f64, Option<f64>)>) -> f64 {
+    match mode {
+        TofLatencyMode::Fixed(s) => s,
+        TofLatencyMode::Apply => calibrated.map_or(0.0, |c| c.0),
+        TofLatencyMode::Log => 0.0,
+    }
+}
+
+/// What `"apply"` mode takes off the stamps after `est`: a significant estimate (beyond
+/// [`SIGMAS`] standard errors from zero), joined with the calibration's where the two agree
+/// (`time_offset::join_prior`, as `crhf replay` does), else the calibration's latency, else
+/// nothing.
+fn apply_target(est: &LagEstimate, calibrated: Option<(f64, Option<f64>)>) -> f64 {
+    if est.lag_s.abs() >= SIGMAS * est.std_error_s {
+        calibrated
+            .and_then(|c| crhf_estimator::time_offset::join_prior((est.lag_s, est.std_error_s), c))
+            .map_or(est.lag_s, |j| j.0)
+    } else {
+        calibrated.map_or(0.0, |c| c.0)
+    }
 }
 
 impl LatencyTracker {
     /// A tracker for `rig`'s beams (the calibrated rig the estimator uses), each a cone of
     /// `footprint_deg` (0: a ray), doing what `mode` says with its estimates; a fixed latency
-    /// is applied to `align` at once.
+    /// is applied to `align` at once, and so, in `"apply"` mode, is the latency the ToF
+    /// calibration took off its own stamps (`calibrated`, calib.toml `[tof_latency]`, with its
+    /// standard error) until the run's motion tells one.
     pub(super) fn new(
         rig: Vec<RigSensor>,
         footprint_deg: f64,
         mode: TofLatencyMode,
+        calibrated: Option<(f64, Option<f64>)>,
         align: &SharedAlign,
     ) -> Self {
-        let applied_s = match mode {
-            TofLatencyMode::Fixed(s) => s,
-            _ => 0.0,
-        };
+        let applied_s = initial_shift(mode, calibrated);
+        if let Some((c, _)) = calibrated {
+            tracing::info!(
+                "ToF latency from the calibration (calib.toml [tof_latency]) {:.1} ms; applied {:.1} ms until the run's motion tells it",
+                c * 1e3,
+                applied_s * 1e3
+            );
+        }
         lock(align).shift_s = applied_s;
         let (jtx, jrx) = mpsc::channel::<Vec<LagChannel>>();
         let (rtx, rrx) = mpsc::channel();
@@ -119,6 +152,7 @@ impl LatencyTracker {
             results: rrx,
             applied_s,
             mode,
+            calibrated,
             last: None,
             last_said: None,
         }
@@ -154,8 +188,7 @@ impl LatencyTracker {
             self.busy = false;
             if let Some(est) = r {
                 self.last = Some(est);
-                let significant = est.lag_s.abs() >= SIGMAS * est.std_error_s;
-                let target = if significant { est.lag_s } else { 0.0 };
+                let target = apply_target(&est, self.calibrated);
                 if self.mode != TofLatencyMode::Apply {
                     if self
                         .last_said
@@ -208,7 +241,37 @@ impl LatencyTracker {
 
 #[cfg(test)]
 mod tests {
-    use super::TofLatencyMode;
+    use super::*;
+
+    fn est(lag_ms: f64, se_ms: f64) -> LagEstimate {
+        LagEstimate {
+            lag_s: lag_ms / 1e3,
+            std_error_s: se_ms / 1e3,
+            rms_m: 0.001,
+            samples: 100,
+        }
+    }
+
+    #[test]
+    fn apply_mode_starts_from_the_calibrations_latency_and_keeps_it_while_the_run_cannot_tell() {
+        let cal = Some((0.0203, Some(0.0006)));
+        assert_eq!(initial_shift(TofLatencyMode::Apply, cal), 0.0203);
+        assert_eq!(initial_shift(TofLatencyMode::Apply, None), 0.0);
+        assert_eq!(
+            initial_shift(TofLatencyMode::Log, cal),
+            0.0,
+            "log applies nothing"
+        );
+        assert_eq!(initial_shift(TofLatencyMode::Fixed(0.012), cal), 0.012);
+        // A significant estimate that agrees is joined (inverse-variance); one that does not
+        // wins alone; one not told from zero leaves the calibration's.
+        let j = apply_target(&est(19.0, 0.6), cal);
+        assert!((j - 0.01965).abs() < 1e-9, "{j}");
+        assert_eq!(apply_target(&est(19.0, 0.6), Some((0.0203, None))), 0.019);
+        assert_eq!(apply_target(&est(14.0, 0.5), cal), 0.014);
+        assert_eq!(apply_target(&est(4.0, 2.0), cal), 0.0203);
+        assert_eq!(apply_target(&est(4.0, 2.0), None), 0.0);
+    }
 
     #[derive(serde::Deserialize)]
     struct Cfg {

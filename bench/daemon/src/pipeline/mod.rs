@@ -238,6 +238,11 @@ pub async fn run<P: Platform + 'static>(
             tag: cfg.tag.clone(),
             opts: cfg.opts,
             tof_latency: cfg.tof_latency,
+            calib_latency: cfg
+                .calib_file
+                .as_ref()
+                .and_then(|c| c.tof_latency)
+                .and_then(|l| l.prior_s()),
         },
         latest.clone(),
         align,
