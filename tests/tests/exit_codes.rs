@@ -215,7 +215,7 @@ fn cases() -> Vec<Case> {
         case("calib.toml [tag] family unknown", 65, "tag.family", replay_calib("family = \"tag36h11\"", "family = \"tag37h11\"")),
         case("calib.toml [tag] id outside the family", 65, "tag.id", replay_calib("id = 3", "id = 600")),
         case("calib.toml sensor 10 m away", 65, "rig.sensors[0].x", replay_calib("x = 0.09687362902255703", "x = 10.0")),
-        case("calib.toml table distances not increasing", 65, "tof[0].d_m[1]", replay_calib("d_m = [\n    0.302,", "d_m = [\n    0.5,")),
+        case("calib.toml table distances not increasing", 65, "tof[0].d_m[1]", replay_calib("d_m = [\n    0.", "d_m = [\n    0.9")),
         case("calib.toml table of a sensor not in the rig", 65, "tof[0].sensor", replay_calib("sensor = 1\n", "sensor = 9\n")),
         case("calib.toml missing", 65, "cannot read", |f, d| {
             strs(&["replay", &s(&f.flight), "--calib", &s(&d.join("none.toml"))])
