@@ -120,6 +120,12 @@ pub struct TofSample {
     pub v_px: f64,
 }
 
+/// Largest step (px) a table's u or v may take against its trend ([`TofTable::reversal_px`]):
+/// pad centroids are measured to a fraction of a pixel, and a calibration smooths noisy ranges
+/// before it writes a table ([`TofTable::from_calibration_samples`]), so more is a pad
+/// mistaken, not noise.
+pub const MAX_TABLE_REVERSAL_PX: f64 = 2.0;
+
 /// Neighbours on each side (by distance) a calibration sample is judged against
 /// ([`off_track`]).
 pub const TRACK_NEIGHBOURS: usize = 8;
@@ -128,6 +134,9 @@ pub const TRACK_NEIGHBOURS: usize = 8;
 pub const TRACK_SIGMAS: f64 = 5.0;
 /// See [`TRACK_SIGMAS`] (px): the pad centroid's own noise, below which nothing is an outlier.
 pub const TRACK_FLOOR_PX: f64 = 0.5;
+/// See [`TRACK_SIGMAS`] (m): along the track, a range this close to its neighbours' is not a
+/// stray whatever their spread (a millimetre-quantised sensor starting a rise reads 2 mm off).
+pub const TRACK_FLOOR_M: f64 = 0.005;
 
 /// Candidate pairs [`gross_strays`] tries.
 const GROSS_PAIRS: usize = 500;
@@ -190,10 +199,12 @@ fn gross_strays(s: &[TofSample]) -> Vec<bool> {
 /// Which of `s` (sorted by distance) are off the beam's track: a stray range (a sensor's
 /// outlier, a reading interpolated across one) puts a sample at a distance whose pixel it does
 /// not have. Gross strays first ([`gross_strays`]); then each remaining sample against a robust
-/// `a/d + c` fit (eq. 17–27) of its [`TRACK_NEIGHBOURS`] remaining neighbours on each side —
-/// local, so lens distortion and a beam origin off the camera's plane do not bend the model —
-/// in u and in v, against the neighbours' own robust spread (1.4826 × median absolute
-/// residual), which grows where a noisy range moves the pixel most (near the lens). Fewer than
+/// `a/d + c` fit (eq. 17–27) of its [`TRACK_NEIGHBOURS`] remaining neighbours on each side
+/// (local, so lens distortion and a beam origin off the camera's plane do not bend the model),
+/// [`TRACK_SIGMAS`] × the neighbours' own robust spread (1.4826 × median absolute residual)
+/// apart: along the track in metres of range (plus [`TRACK_FLOOR_M`], or [`TRACK_FLOOR_PX`] of
+/// it where that is more), across it in pixels (plus [`TRACK_FLOOR_PX`]), so σ 20 mm ranges
+/// near the lens are not strays. Fewer than
 /// 2 × [`TRACK_NEIGHBOURS`] + 1 samples: none is judged.
 pub fn off_track(s: &[TofSample]) -> Vec<bool> {
     let n = s.len();
@@ -250,7 +261,8 @@ pub fn off_track(s: &[TofSample]) -> Vec<bool> {
         }
         let (sa, sc) = (1.4826 * median(&mut along), 1.4826 * median(&mut perp));
         let (a, c, g) = split(&s[i]);
-        if a > TRACK_SIGMAS * sa + TRACK_FLOOR_PX / g || c > TRACK_SIGMAS * sc + TRACK_FLOOR_PX {
+        let floor_m = TRACK_FLOOR_M.max(TRACK_FLOOR_PX / g);
+        if a > TRACK_SIGMAS * sa + floor_m || c > TRACK_SIGMAS * sc + TRACK_FLOOR_PX {
             out[i] = true;
         }
     }
@@ -288,14 +300,18 @@ fn smooth_track(s: &[TofSample]) -> Vec<TofSample> {
 }
 
 /// What [`TofTable::from_calibration_samples`] did with a sensor's samples.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct TableCleaning {
     /// Usable samples given (finite, positive distance).
     pub samples: usize,
     /// Left out as off the track ([`off_track`]).
     pub off_track: usize,
+    /// The samples left out, by distance.
+    pub left_out: Vec<TofSample>,
     /// Knots of the table written.
     pub knots: usize,
+    /// The samples turned back by more than their noise and were smoothed and pooled.
+    pub smoothed: bool,
 }
 
 /// Pool adjacent samples (sorted by distance) until u and v are each monotone in the direction
@@ -389,8 +405,9 @@ impl TofTable {
     }
 
     /// Build a calibration run's table from its samples: samples off their neighbours' track
-    /// left out ([`off_track`]: stray ranges), the rest smoothed along the track
-    /// ([`smooth_track`]), then pooled until the table is monotone in
+    /// left out ([`off_track`]: stray ranges); if the rest turn back by more than their noise
+    /// ([`TofTable::reversal_tolerance_px`]), smoothed along the track ([`smooth_track`]) and
+    /// pooled until the table is monotone in
     /// distance ([`pool_monotone`]) along each axis whose trend stands out of the noise (its
     /// change over the table more than 10 × the global robust fit's spread); samples closer
     /// than `merge_m` pooled too. What [`TofTable::from_samples`] would keep of clean samples
@@ -414,12 +431,28 @@ impl TofTable {
         };
         let off = off_track(&s);
         report.off_track = off.iter().filter(|&&o| o).count();
+        report.left_out = s
+            .iter()
+            .zip(&off)
+            .filter(|(_, &o)| o)
+            .map(|(x, _)| *x)
+            .collect();
         let kept: Vec<TofSample> = s
             .iter()
             .zip(&off)
             .filter(|(_, &o)| !o)
             .map(|(x, _)| *x)
             .collect();
+        // Samples that already draw a monotone track (within their noise and well within what a
+        // replay accepts, as a clean run's do) are the table as they are, the paper's (eq.
+        // 18–27); only a track that turns back is smoothed and pooled.
+        let raw = Self::from_samples(sensor, &kept, merge_m)?;
+        let rev = raw.reversal_px();
+        if rev <= raw.reversal_tolerance_px() && rev <= 0.5 * MAX_TABLE_REVERSAL_PX {
+            report.knots = raw.d_m.len();
+            return Ok((raw, report));
+        }
+        report.smoothed = true;
         let d: Vec<f64> = kept.iter().map(|x| x.d_m).collect();
         let trend = [|x: &TofSample| x.u_px, |x: &TofSample| x.v_px].map(|axis| {
             let vals: Vec<f64> = kept.iter().map(axis).collect();
@@ -677,6 +710,7 @@ mod tests {
             let (t, c) = TofTable::from_calibration_samples(1, &s, 1e-6).unwrap();
             assert_eq!(c.samples, 90);
             assert!(c.off_track >= 3 && c.off_track <= 6, "seed {seed}: {c:?}");
+            assert!(c.smoothed);
             assert_eq!(t.reversal_px(), 0.0, "pooled monotone");
             assert!(c.knots >= 10 && c.knots < 90, "{c:?}");
             let (lo, hi) = t.domain();
@@ -703,16 +737,29 @@ mod tests {
     }
 
     #[test]
-    fn an_axis_without_a_trend_is_not_pooled_and_clean_samples_are_kept_whole() {
-        // A beam on the optical axis: u does not move with distance, only its noise does.
-        let s = rise(60, [0.0, 44.0], 0.0, &[], 4);
+    fn clean_samples_are_the_table_as_they_came() {
+        let s = rise(60, [44.0, -44.0], 0.0, &[], 4);
         let (t, c) = TofTable::from_calibration_samples(1, &s, 1e-6).unwrap();
-        assert_eq!(c.off_track, 0);
-        assert!(
-            c.knots >= 55,
-            "exact ranges, v monotone: (nearly) every sample a knot, {c:?}"
-        );
-        assert_eq!(t.d_m.len(), c.knots);
+        assert_eq!((c.off_track, c.smoothed, c.knots), (0, false, 60), "{c:?}");
+        assert_eq!(t, TofTable::from_samples(1, &s, 1e-6).unwrap());
+    }
+
+    #[test]
+    fn an_axis_without_a_trend_is_not_held_to_one() {
+        // A beam on the optical axis: u does not move with distance, only its noise does.
+        // Held to a direction, its noise would pool the whole table into a few knots.
+        let s = rise(90, [0.0, 44.0], 0.02, &[], 1);
+        let (t, c) = TofTable::from_calibration_samples(1, &s, 1e-6).unwrap();
+        assert!(c.smoothed && c.knots >= 10, "{c:?}");
+        assert_eq!(t.reversal_px().min(1.0), t.reversal_px(), "u's noise only");
+        for d in [0.6, 1.0, 1.5] {
+            let (u, v) = t.pixel_at(d);
+            assert!((u - 258.0).abs() < 0.3, "u({d}) = {u}");
+            assert!(
+                (v - (44.0 / d + 252.0)).abs() < 44.0 / (d * d) * 0.015 + 0.3,
+                "v({d}) = {v}"
+            );
+        }
     }
 
     #[test]

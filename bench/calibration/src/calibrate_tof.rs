@@ -239,6 +239,15 @@ pub fn fit_tables(
                         c.off_track,
                         c.samples
                     );
+                    for x in &c.left_out {
+                        tracing::debug!(
+                            "sensor {}: left out d {:.4} m at ({:.2}, {:.2}) px",
+                            k + 1,
+                            x.d_m,
+                            x.u_px,
+                            x.v_px
+                        );
+                    }
                     if c.off_track * 10 > c.samples {
                         tracing::warn!("{msg} — check the pad and the sensor");
                     } else {

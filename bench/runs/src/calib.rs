@@ -12,9 +12,7 @@ use crhf_estimator::CameraModel;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// Largest step (px) a table's u or v may take against its trend ([`TofTable::reversal_px`]):
-/// pad centroids are measured to a fraction of a pixel, so more is a pad mistaken, not noise.
-pub const MAX_TABLE_REVERSAL_PX: f64 = 2.0;
+pub use crhf_estimator::tof::MAX_TABLE_REVERSAL_PX;
 
 /// One sensor's table as stored.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
