@@ -203,3 +203,65 @@ fn calibrate_tof_estimates_the_latency_of_a_stepped_rise_and_fits_the_tables_wit
         .to_string();
     assert!(err.contains("tof_latency.std_error_ms"), "{err}");
 }
+
+#[test]
+fn a_flight_takes_the_calibrations_latency_where_its_own_motion_cannot_tell_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cal = late_calibration(dir.path(), 6);
+    let told = cal.tof_latency.expect("a stepped rise tells the lag");
+    let (cal_s, cal_se) = (told.applied_ms / 1e3, told.std_error_ms.unwrap() / 1e3);
+    assert!((cal_s - 0.020).abs() <= 0.002, "{told:?}");
+    let path = dir.path().join("calib.toml");
+    cal.save(&path).unwrap();
+    let late = TofTimingArgs {
+        tof_latency_ms: 20.0,
+        tof_jitter_ms: 2.0,
+    };
+
+    // A still deck tells no lag: the calibration's is applied, and said to be.
+    let still = dir.path().join("still");
+    flight_timed(
+        &still,
+        &SceneArgs::default(),
+        &late,
+        Box::new(dynamic_deck(1.2, 0.0)),
+        3.0,
+        "still deck, ToF stamped late".into(),
+    )
+    .unwrap();
+    let s = replay_to_file(&still, Some(&path), None, &still.join("poses.csv"), 2).unwrap();
+    let l = s.tof_latency;
+    assert_eq!(l.estimated_s, None, "{l:?}");
+    assert!(l.from_calibration && l.applied_s == cal_s, "{l:?}");
+    assert!(l.describe(true).unwrap().contains("from the calibration"));
+
+    // A heaving deck tells it; the two agree and are joined: the applied lag lies between them,
+    // nearer the one with the smaller standard error.
+    let heave = dir.path().join("heave");
+    heaving_flight(&heave, &SceneArgs::default(), 20.0, 2.0);
+    let s = replay_to_file(&heave, Some(&path), None, &heave.join("poses.csv"), 2).unwrap();
+    let l = s.tof_latency;
+    let (est, se) = (l.estimated_s.unwrap(), l.std_error_s.unwrap());
+    assert_eq!(l.joined, Some((cal_s, cal_se)), "{l:?}");
+    let w = (1.0 / (se * se)) / (1.0 / (se * se) + 1.0 / (cal_se * cal_se));
+    assert!(
+        (l.applied_s - (w * est + (1.0 - w) * cal_s)).abs() < 1e-12,
+        "{l:?}"
+    );
+    assert!((l.applied_s - 0.020).abs() <= 0.003, "{l:?}");
+
+    // What a stream applies: the calibration's, known before the first frame.
+    let s = replay_to_file_with(
+        &heave,
+        Some(&path),
+        None,
+        &heave.join("poses-streamed.csv"),
+        2,
+        ReplayOverrides {
+            latency: TofLatency::Calibration,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(s.tof_latency.from_calibration && s.tof_latency.applied_s == cal_s);
+}
