@@ -54,8 +54,9 @@ pub struct DaemonConfig {
     /// `[foxglove]`: the live view (`crate::live_view`).
     #[serde(default)]
     pub foxglove: Option<FoxgloveConfig>,
-    /// The ToF latency (docs/daemon.md, "ToF latency"): `"log"` (estimate and report, the
-    /// default), `"apply"` (take a significant estimate off the stamps) or milliseconds (fixed).
+    /// The ToF latency (docs/daemon.md, "ToF latency"): `"calibration"` (the default: the ToF
+    /// calibration's, joined with estimates that agree), `"log"` (estimate and report),
+    /// `"apply"` (take a significant estimate off the stamps) or milliseconds (fixed).
     #[serde(default)]
     pub tof_latency: crate::pipeline::TofLatencyMode,
 }

@@ -20,9 +20,14 @@ use std::sync::mpsc;
 /// What the daemon does about the ToF latency (bench.toml `tof_latency`).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub enum TofLatencyMode {
-    /// Estimate it and say so (log, report); take nothing off the stamps. The default: an
-    /// estimate applied wrongly would move every range.
+    /// Take the ToF calibration's latency (calib.toml `[tof_latency]`) off every stamp, and an
+    /// online estimate joined with it where the two agree; an estimate that disagrees, or any
+    /// estimate without a calibration latency, is only said. The default: a measured latency is
+    /// applied, an uncorroborated estimate (one came out 14.9 ± 2.0 ms on a profile of holds and
+    /// ramps with none) never is.
     #[default]
+    Calibration,
+    /// Estimate it and say so (log, report); take nothing off the stamps.
     Log,
     /// Estimate it and take a significant estimate off every later stamp.
     Apply,
@@ -39,10 +44,11 @@ impl<'de> serde::Deserialize<'de> for TofLatencyMode {
             Ms(f64),
         }
         match Raw::deserialize(d)? {
+            Raw::Word(w) if w == "calibration" => Ok(Self::Calibration),
             Raw::Word(w) if w == "log" => Ok(Self::Log),
             Raw::Word(w) if w == "apply" => Ok(Self::Apply),
             Raw::Word(w) => Err(serde::de::Error::custom(format!(
-                "{w:?}: expected \"log\", \"apply\" or a latency in milliseconds"
+                "{w:?}: expected \"calibration\", \"log\", \"apply\" or a latency in milliseconds"
             ))),
             Raw::Ms(ms) if ms.is_finite() && (0.0..=500.0).contains(&ms) => {
                 Ok(Self::Fixed(ms / 1000.0))
@@ -85,13 +91,28 @@ pub(super) struct LatencyTracker {
     calibrated: Option<(f64, Option<f64>)>,
 }
 
-/// The shift before any estimate: the fixed latency; in `"apply"` mode the calibration's.
+/// The shift before any estimate: the fixed latency; in `"apply"` and `"calibration"` mode the
+/// calibration's.
 fn initial_shift(mode: TofLatencyMode, calibrated: Option<(f64, Option<f64>)>) -> f64 {
     match mode {
         TofLatencyMode::Fixed(s) => s,
-        TofLatencyMode::Apply => calibrated.map_or(0.0, |c| c.0),
+        TofLatencyMode::Apply | TofLatencyMode::Calibration => calibrated.map_or(0.0, |c| c.0),
         TofLatencyMode::Log => 0.0,
     }
+}
+
+/// What `"calibration"` mode takes off the stamps after `est`: the estimate joined with the
+/// calibration's where the two agree (`time_offset::join_prior`; `true`), else the
+/// calibration's (`false`); `None` without one (nothing is applied).
+fn calibration_target(
+    est: &LagEstimate,
+    calibrated: Option<(f64, Option<f64>)>,
+) -> Option<(f64, bool)> {
+    let c = calibrated?;
+    Some(
+        crhf_estimator::time_offset::join_prior((est.lag_s, est.std_error_s), c)
+            .map_or((c.0, false), |j| (j.0, true)),
+    )
 }
 
 /// What `"apply"` mode takes off the stamps after `est`: a significant estimate (beyond
@@ -188,34 +209,51 @@ impl LatencyTracker {
             self.busy = false;
             if let Some(est) = r {
                 self.last = Some(est);
-                let target = apply_target(&est, self.calibrated);
-                if self.mode != TofLatencyMode::Apply {
-                    if self
-                        .last_said
-                        .is_none_or(|l| (l - est.lag_s).abs() >= MIN_CHANGE_S)
+                // What to take off now, or why nothing changes (said once per estimate moved).
+                let (target, why_not) = match self.mode {
+                    TofLatencyMode::Apply => (Some(apply_target(&est, self.calibrated)), None),
+                    TofLatencyMode::Calibration => match calibration_target(&est, self.calibrated)
                     {
-                        self.last_said = Some(est.lag_s);
+                        Some((t, true)) => (Some(t), None),
+                        Some((c, false)) => (
+                            None,
+                            Some(format!(
+                                "tof_latency = \"calibration\": it disagrees with the calibration's {:.1} ms",
+                                c * 1e3
+                            )),
+                        ),
+                        None => (
+                            None,
+                            Some("tof_latency = \"calibration\": calib.toml has none".into()),
+                        ),
+                    },
+                    TofLatencyMode::Fixed(_) => (None, Some("tof_latency = a fixed value".into())),
+                    TofLatencyMode::Log => (None, Some("tof_latency = \"log\"".into())),
+                };
+                if let Some(target) = target {
+                    if (target - self.applied_s).abs() >= MIN_CHANGE_S {
+                        self.applied_s = target;
+                        lock(align).shift_s = target;
                         said = Some(format!(
-                            "ToF latency estimated {:.1} ms (± {:.1} ms, {} samples), not applied (tof_latency = {}; applied {:.1} ms)",
+                            "ToF latency estimated {:.1} ms (± {:.1} ms, {} samples), applied {:.1} ms",
                             est.lag_s * 1e3,
                             est.std_error_s * 1e3,
                             est.samples,
-                            match self.mode {
-                                TofLatencyMode::Fixed(_) => "a fixed value",
-                                _ => "\"log\"",
-                            },
-                            self.applied_s * 1e3
+                            target * 1e3
                         ));
                     }
-                } else if (target - self.applied_s).abs() >= MIN_CHANGE_S {
-                    self.applied_s = target;
-                    lock(align).shift_s = target;
+                } else if self
+                    .last_said
+                    .is_none_or(|l| (l - est.lag_s).abs() >= MIN_CHANGE_S)
+                {
+                    self.last_said = Some(est.lag_s);
                     said = Some(format!(
-                        "ToF latency estimated {:.1} ms (± {:.1} ms, {} samples), applied {:.1} ms",
+                        "ToF latency estimated {:.1} ms (± {:.1} ms, {} samples), not applied ({}; applied {:.1} ms)",
                         est.lag_s * 1e3,
                         est.std_error_s * 1e3,
                         est.samples,
-                        target * 1e3
+                        why_not.unwrap_or_default(),
+                        self.applied_s * 1e3
                     ));
                 }
             }
@@ -273,6 +311,23 @@ mod tests {
         assert_eq!(apply_target(&est(4.0, 2.0), None), 0.0);
     }
 
+    #[test]
+    fn calibration_mode_applies_the_calibrations_latency_and_only_estimates_that_agree() {
+        let cal = Some((0.0203, Some(0.0006)));
+        assert_eq!(TofLatencyMode::default(), TofLatencyMode::Calibration);
+        assert_eq!(initial_shift(TofLatencyMode::Calibration, cal), 0.0203);
+        assert_eq!(initial_shift(TofLatencyMode::Calibration, None), 0.0);
+        let (j, joined) = calibration_target(&est(19.0, 0.6), cal).unwrap();
+        assert!(joined && (j - 0.01965).abs() < 1e-9, "{j}");
+        // An estimate far from the calibration's (14.9 ± 2.0 ms where a profile tells a lag
+        // poorly) is not taken; without a calibration latency none is.
+        assert_eq!(
+            calibration_target(&est(10.0, 1.0), cal),
+            Some((0.0203, false))
+        );
+        assert_eq!(calibration_target(&est(14.9, 2.0), None), None);
+    }
+
     #[derive(serde::Deserialize)]
     struct Cfg {
         tof_latency: TofLatencyMode,
@@ -286,6 +341,7 @@ mod tests {
 
     #[test]
     fn tof_latency_is_log_apply_or_milliseconds() {
+        assert_eq!(parse("\"calibration\""), Ok(TofLatencyMode::Calibration));
         assert_eq!(parse("\"log\""), Ok(TofLatencyMode::Log));
         assert_eq!(parse("\"apply\""), Ok(TofLatencyMode::Apply));
         assert_eq!(parse("20"), Ok(TofLatencyMode::Fixed(0.020)));
