@@ -1,0 +1,165 @@
+//! Held-out scenes from a renderer that is none of ours (tests/peers/independent_scene.py:
+//! OpenCV's lens, the AprilTag C library's own tag image, its own ToF geometry), written in the
+//! run-directory layout and taken through the user's commands, `crhf calibrate tof` then `crhf
+//! replay`, as a lab's recordings would be (issue 17). The rig is bent (sensors 3 mm off their
+//! drawn places, beams 1.5° off the axis) and the ranges are stamped 20 ± 2 ms late, and nothing
+//! in run.toml says so; the camera is 640×480 with a real lens, the deck cluttered.
+//!
+//! Needs python3 with opencv-python-headless, numpy and scipy (`bash scripts/setup.sh --python`)
+//! and Debian's libapriltag (`scripts/setup.sh`).
+
+use crhf_runs::calib::CalibFile;
+use crhf_tests::{crhf_bin, peer_script, python, require_python, scored};
+use std::path::Path;
+use std::process::Command;
+
+/// Render one run with the independent renderer; returns the JSON line it prints (the true rig).
+fn render(out: &Path, args: &[&str]) -> String {
+    let o = Command::new(python())
+        .arg(peer_script("independent_scene.py"))
+        .arg(out)
+        .args(["--size", "640x480", "--seed", "4"])
+        .args(args)
+        .output()
+        .expect("run the independent renderer");
+    assert!(
+        o.status.success(),
+        "independent_scene.py {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// `crhf ARGS`, which must succeed; its stdout.
+fn crhf(args: &[&str]) -> String {
+    let o = Command::new(crhf_bin())
+        .args(args)
+        .env("CRHF_LOG", "warn")
+        .env("NO_COLOR", "1")
+        .output()
+        .expect("running crhf");
+    assert!(
+        o.status.success(),
+        "crhf {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// The `[x, y, z]` triples of `key` in the renderer's JSON line.
+fn triples(json: &str, key: &str) -> Vec<[f64; 3]> {
+    let v: serde_json::Value = serde_json::from_str(json.trim()).expect("the renderer's JSON");
+    v[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("no {key} in {json}"))
+        .iter()
+        .map(|p| [0, 1, 2].map(|i| p[i].as_f64().expect("a number")))
+        .collect()
+}
+
+const BENT_LATE: [&str; 8] = [
+    "--shift-mm",
+    "3",
+    "--tilt-deg",
+    "1.5",
+    "--latency-ms",
+    "20",
+    "--jitter-ms",
+    "2",
+];
+
+#[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy, scipy"
+)]
+fn a_bent_rig_with_late_ranges_rendered_independently_is_calibrated_and_flown_within_the_bars() {
+    require_python("independent scene renderer", "cv2, numpy, scipy");
+    let dir = tempfile::tempdir().unwrap();
+    let cal = dir.path().join("cal");
+    let rig = render(
+        &cal,
+        &[
+            &["--kind", "tof_calibration", "--duration-s", "9"][..],
+            &BENT_LATE,
+        ]
+        .concat(),
+    );
+    crhf(&["calibrate", "tof", cal.to_str().unwrap()]);
+    let calib = CalibFile::load(&cal.join("calib.toml")).unwrap();
+
+    // The calibration finds the beams where they are, not where run.toml draws them …
+    let (origins, beams) = (triples(&rig, "origins"), triples(&rig, "beams"));
+    for (i, fit) in calib.beam_fits().iter().enumerate() {
+        let f = fit
+            .as_ref()
+            .unwrap_or_else(|| panic!("beam {} not fitted", i + 1));
+        let off = ((f.sensor.position.x - origins[i][0]).powi(2)
+            + (f.sensor.position.y - origins[i][1]).powi(2))
+        .sqrt();
+        let d = f.sensor.direction;
+        let cos = d.x * beams[i][0] + d.y * beams[i][1] + d.z * beams[i][2];
+        let angle = cos.min(1.0).acos().to_degrees();
+        assert!(
+            off < 0.5e-3 && angle < 0.05,
+            "beam {}: {:.2} mm, {angle:.3}° from the truth ({:.1} mm, {:.2}° off the drawing)",
+            i + 1,
+            off * 1e3,
+            f.shift_m * 1e3,
+            f.tilt_rad.to_degrees()
+        );
+        assert!(f.shift_m > 2e-3 && f.tilt_rad.to_degrees() > 1.3, "{f:?}");
+    }
+    // … and the latency its stepped rise shows.
+    let lat = calib.tof_latency.expect("a stepped rise tells the latency");
+    assert!((lat.applied_ms - 20.0).abs() <= 3.0, "{lat:?}");
+
+    let flight = dir.path().join("flight");
+    render(
+        &flight,
+        &[
+            &["--kind", "flight", "--clutter", "--duration-s", "6"][..],
+            &BENT_LATE,
+        ]
+        .concat(),
+    );
+    let said = crhf(&[
+        "replay",
+        flight.to_str().unwrap(),
+        "--calib",
+        cal.join("calib.toml").to_str().unwrap(),
+    ]);
+    let applied: f64 = said
+        .split("applied ")
+        .nth(1)
+        .and_then(|s| s.split(" ms").next())
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no applied ToF latency in:\n{said}"));
+    assert!(
+        (applied - 20.0).abs() <= 3.0,
+        "applied {applied} ms:\n{said}"
+    );
+
+    for m in ["crhf", "fused"] {
+        let a = scored(&flight, "poses.csv", m);
+        assert!(a.coverage() > 0.99, "{m}: coverage {}", a.coverage());
+        let [x, y, z] = a.mae_t.map(|v| v * 1e3);
+        let [roll, pitch, _] = a.mae_r.map(f64::to_degrees);
+        assert!(
+            x <= 1.0 && y <= 1.0 && z <= 1.0 && roll <= 0.2 && pitch <= 0.2,
+            "{m}: MAE {x:.3} {y:.3} {z:.3} mm, {roll:.3} {pitch:.3}° (bar 1 mm, 0.2°)"
+        );
+    }
+    let f = scored(&flight, "poses.csv", "fused");
+    eprintln!(
+        "fused MAE {:?} mm, {:?}°; applied latency {applied} ms, calibration's {} ms",
+        f.mae_t.map(|v| v * 1e3),
+        f.mae_r.map(f64::to_degrees),
+        lat.applied_ms
+    );
+    let (z, tilt) = (f.mae_t[2] * 1e3, f.mae_r[0].max(f.mae_r[1]).to_degrees());
+    assert!(
+        z <= 0.25 && tilt <= 0.1,
+        "fused z {z:.3} mm, tilt {tilt:.3}° (bar 0.25 mm, 0.1°)"
+    );
+}
