@@ -28,6 +28,10 @@ use crate::range_filter::{RangeFilter, RangeFilterOptions};
 use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 
+/// How many times its corners-only residual variance the first frame's joint solve may leave
+/// the corners before the ranges are taken to have forced them (see `Fusion::step`).
+const FORCED_CORNERS: f64 = 4.0;
+
 /// Options of the fused method (the `[fused]` table).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -320,8 +324,36 @@ impl Fusion {
         // learned faster but trusted small tags' correlated corner errors too early: fused pitch
         // 1.055 × CRHF's at 3 m with exact ranges, `crhf bench accuracy --quick`.)
         let mut sigma_px = sigma_px;
-        if self.opts.corner_sigma_px.is_none() && sol.corner_dof > 0.5 {
-            let v = sol.corner_ssr_px2 / sol.corner_dof;
+        // The first frame's ranges carry only a bounded σ (see `observations`): where that
+        // bound trusted noisy ranges, their pull shows up as corner residuals, which would be
+        // learned as corner noise for the next few dozen frames. That frame teaches the corner
+        // σ from the corners alone instead when the joint solve left the corners more than
+        // `FORCED_CORNERS` times the residual variance they have alone (independent 800×600
+        // off-axis scene, ranges σ 5 mm: fused z 0.31 mm against ATDA's 0.27 before, 0.23 with
+        // this).
+        let first = if self.opts.corner_sigma_px.is_none() && self.corner_var.is_none() {
+            let corners_only = JointProblem {
+                ranges: Vec::new(),
+                ..problem.clone()
+            };
+            let planar: Vec<(StartKind, Pose)> = starts
+                .iter()
+                .filter(|(k, _)| matches!(k, StartKind::PlanarBest | StartKind::PlanarOther))
+                .cloned()
+                .collect();
+            solve_joint(&corners_only, &planar, &self.opts.joint)
+                .filter(|s| s.corner_dof > 0.5 && sol.corner_dof > 0.5)
+                .filter(|s| {
+                    sol.corner_ssr_px2 / sol.corner_dof
+                        > FORCED_CORNERS * s.corner_ssr_px2 / s.corner_dof
+                })
+                .map(|s| (s.corner_ssr_px2, s.corner_dof))
+        } else {
+            None
+        };
+        let (ssr, dof) = first.unwrap_or((sol.corner_ssr_px2, sol.corner_dof));
+        if self.opts.corner_sigma_px.is_none() && dof > 0.5 {
+            let v = ssr / dof;
             if v.is_finite() {
                 let a = self.opts.corner_learn_rate.clamp(0.0, 1.0);
                 self.corner_var = Some(match self.corner_var {

@@ -3,7 +3,8 @@
 //! run-directory layout and taken through the user's commands, `crhf calibrate tof` then `crhf
 //! replay`, as a lab's recordings would be (issue 17). The rig is bent (sensors 3 mm off their
 //! drawn places, beams 1.5° off the axis) and the ranges are stamped 20 ± 2 ms late, and nothing
-//! in run.toml says so; the camera is 640×480 with a real lens, the deck cluttered.
+//! in run.toml says so; the camera is 640×480 with a real lens, the deck cluttered. A second
+//! flight puts the deck off the axis with noisy ranges (σ 5 mm).
 //!
 //! Needs python3 with opencv-python-headless, numpy and scipy (`bash scripts/setup.sh --python`)
 //! and Debian's libapriltag (`scripts/setup.sh`).
@@ -162,4 +163,42 @@ fn a_bent_rig_with_late_ranges_rendered_independently_is_calibrated_and_flown_wi
         z <= 0.25 && tilt <= 0.1,
         "fused z {z:.3} mm, tilt {tilt:.3}° (bar 0.25 mm, 0.1°)"
     );
+
+    // The deck 0.33 m off the axis with ranges σ 5 mm: the touch points lie far from the tag,
+    // the ranges say little about it, and fused must still be as good as the better method.
+    let off = dir.path().join("off-axis");
+    render(
+        &off,
+        &[
+            &["--kind", "flight", "--clutter", "--duration-s", "6"][..],
+            &["--deck-x-m", "0.3", "--deck-y-m", "0.15", "--sigma-mm", "5"],
+            &BENT_LATE,
+        ]
+        .concat(),
+    );
+    crhf(&[
+        "replay",
+        off.to_str().unwrap(),
+        "--calib",
+        cal.join("calib.toml").to_str().unwrap(),
+    ]);
+    let [c, a, f] = ["crhf", "atda", "fused"].map(|m| scored(&off, "poses.csv", m));
+    let axes = ["x", "y", "z", "roll", "pitch"];
+    for (k, axis) in axes.iter().enumerate() {
+        let of = |m: &crhf_runs::report::MethodAccuracy| {
+            if k < 3 {
+                m.mae_t[k]
+            } else {
+                m.mae_r[k - 3]
+            }
+        };
+        let best = of(&c).min(of(&a));
+        assert!(
+            of(&f) <= 1.05 * best,
+            "off axis, {axis}: fused MAE {:.3e} > 1.05 × the better of crhf {:.3e} and atda {:.3e}",
+            of(&f),
+            of(&c),
+            of(&a)
+        );
+    }
 }
