@@ -372,6 +372,17 @@ pub struct TofTable {
     pub fit_v: Option<HyperbolaFit>,
 }
 
+/// The samples with finite values and a positive distance, sorted by distance.
+fn finite_by_distance(samples: &[TofSample]) -> Vec<TofSample> {
+    let mut s: Vec<TofSample> = samples
+        .iter()
+        .copied()
+        .filter(|x| x.d_m.is_finite() && x.u_px.is_finite() && x.v_px.is_finite() && x.d_m > 0.0)
+        .collect();
+    s.sort_by(|a, b| a.d_m.total_cmp(&b.d_m));
+    s
+}
+
 impl TofTable {
     /// Build a table from samples: sorted by distance, samples closer than `merge_m` merged
     /// (averaged), so PCHIP sees strictly increasing knots.
@@ -380,14 +391,7 @@ impl TofTable {
         samples: &[TofSample],
         merge_m: f64,
     ) -> Result<Self, TofTableError> {
-        let mut s: Vec<TofSample> = samples
-            .iter()
-            .copied()
-            .filter(|x| {
-                x.d_m.is_finite() && x.u_px.is_finite() && x.v_px.is_finite() && x.d_m > 0.0
-            })
-            .collect();
-        s.sort_by(|a, b| a.d_m.total_cmp(&b.d_m));
+        let s = finite_by_distance(samples);
         let (mut d, mut u, mut v) = (Vec::new(), Vec::new(), Vec::new());
         let mut i = 0;
         while i < s.len() {
@@ -417,14 +421,7 @@ impl TofTable {
         samples: &[TofSample],
         merge_m: f64,
     ) -> Result<(Self, TableCleaning), TofTableError> {
-        let mut s: Vec<TofSample> = samples
-            .iter()
-            .copied()
-            .filter(|x| {
-                x.d_m.is_finite() && x.u_px.is_finite() && x.v_px.is_finite() && x.d_m > 0.0
-            })
-            .collect();
-        s.sort_by(|a, b| a.d_m.total_cmp(&b.d_m));
+        let s = finite_by_distance(samples);
         let mut report = TableCleaning {
             samples: s.len(),
             ..TableCleaning::default()
