@@ -304,14 +304,19 @@ fn smooth_track(s: &[TofSample]) -> Vec<TofSample> {
 pub struct TableCleaning {
     /// Usable samples given (finite, positive distance).
     pub samples: usize,
-    /// Left out as off the track ([`off_track`]).
-    pub off_track: usize,
-    /// The samples left out, by distance.
+    /// The samples left out as off the track ([`off_track`]), by distance.
     pub left_out: Vec<TofSample>,
     /// Knots of the table written.
     pub knots: usize,
     /// The samples turned back by more than their noise and were smoothed and pooled.
     pub smoothed: bool,
+}
+
+impl TableCleaning {
+    /// How many samples were left out as off the track.
+    pub fn off_track(&self) -> usize {
+        self.left_out.len()
+    }
 }
 
 /// Pool adjacent samples (sorted by distance) until u and v are each monotone in the direction
@@ -426,20 +431,10 @@ impl TofTable {
             samples: s.len(),
             ..TableCleaning::default()
         };
-        let off = off_track(&s);
-        report.off_track = off.iter().filter(|&&o| o).count();
-        report.left_out = s
-            .iter()
-            .zip(&off)
-            .filter(|(_, &o)| o)
-            .map(|(x, _)| *x)
-            .collect();
-        let kept: Vec<TofSample> = s
-            .iter()
-            .zip(&off)
-            .filter(|(_, &o)| !o)
-            .map(|(x, _)| *x)
-            .collect();
+        let mut off = off_track(&s).into_iter();
+        let (left_out, kept): (Vec<TofSample>, Vec<TofSample>) =
+            s.iter().partition(|_| off.next().unwrap_or(false));
+        report.left_out = left_out;
         // Samples that already draw a monotone track (within their noise and well within what a
         // replay accepts, as a clean run's do) are the table as they are, the paper's (eq.
         // 18–27); only a track that turns back is smoothed and pooled.
@@ -457,13 +452,12 @@ impl TofTable {
             else {
                 return 0.0;
             };
-            let mut res: Vec<f64> = d
+            let res: Vec<f64> = d
                 .iter()
                 .zip(&vals)
                 .map(|(&di, &vi)| (vi - f.eval(di)).abs())
                 .collect();
-            res.sort_by(f64::total_cmp);
-            let spread = 1.4826 * res.get(res.len() / 2).copied().unwrap_or(0.0);
+            let spread = 1.4826 * crate::time_offset::median(res);
             let change = f.a * (1.0 / d1 - 1.0 / d0);
             if change.abs() > 10.0 * spread.max(0.01) {
                 change.signum()
@@ -706,7 +700,10 @@ mod tests {
             assert!(raw.reversal_px() > 5.0, "{}", raw.reversal_px());
             let (t, c) = TofTable::from_calibration_samples(1, &s, 1e-6).unwrap();
             assert_eq!(c.samples, 90);
-            assert!(c.off_track >= 3 && c.off_track <= 6, "seed {seed}: {c:?}");
+            assert!(
+                c.off_track() >= 3 && c.off_track() <= 6,
+                "seed {seed}: {c:?}"
+            );
             assert!(c.smoothed);
             assert_eq!(t.reversal_px(), 0.0, "pooled monotone");
             assert!(c.knots >= 10 && c.knots < 90, "{c:?}");
@@ -737,7 +734,11 @@ mod tests {
     fn clean_samples_are_the_table_as_they_came() {
         let s = rise(60, [44.0, -44.0], 0.0, &[], 4);
         let (t, c) = TofTable::from_calibration_samples(1, &s, 1e-6).unwrap();
-        assert_eq!((c.off_track, c.smoothed, c.knots), (0, false, 60), "{c:?}");
+        assert_eq!(
+            (c.off_track(), c.smoothed, c.knots),
+            (0, false, 60),
+            "{c:?}"
+        );
         assert_eq!(t, TofTable::from_samples(1, &s, 1e-6).unwrap());
     }
 

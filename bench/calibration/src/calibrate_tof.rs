@@ -231,12 +231,12 @@ pub fn fit_tables(
             Ok((t, c)) => {
                 // A stray range puts a pad's centroid at a distance it was not seen at; a few
                 // are a sensor's outliers, many a pad mistaken or a sensor that moved.
-                if c.off_track > 0 {
+                if c.off_track() > 0 {
                     let msg = format!(
                         "sensor {} ({color}): {} of {} samples left out, their range off the track \
                          the others draw (stray readings)",
                         k + 1,
-                        c.off_track,
+                        c.off_track(),
                         c.samples
                     );
                     for x in &c.left_out {
@@ -248,7 +248,7 @@ pub fn fit_tables(
                             x.v_px
                         );
                     }
-                    if c.off_track * 10 > c.samples {
+                    if c.off_track() * 10 > c.samples {
                         tracing::warn!("{msg} — check the pad and the sensor");
                     } else {
                         tracing::info!("{msg}");
