@@ -287,6 +287,12 @@ impl CalibFile {
         self.with_beam_fits().0
     }
 
+    /// The latency this calibration took off its ToF stamps and its standard error (s), as a
+    /// flight starts from it ([`TofLatencySection::prior_s`]); `None` when it took none.
+    pub fn tof_latency_prior(&self) -> Option<(f64, Option<f64>)> {
+        self.tof_latency.and_then(|l| l.prior_s())
+    }
+
     /// Each sensor's beam fitted to its table (`None` without a table or a line to fit).
     pub fn beam_fits(&self) -> Vec<Option<crhf_estimator::beam::BeamFit>> {
         self.with_beam_fits().1

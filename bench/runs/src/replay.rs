@@ -121,10 +121,7 @@ pub fn setup(
         }
         None => EstimatorOptions::default(),
     };
-    let calib_latency = cf
-        .as_ref()
-        .and_then(|c| c.tof_latency)
-        .and_then(|l| l.prior_s());
+    let calib_latency = cf.as_ref().and_then(CalibFile::tof_latency_prior);
     Ok(ReplaySetup {
         calib: calibration,
         tag,

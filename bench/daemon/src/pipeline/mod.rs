@@ -241,8 +241,7 @@ pub async fn run<P: Platform + 'static>(
             calib_latency: cfg
                 .calib_file
                 .as_ref()
-                .and_then(|c| c.tof_latency)
-                .and_then(|l| l.prior_s()),
+                .and_then(crhf_runs::calib::CalibFile::tof_latency_prior),
         },
         latest.clone(),
         align,
