@@ -331,7 +331,10 @@ impl Fusion {
         // `FORCED_CORNERS` times the residual variance they have alone (independent 800×600
         // off-axis scene, ranges σ 5 mm: fused z 0.31 mm against ATDA's 0.27 before, 0.23 with
         // this).
-        let first = if self.opts.corner_sigma_px.is_none() && self.corner_var.is_none() {
+        let first = if self.opts.corner_sigma_px.is_none()
+            && self.corner_var.is_none()
+            && !problem.ranges.is_empty()
+        {
             let corners_only = JointProblem {
                 ranges: Vec::new(),
                 ..problem.clone()
