@@ -14,37 +14,40 @@ use crhf_tests::{crhf_bin, peer_script, python, require_python, scored};
 use std::path::Path;
 use std::process::Command;
 
-/// Render one run with the independent renderer; returns the JSON line it prints (the true rig).
-fn render(out: &Path, args: &[&str]) -> String {
-    let o = Command::new(python())
-        .arg(peer_script("independent_scene.py"))
-        .arg(out)
-        .args(["--size", "640x480", "--seed", "4"])
-        .args(args)
+/// The stdout of `cmd`, which must succeed (`what` names it in the failure, with its stderr).
+fn stdout_of(cmd: &mut Command, what: &str) -> String {
+    let o = cmd
         .output()
-        .expect("run the independent renderer");
+        .unwrap_or_else(|e| panic!("running {what}: {e}"));
     assert!(
         o.status.success(),
-        "independent_scene.py {args:?}: {}",
+        "{what}: {}",
         String::from_utf8_lossy(&o.stderr)
     );
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
+/// Render one run with the independent renderer; returns the JSON line it prints (the true rig).
+fn render(out: &Path, args: &[&str]) -> String {
+    stdout_of(
+        Command::new(python())
+            .arg(peer_script("independent_scene.py"))
+            .arg(out)
+            .args(["--size", "640x480", "--seed", "4"])
+            .args(args),
+        &format!("independent_scene.py {args:?}"),
+    )
+}
+
 /// `crhf ARGS`, which must succeed; its stdout.
 fn crhf(args: &[&str]) -> String {
-    let o = Command::new(crhf_bin())
-        .args(args)
-        .env("CRHF_LOG", "warn")
-        .env("NO_COLOR", "1")
-        .output()
-        .expect("running crhf");
-    assert!(
-        o.status.success(),
-        "crhf {args:?}: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
+    stdout_of(
+        Command::new(crhf_bin())
+            .args(args)
+            .env("CRHF_LOG", "warn")
+            .env("NO_COLOR", "1"),
+        &format!("crhf {args:?}"),
+    )
 }
 
 /// The `[x, y, z]` triples of `key` in the renderer's JSON line.
