@@ -145,7 +145,8 @@ impl CameraModel {
                     "distortion",
                     format!(
                         "[k1, k2, k3] = [{k1}, {k2}, {k3}] fold the image over at r = {r:.3} \
-                         (normalised) before its corners (r_d = {corner:.3}): not a lens this model fits"
+                         (normalised) before its corners (r_d = {corner:.3}): not a lens this model fits \
+                         (fit k3 = 0, or with views nearer the image's corners)"
                     ),
                 ));
             }

@@ -126,6 +126,19 @@ pub struct CameraCalibOutcome {
     pub nominal: Option<CameraModel>,
     /// Detected corners of each calibration view.
     pub corners: Vec<Vec<Point2<f64>>>,
+    /// Set when the five-coefficient fit folded the image over and k3 was fixed at 0.
+    pub k3_refit: Option<K3Refit>,
+}
+
+/// Why a calibration was fitted again with k3 = 0, and what the five-coefficient fit was.
+#[derive(Debug, Clone)]
+pub struct K3Refit {
+    /// What [`CameraModel::validate`] said of the five-coefficient fit.
+    pub reason: String,
+    /// The five-coefficient fit, not written.
+    pub full: CameraModel,
+    /// Its RMS reprojection error, px.
+    pub full_rms_px: f64,
 }
 
 impl CameraCalibOutcome {
@@ -279,19 +292,46 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
         .into());
     }
     let object = board_points(cols, rows, board.square_m);
-    let calibration = calibrate(&object, &corners, width, height, opts).with_context(|| {
+    let context = || {
         format!(
             "calibrating from {} views of {}",
             corners.len(),
             run.display()
         )
-    })?;
+    };
+    let mut calibration =
+        calibrate(&object, &corners, width, height, opts).with_context(context)?;
+    let mut k3_refit = None;
+    // Views that stop short of the image's corners leave k3 free to bend the radial map back
+    // before them (OpenCV writes such a lens; camera.toml refuses it, CameraModel::validate):
+    // fit again with k3 = 0, which holds over the whole image, and say so.
+    if !opts.fix_k3 {
+        if let Err(folded) = calibration.camera.validate() {
+            if folded.field == "distortion" {
+                let refit_opts = CalibrationOptions {
+                    fix_k3: true,
+                    ..*opts
+                };
+                let refit = calibrate(&object, &corners, width, height, &refit_opts)
+                    .with_context(context)?;
+                if refit.camera.validate().is_ok() {
+                    k3_refit = Some(K3Refit {
+                        reason: folded.msg,
+                        full: calibration.camera,
+                        full_rms_px: calibration.rms_px,
+                    });
+                    calibration = refit;
+                }
+            }
+        }
+    }
     Ok(CameraCalibOutcome {
         calibration,
         frames: out_frames,
         board,
         nominal: rd.meta.camera.nominal(),
         corners,
+        k3_refit,
     })
 }
 
@@ -372,6 +412,22 @@ pub fn report_text(o: &CameraCalibOutcome) -> String {
     if c.skew != 0.0 {
         let _ = writeln!(s, "  skew = {:.5} px (reported only)", c.skew);
     }
+    if let Some(r) = &o.k3_refit {
+        let f = &r.full;
+        let _ = writeln!(
+            s,
+            "  k3 fixed at 0: the fit with k3 (RMS {:.4} px; fx {:.4} fy {:.4} cx {:.4} cy {:.4}) is \
+             not kept: {}. The views reach r ≤ {:.0} px of the principal point; views nearer the \
+             image's corners determine k3",
+            r.full_rms_px,
+            f.fx,
+            f.fy,
+            f.cx,
+            f.cy,
+            r.reason,
+            covered_radius_px(o, k)
+        );
+    }
     if let Some(n) = &o.nominal {
         let pct = |a: f64, b: f64| 100.0 * (a - b) / b;
         let _ = writeln!(
@@ -437,6 +493,8 @@ pub fn meta_of(o: &CameraCalibOutcome, run: &Path, opts: &CalibrationOptions) ->
     }
     if opts.fix_k3 {
         fixed.push("k3 = 0".to_string());
+    } else if o.k3_refit.is_some() {
+        fixed.push("k3 = 0 (the fit with k3 folded the image over before its corners)".to_string());
     }
     if opts.zero_tangential {
         fixed.push("p1 = p2 = 0".to_string());
