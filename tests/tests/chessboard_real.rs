@@ -1,15 +1,18 @@
 //! The chessboard detector and camera calibration on real photographs (issue 17, part 3):
-//! OpenCV's own calibration samples (tests/fixtures/chessboard-real/, 640×480, a 9×6 board,
-//! strong radial distortion), judged against OpenCV on the same images
-//! (tests/peers/opencv_chessboard_real.py):
-//! - every view OpenCV's `findChessboardCorners` finds is detected by ours;
+//! OpenCV's own calibration samples (640×480) and Udacity's `camera_cal` (1280×720), a 9×6 board
+//! with strong radial distortion in both (tests/fixtures/chessboard-real/), judged against OpenCV
+//! on the same images (tests/peers/opencv_chessboard_real.py):
+//! - every view either of OpenCV's finders (`findChessboardCorners`, `findChessboardCornersSB`)
+//!   finds is detected by ours;
 //! - each of our corners is one of OpenCV's (one-to-one, within a fraction of a square): no row
 //!   invented past the board's edge or on the background;
-//! - on the views both calibrations use, fx and fy agree with OpenCV's calibration from its
-//!   classic corners within 0.4 %, cx and cy within 2 px, and with its calibration from
-//!   `findChessboardCornersSB` within the spread of OpenCV's own two finders (1 %, 3 px);
+//! - on the views both OpenCV finders use, fx and fy agree within 0.4 %, cx and cy within 2 px
+//!   with OpenCV's calibration from the finder whose corners fit better (lower RMS), and with the
+//!   other's within that plus the two finders' own spread;
 //! - OpenCV's `calibrateCamera` on our corners gives our calibration (the corners differ, not the
-//!   calibration).
+//!   calibration);
+//! - views short of the image's corners, whose five-coefficient fit folds the lens over, are
+//!   fitted again with k3 = 0 and still agree with OpenCV.
 //!
 //! And on synthetic renders made like these photographs (same size, board, focal length and
 //! distortion; blur, noise, uneven light), where the true corners are known: ours are nearer the
@@ -150,18 +153,24 @@ fn agreement(ours: &[Point2<f64>], theirs: &[Point2<f64>]) -> Option<(f64, f64)>
     Some((d[d.len() / 2], *d.last()?))
 }
 
-fn check(name: &str) {
+/// One photograph set against OpenCV: detection, corner agreement and intrinsics.
+fn check(name: &str, run: &Path) {
     require_python("real chessboard photographs vs OpenCV", "cv2, numpy");
-    let run = fixture(name);
-    let o = calibrate_run(&run, &CalibrationOptions::default()).unwrap();
-    let (classic, sb) = opencv_corners(&run);
-    assert!(classic.len() >= 12, "OpenCV found only {}", classic.len());
+    let o = calibrate_run(run, &CalibrationOptions::default()).unwrap();
+    let (classic, sb) = opencv_corners(run);
+    assert!(
+        classic.len().max(sb.len()) >= 12,
+        "OpenCV found only {} / {}",
+        classic.len(),
+        sb.len()
+    );
 
-    // Every view OpenCV finds, ours finds, and each of our corners is one of OpenCV's.
+    // Every view either OpenCV finder finds, ours finds, and each of our corners is one of
+    // OpenCV's.
     let mut common = Vec::new();
     let mut common_corners = Vec::new();
     for f in &o.frames {
-        let Some(cv) = classic.get(&f.frame) else {
+        let Some(reference) = sb.get(&f.frame).or(classic.get(&f.frame)) else {
             continue;
         };
         let FrameStatus::Detected { view } = f.status else {
@@ -171,9 +180,8 @@ fn check(name: &str) {
             );
         };
         let ours = &o.corners[view];
-        assert_eq!(ours.len(), cv.len(), "frame {}", f.frame);
+        assert_eq!(ours.len(), reference.len(), "frame {}", f.frame);
         // A square is 25–60 px here: a displaced or invented row would be ≥ 20 px off.
-        let reference = sb.get(&f.frame).unwrap_or(cv);
         let (median, max) = agreement(ours, reference).unwrap_or_else(|| {
             panic!(
                 "{name} frame {}: corners not one-to-one with OpenCV's",
@@ -189,7 +197,10 @@ fn check(name: &str) {
             "{name} frame {}: median {median} max {max}",
             f.frame
         );
-        if sb.contains_key(&f.frame) && !o.calibration.views[view].outlier {
+        if sb.contains_key(&f.frame)
+            && classic.contains_key(&f.frame)
+            && !o.calibration.views[view].outlier
+        {
             common.push(f.frame);
             common_corners.push(ours.clone());
         }
@@ -209,22 +220,26 @@ fn check(name: &str) {
     let ours = calibrate(
         &object,
         &common_corners,
-        640,
-        480,
+        o.calibration.camera.width,
+        o.calibration.camera.height,
         &CalibrationOptions::default(),
     )
     .unwrap()
     .camera;
-    let (sb_cal, classic_cal) = opencv_calibrations(&run, &common);
-    // (fx, fy relative; cx, cy px) of ours against one of OpenCV's calibrations.
-    let diff = |label: &str, [views, rms, fx, fy, cx, cy]: [f64; 6]| -> [f64; 4] {
+    let (sb_cal, classic_cal) = opencv_calibrations(run, &common);
+    // (fx, fy relative; cx, cy px) of `a` against `b`, both (views, rms, fx, fy, cx, cy).
+    let diff = |a: [f64; 6], b: [f64; 6]| -> [f64; 4] {
+        [
+            (a[2] - b[2]) / b[2],
+            (a[3] - b[3]) / b[3],
+            a[4] - b[4],
+            a[5] - b[5],
+        ]
+    };
+    let ours_line = [0.0, 0.0, ours.fx, ours.fy, ours.cx, ours.cy];
+    let show = |label: &str, [views, rms, fx, fy, cx, cy]: [f64; 6]| -> [f64; 4] {
         assert_eq!(views as usize, common.len());
-        let d = [
-            (ours.fx - fx) / fx,
-            (ours.fy - fy) / fy,
-            ours.cx - cx,
-            ours.cy - cy,
-        ];
+        let d = diff(ours_line, [views, rms, fx, fy, cx, cy]);
         println!(
             "{name}, {} views: ours fx {:.2} fy {:.2} cx {:.2} cy {:.2}; OpenCV {label} (rms {rms:.3}) \
              fx {fx:.2} fy {fy:.2} cx {cx:.2} cy {cy:.2}: fx {:+.3} % fy {:+.3} % cx {:+.2} px cy {:+.2} px",
@@ -240,48 +255,47 @@ fn check(name: &str) {
         );
         d
     };
-    let sb_d = diff("SB", sb_cal);
-    let classic_d = diff("classic", classic_cal);
-    // OpenCV's calibrateCamera on our corners is our calibration: what separates ours from SB's
-    // is the corners, not the calibration (same model k1 k2 p1 p2 k3, no skew, same optimum).
-    let on_ours = opencv_on_corners(&run, &common, &common_corners);
-    let same = diff("calibrateCamera on our corners", on_ours);
+    let sb_d = show("SB", sb_cal);
+    let classic_d = show("classic", classic_cal);
+    // OpenCV's calibrateCamera on our corners is our calibration: what separates ours from
+    // OpenCV's is the corners, not the calibration (same model k1 k2 p1 p2 k3, no skew, same
+    // optimum).
+    let on_ours = opencv_on_corners(run, &common, &common_corners);
+    let same = show("calibrateCamera on our corners", on_ours);
     assert!(
         same[0].abs() < 2e-4 && same[1].abs() < 2e-4 && same[2].abs() < 0.1 && same[3].abs() < 0.1,
         "{name}: OpenCV's calibration of our corners differs from ours: {same:?}"
     );
-    // The bar against the classic finder is the issue's (0.4 %, 2 px). Against SB it is the
-    // spread of OpenCV's own two finders (right: 0.76 % in fx, 2.5 px in cx; left: 1.5 px in
-    // cy), not the issue's 0.4 % / 2 px: SB's corners sit up to ~0.2 px inward of ours and the
-    // classic finder's 200–300 px from the image centre and fit the lens model worse (RMS 0.25
-    // px against 0.19–0.21 classic and 0.16–0.18 ours), and on renders like these photographs,
+    // The issue's bar (0.4 %, 2 px) holds against OpenCV's most accurate corners on these
+    // photographs: the finder whose corners fit the lens model better (the lower RMS). On
+    // OpenCV's own samples that is the classic finder: SB's corners sit up to ~0.2 px inward of
+    // ours and the classic finder's 200–300 px from the image centre and fit worse (RMS 0.25
+    // px against 0.19–0.21 classic and 0.16–0.18 ours), and on renders like those photographs,
     // where the truth is known, SB's corners are 0.2–0.35 px off and its fx 1–2 % off
-    // (`sb_is_farther_from_the_truth_on_renders_like_these_photographs`), so SB is not a
-    // reference to 0.4 % here.
-    assert!(
-        classic_d[0].abs() < 0.004 && classic_d[1].abs() < 0.004,
-        "{name}: fx {} fy {} vs OpenCV classic",
-        classic_d[0],
-        classic_d[1]
-    );
-    assert!(
-        classic_d[2].abs() < 2.0 && classic_d[3].abs() < 2.0,
-        "{name}: cx {} cy {} px vs OpenCV classic",
-        classic_d[2],
-        classic_d[3]
-    );
-    assert!(
-        sb_d[0].abs() < 0.01 && sb_d[1].abs() < 0.01,
-        "{name}: fx {} fy {} vs OpenCV SB",
-        sb_d[0],
-        sb_d[1]
-    );
-    assert!(
-        sb_d[2].abs() < 3.0 && sb_d[3].abs() < 3.0,
-        "{name}: cx {} cy {} px vs OpenCV SB",
-        sb_d[2],
-        sb_d[3]
-    );
+    // (`sb_is_farther_from_the_truth_on_renders_like_these_photographs`). On Udacity's it is SB
+    // (RMS 0.83 against the classic finder's 1.10). Against the other finder: that bar plus
+    // the two OpenCV finders' own spread.
+    let (best, best_d, other, other_d, spread) = if sb_cal[1] < classic_cal[1] {
+        ("SB", sb_d, "classic", classic_d, diff(classic_cal, sb_cal))
+    } else {
+        ("classic", classic_d, "SB", sb_d, diff(sb_cal, classic_cal))
+    };
+    let bar = [0.004, 0.004, 2.0, 2.0];
+    for (k, what) in ["fx", "fy", "cx", "cy"].iter().enumerate() {
+        assert!(
+            best_d[k].abs() < bar[k],
+            "{name}: {what} {} vs OpenCV {best} (the better fit), bar {}",
+            best_d[k],
+            bar[k]
+        );
+        assert!(
+            other_d[k].abs() < bar[k] + spread[k].abs(),
+            "{name}: {what} {} vs OpenCV {other}, bar {} + the finders' spread {}",
+            other_d[k],
+            bar[k],
+            spread[k]
+        );
+    }
 }
 
 #[test]
@@ -290,7 +304,7 @@ fn check(name: &str) {
     ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
 )]
 fn left_camera_photographs_match_opencv() {
-    check("left");
+    check("left", &fixture("left"));
 }
 
 #[test]
@@ -299,7 +313,97 @@ fn left_camera_photographs_match_opencv() {
     ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
 )]
 fn right_camera_photographs_match_opencv() {
-    check("right");
+    check("right", &fixture("right"));
+}
+
+/// A run directory of Udacity's 1280×720 photographs (tests/fixtures/chessboard-real/udacity,
+/// kept as the published JPEGs), less the frames in `drop`.
+fn udacity_run(dir: &Path, drop: &[u64]) -> PathBuf {
+    require_python("real chessboard photographs vs OpenCV", "cv2, numpy");
+    let run = dir.join("udacity");
+    let list: Vec<String> = drop.iter().map(|f| f.to_string()).collect();
+    let out = Command::new(python())
+        .arg(peer_script("opencv_chessboard_real.py"))
+        .arg(fixture("udacity"))
+        .arg("--make-run")
+        .arg(&run)
+        .args(["--drop", &list.join(",")])
+        .output()
+        .expect("run the OpenCV peer");
+    assert!(
+        out.status.success(),
+        "making the Udacity run: {} {}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    run
+}
+
+#[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
+)]
+fn udacity_photographs_at_1280x720_match_opencv() {
+    let dir = tempfile::tempdir().unwrap();
+    check("udacity", &udacity_run(dir.path(), &[]));
+}
+
+/// Views that stop short of the image's corners (Udacity's set without calibration7 and
+/// calibration15) leave k3 free, and the five-coefficient fit bends the radial map back before
+/// the corners, as OpenCV's own does on these views (k3 −0.30): camera.toml would refuse it, so
+/// the calibration is fitted again with k3 = 0 and said so, and still lands within the issue's
+/// bar of OpenCV's five-coefficient calibration from SB's corners on the same views.
+#[test]
+#[cfg_attr(
+    crhf_skip_py,
+    ignore = "CRHF_SKIP_PY=1 at build time: needs python3 with cv2, numpy"
+)]
+fn views_short_of_the_corners_are_fitted_again_with_k3_fixed() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = udacity_run(dir.path(), &[6, 14]);
+    let o = calibrate_run(&run, &CalibrationOptions::default()).unwrap();
+    let refit = o
+        .k3_refit
+        .as_ref()
+        .expect("the five-coefficient fit on these views folds the image over");
+    assert!(
+        refit.full.validate().is_err(),
+        "the fit set aside validates"
+    );
+    assert!(refit.reason.contains("fold"), "{}", refit.reason);
+    let cam = &o.calibration.camera;
+    cam.validate().unwrap();
+    assert_eq!(cam.dist[4], 0.0);
+    assert!(
+        o.calibration.rms_px < 1.01 * refit.full_rms_px,
+        "k3 = 0 costs RMS {} against {}",
+        o.calibration.rms_px,
+        refit.full_rms_px
+    );
+    let report = crhf_calibration::calibrate_camera::report_text(&o);
+    assert!(report.contains("k3 fixed at 0"), "{report}");
+    let used: Vec<u64> = o
+        .frames
+        .iter()
+        .filter_map(|f| match f.status {
+            FrameStatus::Detected { view } if o.calibration.views[view].used => Some(f.frame),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(used.len(), 16, "views used: {used:?}");
+    let list: Vec<String> = used.iter().map(|f| f.to_string()).collect();
+    let [views, rms, fx, fy, cx, cy] =
+        calib_line(&peer(&run, &["--calibrate", &list.join(",")]), "calib ");
+    println!(
+        "k3 = 0: fx {:.2} fy {:.2} cx {:.2} cy {:.2} (RMS {:.3}, five-coefficient {:.3}); OpenCV SB, \
+         {views} views, RMS {rms:.3}: fx {fx:.2} fy {fy:.2} cx {cx:.2} cy {cy:.2}",
+        cam.fx, cam.fy, cam.cx, cam.cy, o.calibration.rms_px, refit.full_rms_px
+    );
+    assert!(((cam.fx - fx) / fx).abs() < 0.004, "fx {} vs {fx}", cam.fx);
+    assert!(((cam.fy - fy) / fy).abs() < 0.004, "fy {} vs {fy}", cam.fy);
+    assert!((cam.cx - cx).abs() < 2.0, "cx {} vs {cx}", cam.cx);
+    assert!((cam.cy - cy).abs() < 2.0, "cy {} vs {cy}", cam.cy);
 }
 
 /// RMS distance, px, between corresponding corners.
