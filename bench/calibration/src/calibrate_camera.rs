@@ -312,9 +312,9 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
                     fix_k3: true,
                     ..*opts
                 };
-                let refit = calibrate(&object, &corners, width, height, &refit_opts)
-                    .with_context(context)?;
-                if refit.camera.validate().is_ok() {
+                // A refit that fails keeps the first fit, whose write then names the fold.
+                let refit = calibrate(&object, &corners, width, height, &refit_opts);
+                if let Some(refit) = refit.ok().filter(|r| r.camera.validate().is_ok()) {
                     k3_refit = Some(K3Refit {
                         reason: folded.msg,
                         full: calibration.camera,
