@@ -15,13 +15,18 @@
 //!    `plane_only_max_xy_m` / `plane_only_max_yaw_deg` (× `plane_only_sigmas`); otherwise the
 //!    output is invalid (`no_tag`), never stale;
 //! 4. the pose filter ([`PoseFilter`]) takes the joint pose and covariance; the output is its
-//!    posterior when `smooth` is on and the update was accepted, else the frame's own solve.
+//!    posterior when `smooth` is on and the update was accepted, else the frame's own solve;
+//! 5. the ranges' scatter about the solve beyond their own σ is learned as a range model
+//!    variance (a rig off its drawing, uncalibrated) and added to every range from then on.
 
 use crate::apriltag::TagDetection;
 use crate::camera::CameraModel;
 use crate::crhf::RigSensor;
 use crate::ippe::tag_pose_candidates;
-use crate::joint::{solve_joint, JointOptions, JointProblem, RangeObservation, StartKind};
+use crate::joint::{
+    perturb, predicted_range, solve_joint, JointOptions, JointProblem, JointSolution,
+    RangeObservation, StartKind,
+};
 use crate::pose::Pose;
 use crate::pose_filter::{PoseFilter, PoseFilterOptions, UpdateOutcome};
 use crate::range_filter::{RangeFilter, RangeFilterOptions};
@@ -31,6 +36,16 @@ use serde::{Deserialize, Serialize};
 /// How many times its corners-only residual variance the first frame's joint solve may leave
 /// the corners before the ranges are taken to have forced them (see `Fusion::step`).
 const FORCED_CORNERS: f64 = 4.0;
+
+/// Largest residual of a dropped range still taken as the rig's model error (m); beyond, the
+/// beam saw another surface (see `Fusion::learn_range_model`).
+const RANGE_MODEL_MAX_M: f64 = 0.01;
+
+/// Range model error left to the ranges' own σ (m): that much disagreement between the ranges
+/// and the tag is as likely the camera's (calibrated intrinsics a few hundredths of a percent
+/// off move the tag by tenths of a millimetre at 1–3 m, `crhf bench accuracy --bench
+/// realistic`), and loosening exact ranges for it hands the solve the camera's error.
+const RANGE_MODEL_FLOOR_M: f64 = 0.0005;
 
 /// Options of the fused method (the `[fused]` table).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -50,6 +65,9 @@ pub struct FusionOptions {
     pub min_corner_sigma_px: f64,
     /// Weight of one frame in the learned corner variance (0–1).
     pub corner_learn_rate: f64,
+    /// Weight of one frame in the learned range model variance (0–1; 0 = off): what the ranges
+    /// disagree with the joint solution beyond their own scatter (a rig off its model).
+    pub range_model_learn_rate: f64,
     /// σ of a range when only frame-aligned ranges are given (no raw readings pushed) (m).
     pub aligned_range_sigma_m: f64,
     /// Longest tag loss bridged by plane-only output (s); then invalid.
@@ -76,6 +94,7 @@ impl Default for FusionOptions {
             initial_corner_sigma_px: 0.3,
             min_corner_sigma_px: 0.01,
             corner_learn_rate: 0.05,
+            range_model_learn_rate: 0.05,
             aligned_range_sigma_m: 0.005,
             occlusion_s: 1.0,
             plane_only_max_xy_m: 0.02,
@@ -98,6 +117,14 @@ impl FusionOptions {
         ] {
             if !(v > 0.0 && v.is_finite()) {
                 return Err((k.into(), format!("{v} must be positive")));
+            }
+        }
+        for (k, v) in [
+            ("corner_learn_rate", self.corner_learn_rate),
+            ("range_model_learn_rate", self.range_model_learn_rate),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err((k.into(), format!("{v} must be within 0..=1")));
             }
         }
         Ok(())
@@ -167,6 +194,12 @@ pub struct Fusion {
     ranges: RangeFilter,
     filter: PoseFilter,
     corner_var: Option<f64>,
+    /// Learned range model variance (m²), added to every range's own.
+    range_model_var: f64,
+    /// Frames the range model variance has learned from.
+    range_model_frames: u64,
+    /// The ranges' own variance (m²), averaged as `range_model_var` is.
+    range_own_var: f64,
     /// Frames the corner variance has learned from.
     corner_frames: u64,
     last_tag_s: f64,
@@ -180,6 +213,9 @@ impl Fusion {
             ranges: RangeFilter::new(nsensors, opts.range),
             filter: PoseFilter::new(opts.filter),
             corner_var: None,
+            range_model_var: 0.0,
+            range_model_frames: 0,
+            range_own_var: 0.0,
             corner_frames: 0,
             last_tag_s: f64::NEG_INFINITY,
         }
@@ -260,6 +296,7 @@ impl Fusion {
         }
         for o in &mut obs {
             o.range_m -= bias_m.get(o.sensor).copied().unwrap_or(0.0);
+            o.sigma_m = (o.sigma_m * o.sigma_m + self.range_model_applied()).sqrt();
         }
         obs.retain(|o| o.range_m.is_finite() && o.range_m > 0.0);
         obs
@@ -379,6 +416,7 @@ impl Fusion {
                 }
             }
         }
+        self.learn_range_model(&problem.ranges, &sol);
         let used = problem.ranges.len() - sol.rejected_sensors.len();
         let mode = if used == 0 {
             FusedMode::ImageOnly
@@ -402,6 +440,82 @@ impl Fusion {
             sensors_used: used,
             start: Some(sol.start),
             corner_sigma_px: sigma_px,
+        }
+    }
+
+    /// The range model variance added to every range's own (m²): what was learned beyond
+    /// `RANGE_MODEL_FLOOR_M` and beyond the ranges' own variance (below that, the estimate
+    /// is within its own scatter: ranges σ 5 mm learned ±1.3 mm of it over 20–40 frames).
+    fn range_model_applied(&self) -> f64 {
+        let floor = (RANGE_MODEL_FLOOR_M * RANGE_MODEL_FLOOR_M).max(self.range_own_var);
+        (self.range_model_var - floor).max(0.0)
+    }
+
+    /// Learn the range model variance from a solve's range residuals: what the ranges scatter
+    /// about the solution beyond their own σ is the rig's model error (a beam tilted or moved
+    /// off where the rig says, uncalibrated: millimetres on a tilting deck where the scatter in
+    /// time is micrometres), shared by every range. Variance-component estimation: each
+    /// residual's expected square is its redundancy (1 − leverage) × its σ², so the frame's
+    /// estimate is (Σ r² − Σ (1 − h) σ_own²) / Σ (1 − h); a plain n − 3 count of the degrees
+    /// of freedom fed back on itself (looser ranges, the corners' tilt noise in the residuals,
+    /// looser still) until a 3 m solve flipped.
+    fn learn_range_model(&mut self, ranges: &[RangeObservation], sol: &JointSolution) {
+        let a = self.opts.range_model_learn_rate.clamp(0.0, 1.0);
+        let kept: Vec<&RangeObservation> = ranges
+            .iter()
+            .filter(|o| !sol.rejected_sensors.contains(&o.sensor))
+            .collect();
+        if a == 0.0 || ranges.len() < 4 || kept.len() != sol.range_residuals_m.len() {
+            return;
+        }
+        let applied = self.range_model_applied();
+        let (mut ssr, mut expected_own, mut redundancy) = (0.0, 0.0, 0.0);
+        // A sensor dropped this frame is counted too while its residual is a rig's, not another
+        // surface's (within `RANGE_MODEL_MAX_M`): else a rig off its model by millimetres, whose
+        // ranges' own σ is micrometres, is dropped every frame and never learned from.
+        for o in ranges
+            .iter()
+            .filter(|o| sol.rejected_sensors.contains(&o.sensor))
+        {
+            let Some(p) = predicted_range(&sol.pose, &o.origin, &o.direction) else {
+                return;
+            };
+            let r = o.range_m - p;
+            if r.abs() > RANGE_MODEL_MAX_M {
+                continue;
+            }
+            let own = (o.sigma_m * o.sigma_m - applied).max(0.0);
+            ssr += r * r;
+            expected_own += own;
+            redundancy += 1.0;
+        }
+        for (o, r) in kept.iter().zip(&sol.range_residuals_m) {
+            // d range / d [δθ, δt] at the solution, by central differences.
+            let mut j = nalgebra::RowVector6::zeros();
+            for k in 0..6 {
+                let mut d = nalgebra::Vector6::zeros();
+                d[k] = 1e-6;
+                let plus = predicted_range(&perturb(&sol.pose, &d), &o.origin, &o.direction);
+                let minus = predicted_range(&perturb(&sol.pose, &-d), &o.origin, &o.direction);
+                let (Some(p), Some(m)) = (plus, minus) else {
+                    return;
+                };
+                j[k] = (p - m) / 2e-6;
+            }
+            let var = o.sigma_m * o.sigma_m;
+            let h = ((j * sol.covariance * j.transpose())[(0, 0)] / var).clamp(0.0, 1.0);
+            ssr += r * r;
+            expected_own += (1.0 - h) * (var - applied).max(0.0);
+            redundancy += 1.0 - h;
+        }
+        let estimate = (ssr - expected_own) / redundancy;
+        if redundancy > 0.5 && estimate.is_finite() {
+            // A running mean over the first 1/a frames, then the exponential average.
+            self.range_model_frames += 1;
+            let a = a.max(1.0 / self.range_model_frames as f64);
+            self.range_model_var =
+                (self.range_model_var + a * (estimate - self.range_model_var)).max(0.0);
+            self.range_own_var += a * (expected_own / redundancy - self.range_own_var);
         }
     }
 
@@ -536,6 +650,111 @@ mod tests {
             out.push((t, hidden, e, err));
         }
         out
+    }
+
+    /// Corner σ of the bent-rig runs (px).
+    const CORNER_PX: f64 = 0.05;
+
+    /// A rig bent off the drawing the estimator is given (each sensor 3 mm off, its beam 1.5°
+    /// off the axis), exact ranges at 100 Hz, corners σ 0.05 px, 0–8 s at 20 Hz: the fused z
+    /// error per frame (m) and how many frames used every sensor. `bent = false`: the
+    /// estimator is given the true rig.
+    fn bent_rig_run(opts: FusionOptions, bent: bool) -> (Vec<f64>, usize) {
+        let cam = CameraModel::paper_default();
+        let drawn = rig();
+        let truth_rig: Vec<RigSensor> = drawn
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let a = 0.7 + 1.9 * i as f64;
+                let off = Vector3::new(a.cos(), a.sin(), 0.0);
+                let tilt = 1.5f64.to_radians();
+                RigSensor {
+                    position: s.position + 0.003 * off,
+                    direction: (Vector3::z() + tilt.tan() * Vector3::new(-a.sin(), a.cos(), 0.0))
+                        .normalize(),
+                }
+            })
+            .collect();
+        let given = if bent { &drawn } else { &truth_rig };
+        let geo = Geometry {
+            camera: &cam,
+            rig: given,
+            tag_size_m: TAG,
+        };
+        let mut f = Fusion::new(drawn.len(), opts);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut errors = Vec::new();
+        let mut full = 0;
+        for k in 0..800 {
+            let t = k as f64 * 0.01;
+            let p = truth(t);
+            let plane =
+                DeckPlane::from_point_normal(p.translation.vector, p.rotation * Vector3::z())
+                    .unwrap();
+            for (i, s) in truth_rig.iter().enumerate() {
+                f.push_range(i, t, plane.beam_range(&s.position, &s.direction));
+            }
+            if k % 5 != 0 {
+                continue;
+            }
+            let corners = tag_square(TAG).map(|q| {
+                let mut c = cam
+                    .project(&(p.rotation * q + p.translation.vector))
+                    .unwrap();
+                c.x += CORNER_PX * gauss(&mut rng);
+                c.y += CORNER_PX * gauss(&mut rng);
+                c
+            });
+            let det = TagDetection {
+                id: 0,
+                hamming: 0,
+                decision_margin: 50.0,
+                corners,
+                center: cam.project(&p.translation.vector).unwrap(),
+                homography: homography_from_corners(&corners).unwrap(),
+                footprint: None,
+                pad: None,
+            };
+            let e = f.step(t, &geo, Some(&det), None, &[], &[]);
+            full += usize::from(e.mode == FusedMode::Full);
+            errors.push(e.pose.map_or(f64::INFINITY, |q| {
+                (q.translation.vector.z - p.translation.vector.z).abs()
+            }));
+        }
+        (errors, full)
+    }
+
+    fn mean(v: &[f64]) -> f64 {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+
+    #[test]
+    fn a_rig_off_its_drawing_is_learned_as_range_model_error() {
+        let off = FusionOptions {
+            range_model_learn_rate: 0.0,
+            ..Default::default()
+        };
+        let (learning, learning_full) = bent_rig_run(FusionOptions::default(), true);
+        let (fixed, fixed_full) = bent_rig_run(off, true);
+        let frames = learning.len();
+        println!(
+            "bent rig: learning z MAE {:.3} mm, every sensor used in {learning_full}/{frames} \
+             frames; not learning {:.3} mm, {fixed_full}/{frames}",
+            mean(&learning) * 1e3,
+            mean(&fixed) * 1e3
+        );
+        // Exact ranges (σ micrometres) millimetres off the plane they should share: without
+        // the learned model error a sensor is dropped as an outlier in many frames …
+        assert!(fixed_full < frames * 3 / 4, "{fixed_full}/{frames}");
+        // … with it every sensor stays, and the pose is no worse for it.
+        assert!(learning_full > frames * 19 / 20, "{learning_full}/{frames}");
+        assert!(mean(&learning) < 1.1 * mean(&fixed));
+        // The rig as it is: nothing to learn, and the poses are those without learning.
+        let (right_on, _) = bent_rig_run(FusionOptions::default(), false);
+        let (right_off, _) = bent_rig_run(off, false);
+        assert_eq!(right_on, right_off);
+        assert!(mean(&right_on) < 0.2 * mean(&fixed), "{}", mean(&right_on));
     }
 
     #[test]

@@ -167,6 +167,42 @@ fn a_bent_rig_with_late_ranges_rendered_independently_is_calibrated_and_flown_wi
         "fused z {z:.3} mm, tilt {tilt:.3}° (bar 0.25 mm, 0.1°)"
     );
 
+    // The same flight without the calibration: the rig is bent off the drawing the estimator
+    // assumes, the ranges' own scatter is that of 1 mm steps, and they disagree with the deck
+    // plane by millimetres. Fused must learn that as range model error rather than follow the
+    // ranges or drop a different sensor each frame (before: z 0.87 mm, 5 × ATDA's, tilt worse
+    // than either method's).
+    crhf(&[
+        "replay",
+        flight.to_str().unwrap(),
+        "--out",
+        flight.join("poses-uncalibrated.csv").to_str().unwrap(),
+    ]);
+    let [c, a, f] = ["crhf", "atda", "fused"].map(|m| scored(&flight, "poses-uncalibrated.csv", m));
+    for k in 0..5 {
+        let of = |m: &crhf_runs::report::MethodAccuracy| {
+            if k < 3 {
+                m.mae_t[k]
+            } else {
+                m.mae_r[k - 3]
+            }
+        };
+        let best = of(&c).min(of(&a));
+        let unit = if k < 3 { 1e3 } else { 1f64.to_degrees() };
+        eprintln!(
+            "uncalibrated, {}: crhf {:.3} atda {:.3} fused {:.3} (mm or °)",
+            ["x", "y", "z", "roll", "pitch"][k],
+            of(&c) * unit,
+            of(&a) * unit,
+            of(&f) * unit
+        );
+        assert!(
+            of(&f) <= 1.25 * best,
+            "uncalibrated bent rig, axis {k}: fused {} against the better method's {best}",
+            of(&f)
+        );
+    }
+
     // The deck 0.33 m off the axis with ranges σ 5 mm: the touch points lie far from the tag,
     // the ranges say little about it, and fused must still be as good as the better method.
     let off = dir.path().join("off-axis");
