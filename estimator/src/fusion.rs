@@ -595,6 +595,33 @@ mod tests {
         (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * rng.gen::<f64>()).cos()
     }
 
+    /// The tag of pose `p` as the detector would report it, corners with noise σ `sigma_px`.
+    fn detection(
+        cam: &CameraModel,
+        p: &Pose,
+        sigma_px: f64,
+        rng: &mut rand::rngs::StdRng,
+    ) -> TagDetection {
+        let corners = tag_square(TAG).map(|q| {
+            let mut c = cam
+                .project(&(p.rotation * q + p.translation.vector))
+                .unwrap();
+            c.x += sigma_px * gauss(rng);
+            c.y += sigma_px * gauss(rng);
+            c
+        });
+        TagDetection {
+            id: 0,
+            hamming: 0,
+            decision_margin: 50.0,
+            corners,
+            center: cam.project(&p.translation.vector).unwrap(),
+            homography: homography_from_corners(&corners).unwrap(),
+            footprint: None,
+            pad: None,
+        }
+    }
+
     /// Run 0–5 s at 20 Hz with the tag hidden in [3, 4) s, ranges (σ 2 mm) throughout; for each
     /// frame: time, hidden, the output and its translation error against the truth (m).
     fn occlusion_run(opts: FusionOptions) -> Vec<(f64, bool, FusedEstimate, Option<f64>)> {
@@ -623,26 +650,7 @@ mod tests {
                 })
                 .collect();
             let hidden = (3.0..4.0).contains(&t);
-            let det = (!hidden).then(|| {
-                let corners = tag_square(TAG).map(|q| {
-                    let mut c = cam
-                        .project(&(p.rotation * q + p.translation.vector))
-                        .unwrap();
-                    c.x += 0.1 * gauss(&mut rng);
-                    c.y += 0.1 * gauss(&mut rng);
-                    c
-                });
-                TagDetection {
-                    id: 0,
-                    hamming: 0,
-                    decision_margin: 50.0,
-                    corners,
-                    center: cam.project(&p.translation.vector).unwrap(),
-                    homography: homography_from_corners(&corners).unwrap(),
-                    footprint: None,
-                    pad: None,
-                }
-            });
+            let det = (!hidden).then(|| detection(&cam, &p, 0.1, &mut rng));
             let e = f.step(t, &geo, det.as_ref(), None, &ranges, &[]);
             let err = e
                 .pose
@@ -698,24 +706,7 @@ mod tests {
             if k % 5 != 0 {
                 continue;
             }
-            let corners = tag_square(TAG).map(|q| {
-                let mut c = cam
-                    .project(&(p.rotation * q + p.translation.vector))
-                    .unwrap();
-                c.x += CORNER_PX * gauss(&mut rng);
-                c.y += CORNER_PX * gauss(&mut rng);
-                c
-            });
-            let det = TagDetection {
-                id: 0,
-                hamming: 0,
-                decision_margin: 50.0,
-                corners,
-                center: cam.project(&p.translation.vector).unwrap(),
-                homography: homography_from_corners(&corners).unwrap(),
-                footprint: None,
-                pad: None,
-            };
+            let det = detection(&cam, &p, CORNER_PX, &mut rng);
             let e = f.step(t, &geo, Some(&det), None, &[], &[]);
             full += usize::from(e.mode == FusedMode::Full);
             errors.push(e.pose.map_or(f64::INFINITY, |q| {

@@ -61,6 +61,15 @@ fn triples(json: &str, key: &str) -> Vec<[f64; 3]> {
         .collect()
 }
 
+/// MAE of axis `k` of x, y, z (m), roll, pitch (rad).
+fn axis_mae(m: &crhf_runs::report::MethodAccuracy, k: usize) -> f64 {
+    if k < 3 {
+        m.mae_t[k]
+    } else {
+        m.mae_r[k - 3]
+    }
+}
+
 const BENT_LATE: [&str; 8] = [
     "--shift-mm",
     "3",
@@ -180,13 +189,7 @@ fn a_bent_rig_with_late_ranges_rendered_independently_is_calibrated_and_flown_wi
     ]);
     let [c, a, f] = ["crhf", "atda", "fused"].map(|m| scored(&flight, "poses-uncalibrated.csv", m));
     for k in 0..5 {
-        let of = |m: &crhf_runs::report::MethodAccuracy| {
-            if k < 3 {
-                m.mae_t[k]
-            } else {
-                m.mae_r[k - 3]
-            }
-        };
+        let of = |m: &crhf_runs::report::MethodAccuracy| axis_mae(m, k);
         let best = of(&c).min(of(&a));
         let unit = if k < 3 { 1e3 } else { 1f64.to_degrees() };
         eprintln!(
@@ -224,13 +227,7 @@ fn a_bent_rig_with_late_ranges_rendered_independently_is_calibrated_and_flown_wi
     let [c, a, f] = ["crhf", "atda", "fused"].map(|m| scored(&off, "poses.csv", m));
     let axes = ["x", "y", "z", "roll", "pitch"];
     for (k, axis) in axes.iter().enumerate() {
-        let of = |m: &crhf_runs::report::MethodAccuracy| {
-            if k < 3 {
-                m.mae_t[k]
-            } else {
-                m.mae_r[k - 3]
-            }
-        };
+        let of = |m: &crhf_runs::report::MethodAccuracy| axis_mae(m, k);
         let best = of(&c).min(of(&a));
         assert!(
             of(&f) <= 1.05 * best,
