@@ -24,8 +24,8 @@ use crate::camera::CameraModel;
 use crate::crhf::RigSensor;
 use crate::ippe::tag_pose_candidates;
 use crate::joint::{
-    perturb, predicted_range, solve_joint, JointOptions, JointProblem, JointSolution,
-    RangeObservation, StartKind,
+    predicted_range, solve_joint, JointOptions, JointProblem, JointSolution, RangeObservation,
+    StartKind,
 };
 use crate::pose::Pose;
 use crate::pose_filter::{PoseFilter, PoseFilterOptions, UpdateOutcome};
@@ -294,9 +294,10 @@ impl Fusion {
                 }
             }
         }
+        let model_var = self.range_model_applied();
         for o in &mut obs {
             o.range_m -= bias_m.get(o.sensor).copied().unwrap_or(0.0);
-            o.sigma_m = (o.sigma_m * o.sigma_m + self.range_model_applied()).sqrt();
+            o.sigma_m = (o.sigma_m * o.sigma_m + model_var).sqrt();
         }
         obs.retain(|o| o.range_m.is_finite() && o.range_m > 0.0);
         obs
@@ -455,9 +456,9 @@ impl Fusion {
     /// about the solution beyond their own σ is the rig's model error (a beam tilted or moved
     /// off where the rig says, uncalibrated: millimetres on a tilting deck where the scatter in
     /// time is micrometres), shared by every range. Variance-component estimation: each
-    /// residual's expected square is its redundancy (1 − leverage) × its σ², so the frame's
-    /// estimate is (Σ r² − Σ (1 − h) σ_own²) / Σ (1 − h); a plain n − 3 count of the degrees
-    /// of freedom fed back on itself (looser ranges, the corners' tilt noise in the residuals,
+    /// residual's expected square is its redundancy (1 − its leverage in the solve) × its σ²,
+    /// so the frame's estimate is (Σ r² − Σ (1 − h) σ_own²) / Σ (1 − h); a plain n − 3 count
+    /// of the degrees of freedom fed back on itself (looser ranges, the corners' tilt noise in the residuals,
     /// looser still) until a 3 m solve flipped.
     fn learn_range_model(&mut self, ranges: &[RangeObservation], sol: &JointSolution) {
         let a = self.opts.range_model_learn_rate.clamp(0.0, 1.0);
@@ -465,7 +466,11 @@ impl Fusion {
             .iter()
             .filter(|o| !sol.rejected_sensors.contains(&o.sensor))
             .collect();
-        if a == 0.0 || ranges.len() < 4 || kept.len() != sol.range_residuals_m.len() {
+        if a == 0.0
+            || ranges.len() < 4
+            || kept.len() != sol.range_residuals_m.len()
+            || kept.len() != sol.range_leverages.len()
+        {
             return;
         }
         let applied = self.range_model_applied();
@@ -489,21 +494,13 @@ impl Fusion {
             expected_own += own;
             redundancy += 1.0;
         }
-        for (o, r) in kept.iter().zip(&sol.range_residuals_m) {
-            // d range / d [δθ, δt] at the solution, by central differences.
-            let mut j = nalgebra::RowVector6::zeros();
-            for k in 0..6 {
-                let mut d = nalgebra::Vector6::zeros();
-                d[k] = 1e-6;
-                let plus = predicted_range(&perturb(&sol.pose, &d), &o.origin, &o.direction);
-                let minus = predicted_range(&perturb(&sol.pose, &-d), &o.origin, &o.direction);
-                let (Some(p), Some(m)) = (plus, minus) else {
-                    return;
-                };
-                j[k] = (p - m) / 2e-6;
-            }
+        for ((o, r), h) in kept
+            .iter()
+            .zip(&sol.range_residuals_m)
+            .zip(&sol.range_leverages)
+        {
             let var = o.sigma_m * o.sigma_m;
-            let h = ((j * sol.covariance * j.transpose())[(0, 0)] / var).clamp(0.0, 1.0);
+            let h = h.clamp(0.0, 1.0);
             ssr += r * r;
             expected_own += (1.0 - h) * (var - applied).max(0.0);
             redundancy += 1.0 - h;

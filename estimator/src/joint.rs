@@ -148,6 +148,9 @@ pub struct JointSolution {
     pub corner_dof: f64,
     /// Per range observation: residual `measured − predicted` (m).
     pub range_residuals_m: Vec<f64>,
+    /// Per range observation: its leverage `J_iᵀ·A⁻¹·J_i` (whitened, without the Huber weight),
+    /// the share of it the fit absorbs; its residual's expected square is (1 − h)·σ².
+    pub range_leverages: Vec<f64>,
     /// RMS corner reprojection error (px).
     pub corner_rms_px: f64,
     /// LM iterations used.
@@ -406,6 +409,10 @@ fn solve_joint_once(
         .zip(&e.r[e.nc..])
         .map(|(o, r)| -r * o.sigma_m)
         .collect();
+    let range_leverages = j[e.nc..]
+        .iter()
+        .map(|ji| (ji.transpose() * cov * ji)[0])
+        .collect();
     Some(JointSolution {
         pose,
         covariance: cov,
@@ -415,6 +422,7 @@ fn solve_joint_once(
         corner_ssr_px2: ssr_c,
         corner_dof: (e.nc as f64 - lev_c).max(0.0),
         range_residuals_m,
+        range_leverages,
         corner_rms_px: if e.nc > 0 {
             (ssr_c / (e.nc as f64 / 2.0)).sqrt()
         } else {
