@@ -305,25 +305,24 @@ pub fn calibrate_run(run: &Path, opts: &CalibrationOptions) -> anyhow::Result<Ca
     // Views that stop short of the image's corners leave k3 free to bend the radial map back
     // before them (OpenCV writes such a lens; camera.toml refuses it, CameraModel::validate):
     // fit again with k3 = 0, which holds over the whole image, and say so.
-    if !opts.fix_k3 {
-        if let Err(folded) = calibration.camera.validate() {
-            if folded.field == "distortion" {
-                let refit_opts = CalibrationOptions {
-                    fix_k3: true,
-                    ..*opts
-                };
-                // A refit that fails keeps the first fit, whose write then names the fold.
-                let refit = calibrate(&object, &corners, width, height, &refit_opts);
-                if let Some(refit) = refit.ok().filter(|r| r.camera.validate().is_ok()) {
-                    k3_refit = Some(K3Refit {
-                        reason: folded.msg,
-                        full: calibration.camera,
-                        full_rms_px: calibration.rms_px,
-                    });
-                    calibration = refit;
-                }
+    // A refit that fails keeps the first fit, whose write then names the fold.
+    match calibration.camera.validate() {
+        Err(folded) if !opts.fix_k3 && folded.field == "distortion" => {
+            let refit_opts = CalibrationOptions {
+                fix_k3: true,
+                ..*opts
+            };
+            let refit = calibrate(&object, &corners, width, height, &refit_opts);
+            if let Some(refit) = refit.ok().filter(|r| r.camera.validate().is_ok()) {
+                k3_refit = Some(K3Refit {
+                    reason: folded.msg,
+                    full: calibration.camera,
+                    full_rms_px: calibration.rms_px,
+                });
+                calibration = refit;
             }
         }
+        _ => {}
     }
     Ok(CameraCalibOutcome {
         calibration,
