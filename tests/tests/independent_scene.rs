@@ -61,12 +61,33 @@ fn triples(json: &str, key: &str) -> Vec<[f64; 3]> {
         .collect()
 }
 
-/// MAE of axis `k` of x, y, z (m), roll, pitch (rad).
-fn axis_mae(m: &crhf_runs::report::MethodAccuracy, k: usize) -> f64 {
-    if k < 3 {
-        m.mae_t[k]
-    } else {
-        m.mae_r[k - 3]
+/// Fused's MAE on each of x, y, z, roll and pitch within `factor` × the better of CRHF's and
+/// ATDA's, scored from `poses` of `run` (each axis printed; `what` names the scene).
+fn fused_within_best(run: &Path, poses: &str, factor: f64, what: &str) {
+    let [c, a, f] = ["crhf", "atda", "fused"].map(|m| scored(run, poses, m));
+    for (k, axis) in ["x", "y", "z", "roll", "pitch"].iter().enumerate() {
+        let of = |m: &crhf_runs::report::MethodAccuracy| {
+            if k < 3 {
+                m.mae_t[k]
+            } else {
+                m.mae_r[k - 3]
+            }
+        };
+        let best = of(&c).min(of(&a));
+        let unit = if k < 3 { 1e3 } else { 1f64.to_degrees() };
+        eprintln!(
+            "{what}, {axis}: crhf {:.3} atda {:.3} fused {:.3} (mm or °)",
+            of(&c) * unit,
+            of(&a) * unit,
+            of(&f) * unit
+        );
+        assert!(
+            of(&f) <= factor * best,
+            "{what}, {axis}: fused MAE {:.3e} > {factor} × the better of crhf {:.3e} and atda {:.3e}",
+            of(&f),
+            of(&c),
+            of(&a)
+        );
     }
 }
 
@@ -187,24 +208,12 @@ fn a_bent_rig_with_late_ranges_rendered_independently_is_calibrated_and_flown_wi
         "--out",
         flight.join("poses-uncalibrated.csv").to_str().unwrap(),
     ]);
-    let [c, a, f] = ["crhf", "atda", "fused"].map(|m| scored(&flight, "poses-uncalibrated.csv", m));
-    for k in 0..5 {
-        let of = |m: &crhf_runs::report::MethodAccuracy| axis_mae(m, k);
-        let best = of(&c).min(of(&a));
-        let unit = if k < 3 { 1e3 } else { 1f64.to_degrees() };
-        eprintln!(
-            "uncalibrated, {}: crhf {:.3} atda {:.3} fused {:.3} (mm or °)",
-            ["x", "y", "z", "roll", "pitch"][k],
-            of(&c) * unit,
-            of(&a) * unit,
-            of(&f) * unit
-        );
-        assert!(
-            of(&f) <= 1.25 * best,
-            "uncalibrated bent rig, axis {k}: fused {} against the better method's {best}",
-            of(&f)
-        );
-    }
+    fused_within_best(
+        &flight,
+        "poses-uncalibrated.csv",
+        1.25,
+        "uncalibrated bent rig",
+    );
 
     // The deck 0.33 m off the axis with ranges σ 5 mm: the touch points lie far from the tag,
     // the ranges say little about it, and fused must still be as good as the better method.
@@ -224,17 +233,5 @@ fn a_bent_rig_with_late_ranges_rendered_independently_is_calibrated_and_flown_wi
         "--calib",
         cal.join("calib.toml").to_str().unwrap(),
     ]);
-    let [c, a, f] = ["crhf", "atda", "fused"].map(|m| scored(&off, "poses.csv", m));
-    let axes = ["x", "y", "z", "roll", "pitch"];
-    for (k, axis) in axes.iter().enumerate() {
-        let of = |m: &crhf_runs::report::MethodAccuracy| axis_mae(m, k);
-        let best = of(&c).min(of(&a));
-        assert!(
-            of(&f) <= 1.05 * best,
-            "off axis, {axis}: fused MAE {:.3e} > 1.05 × the better of crhf {:.3e} and atda {:.3e}",
-            of(&f),
-            of(&c),
-            of(&a)
-        );
-    }
+    fused_within_best(&off, "poses.csv", 1.05, "off axis");
 }
