@@ -322,19 +322,14 @@ fn udacity_run(dir: &Path, drop: &[u64]) -> PathBuf {
     require_python("real chessboard photographs vs OpenCV", "cv2, numpy");
     let run = dir.join("udacity");
     let list: Vec<String> = drop.iter().map(|f| f.to_string()).collect();
-    let out = Command::new(python())
-        .arg(peer_script("opencv_chessboard_real.py"))
-        .arg(fixture("udacity"))
-        .arg("--make-run")
-        .arg(&run)
-        .args(["--drop", &list.join(",")])
-        .output()
-        .expect("run the OpenCV peer");
-    assert!(
-        out.status.success(),
-        "making the Udacity run: {} {}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+    peer(
+        &fixture("udacity"),
+        &[
+            "--make-run",
+            run.to_str().unwrap(),
+            "--drop",
+            &list.join(","),
+        ],
     );
     run
 }
