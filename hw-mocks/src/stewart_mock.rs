@@ -15,6 +15,10 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+/// How often the legs' actual lengths are told to the shared world (the renderer's and the ToF
+/// mocks' deck), independent of the feedback rate.
+const WORLD_PERIOD: Duration = Duration::from_millis(2);
+
 /// Settings of the simulated controller.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StewartMockConfig {
@@ -432,6 +436,7 @@ impl Controller {
         let noise = Normal::new(0.0, self.cfg.noise_mm.max(0.0)).ok();
         let fb_period = Duration::from_secs_f64(1.0 / self.cfg.feedback_hz);
         let mut next_fb = Instant::now();
+        let mut next_world = Instant::now();
         let mut last = Instant::now();
         let mut input: Vec<u8> = Vec::new();
         let mut frozen_until: Option<Instant> = None;
@@ -454,6 +459,16 @@ impl Controller {
             last = now;
             // The legs keep moving while the firmware's serial task is frozen.
             self.step(dt);
+            // The world sees the legs where they are, every couple of ms whatever the
+            // feedback does (a renderer or a ToF asking for "now" need not wait for a report).
+            if now >= next_world {
+                next_world = now + WORLD_PERIOD;
+                self.world.platform_legs(
+                    self.clock.now_s(),
+                    self.target.map(|l| l / 1000.0),
+                    self.actual.map(|l| l / 1000.0),
+                );
+            }
             if frozen {
                 let mut discard = Vec::new();
                 let _ = pty.read_available(&mut discard);
@@ -498,11 +513,6 @@ impl Controller {
                     body.push(',');
                     body.push_str(self.state.word());
                     self.send(&mut tx, &body);
-                    self.world.platform_legs(
-                        self.clock.now_s(),
-                        self.target.map(|l| l / 1000.0),
-                        self.actual.map(|l| l / 1000.0),
-                    );
                     let at_us = self.started.elapsed().as_micros() as u64;
                     let mut st = self.stats();
                     st.feedback_sent += 1;

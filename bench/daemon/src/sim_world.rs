@@ -42,16 +42,16 @@ impl PlatformTrack {
             return;
         }
         h.push_back((t_s, pose));
-        while h.len() > 512 {
+        while h.len() > 2048 {
             h.pop_front();
         }
     }
 
     /// The pose at `t_s`: linear between the reports around it; past the newest, carried on at
-    /// the last two reports' rate for up to [`EXTRAPOLATE_S`] (the reports come every 10 ms: a
-    /// frame or a reading asked for "now" would otherwise show the platform up to a report
-    /// period ago — a lag the camera and the ToF mocks need not share); held beyond that and
-    /// before the first.
+    /// the last two reports' rate for up to [`EXTRAPOLATE_S`] (the Stewart mock reports every
+    /// 2 ms; a frame rendered ahead of its exposure's end, or a reading asked for "now", would
+    /// otherwise show the platform up to a report period ago — a lag the camera and the ToF mocks
+    /// need not share); held beyond that and before the first.
     pub fn at(&self, t_s: f64) -> Pose6 {
         let h = self.hist.lock().unwrap_or_else(|p| p.into_inner());
         let i = h.partition_point(|r| r.0 <= t_s);
