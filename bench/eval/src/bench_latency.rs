@@ -6,6 +6,8 @@
 //! `latency lookahead p99 <A> ms causal p99 <B> ms detection p99 <C> ms`. No paper equations.
 
 use anyhow::Context;
+use crhf_calibration::calibrate_camera::calibrate_synthetic;
+use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
 use crhf_daemon::mock_bench::{fly_live_with, MockBenchArgs};
 use crhf_daemon::pipeline::DaemonReport;
 use crhf_estimator::align::Alignment;
@@ -28,6 +30,15 @@ pub struct LatencyArgs {
     /// Image size WxH (default the paper's 512x512).
     #[arg(long)]
     pub size: Option<String>,
+    /// The bench flown: `ideal` (the default: an instant exposure, ranges stamped when
+    /// measured) or `realistic` (`crhf sim`'s: an 8 ms exposure, late ranges, a rig off its
+    /// drawing, intrinsics from calibration).
+    #[arg(long, default_value = "ideal", value_parser = ["ideal", "realistic"])]
+    pub bench: String,
+    /// The synthetic camera's exposure (ms; default the bench's, 0 or 8): a frame exists half an
+    /// exposure after its capture (mid-exposure) time, before any pipeline can start on it.
+    #[arg(long)]
+    pub exposure_ms: Option<f64>,
     /// Detector mode of both flights.
     #[arg(long, default_value = "roi")]
     pub detector: DetectorMode,
@@ -63,6 +74,8 @@ fn mock_args(a: &LatencyArgs) -> anyhow::Result<MockBenchArgs> {
         "0".into(),
         "--status-every".into(),
         "0".into(),
+        "--bench".into(),
+        a.bench.clone(),
     ];
     if let Some(s) = &a.size {
         argv.extend([
@@ -71,6 +84,9 @@ fn mock_args(a: &LatencyArgs) -> anyhow::Result<MockBenchArgs> {
             "--deck".into(),
             "cluttered".into(),
         ]);
+    }
+    if let Some(e) = a.exposure_ms {
+        argv.extend(["--exposure-ms".into(), format!("{e}")]);
     }
     use clap::Parser;
     Ok(Cli::try_parse_from(argv)?.sim)
@@ -112,13 +128,32 @@ pub fn measure(a: &LatencyArgs, out: &Path) -> anyhow::Result<[Flight; 2]> {
     if cal_dir.exists() {
         std::fs::remove_dir_all(&cal_dir)?;
     }
+    // The intrinsics as `crhf sim` has them: through a camera calibration on the realistic
+    // bench, the simulator's own on the ideal one.
+    let camera = if sim.scene.realistic() {
+        eprintln!("latency [0/3]: camera calibration (20 synthetic chessboard views)");
+        let lens = sim.scene.world_config()?.camera;
+        let dir = out.join("camera_calibration");
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir)?;
+        }
+        Some(calibrate_synthetic(&dir, lens, sim.scene.seed)?.0)
+    } else {
+        None
+    };
     eprintln!("latency [1/3]: ToF calibration (synthetic rise over the four pads)");
     // Stepped on the realistic bench, as `crhf sim` calibrates, so the tables carry no lag.
     let rise = RisingCamera {
         steps: sim.scene.calibration_steps(),
         ..RisingCamera::default()
     };
-    let calib_path = crhf_calibration::calibrate_tof::synthetic(&cal_dir, &sim.scene, rise)?;
+    crhf_runs::synth::tof_calibration(&cal_dir, &sim.scene, rise)?;
+    let calib_path = cal_dir.join("calib.toml");
+    calibrate(&TofCalibArgs {
+        camera,
+        ..TofCalibArgs::for_run(&cal_dir)
+    })?
+    .save(&calib_path)?;
     eprintln!(
         "latency [2/3]: {} s at {} Hz in real time, look-ahead alignment",
         a.duration, a.rate
@@ -139,6 +174,15 @@ pub fn measure(a: &LatencyArgs, out: &Path) -> anyhow::Result<[Flight; 2]> {
         a.detector,
     )?;
     Ok([look, causal])
+}
+
+/// The exposure the flights are rendered with (ms).
+fn exposure_ms(a: &LatencyArgs) -> f64 {
+    a.exposure_ms.unwrap_or(if a.bench == "realistic" {
+        crhf_runs::synth::REALISTIC_EXPOSURE_MS
+    } else {
+        0.0
+    })
 }
 
 fn ms(v: Option<(f64, f64, f64)>, k: usize) -> f64 {
@@ -186,8 +230,17 @@ pub fn run(a: LatencyArgs) -> anyhow::Result<()> {
         );
     }
     let det_p99 = ms(causal.report.detection_s, 1).max(ms(look.report.detection_s, 1));
-    // What the pipeline adds after the camera hands a frame over (the synthetic camera renders
-    // each frame after its capture time, as a real one reads it out after its exposure).
+    // The camera's part: a frame exists once its exposure has ended, half an exposure after its
+    // capture (mid-exposure) time; the synthetic sensor hands it over then (it reads out at once).
+    println!(
+        "camera delivery (capture → arrival): lookahead p50 {:.1} ms p99 {:.1} ms causal p50 {:.1} ms p99 {:.1} ms (exposure {:.1} ms: its half comes before any pipeline)",
+        ms(look.report.delivery_s, 0),
+        ms(look.report.delivery_s, 1),
+        ms(causal.report.delivery_s, 0),
+        ms(causal.report.delivery_s, 1),
+        exposure_ms(&a),
+    );
+    // What the pipeline adds after the camera hands a frame over.
     println!(
         "from frame arrival: lookahead p99 {:.1} ms causal p99 {:.1} ms (causal − detection p99 {:+.1} ms; target ≤ +3 ms)",
         ms(look.report.arrival_latency_s, 1),

@@ -47,7 +47,7 @@ pub(super) fn spawn(
                         }
                         errors_in_row = 0;
                         stats.captured.fetch_add(1, Ordering::Relaxed);
-                        stats.arrived(n, clock.now_s());
+                        stats.arrived(n, clock.now_s(), f.t_s);
                         latest.put((n, f));
                         n += 1;
                     }

@@ -143,6 +143,8 @@ pub struct DaemonReport {
     pub latency_s: Option<(f64, f64, f64)>,
     /// Frame arrival (handed over by the camera) → on the wire (s): p50, p99, max.
     pub arrival_latency_s: Option<(f64, f64, f64)>,
+    /// Capture → frame arrival (s; the camera's exposure end and readout): p50, p99, max.
+    pub delivery_s: Option<(f64, f64, f64)>,
     /// Mean estimator time per frame (s), detection included.
     pub mean_estimate_s: f64,
     /// Detection time per frame (s): p50, p99, max.
@@ -385,6 +387,7 @@ fn report(end: Ending<'_>) -> DaemonReport {
         max_sent_age_s: *lock(&stats.max_sent_age),
         latency_s: lock(&stats.latencies).percentiles(),
         arrival_latency_s: lock(&stats.arrival_latencies).percentiles(),
+        delivery_s: lock(&stats.delivery_latencies).percentiles(),
         detection_s: lock(&stats.detect_times).percentiles(),
         solve_s: lock(&stats.solve_times).percentiles(),
         mean_estimate_s: stats.est_ns.load(Ordering::Relaxed) as f64 * 1e-9 / est_n.max(1) as f64,
@@ -440,10 +443,14 @@ impl std::fmt::Display for DaemonReport {
                 mx * 1e3
             )?;
         }
-        if let Some((p50, p99, _)) = self.arrival_latency_s {
+        if let (Some((d50, d99, _)), Some((p50, p99, _))) =
+            (self.delivery_s, self.arrival_latency_s)
+        {
             write!(
                 f,
-                " (frame arrival → wire p50 {:.1} ms, p99 {:.1} ms)",
+                " (camera delivery p50 {:.1} ms, p99 {:.1} ms; frame arrival → wire p50 {:.1} ms, p99 {:.1} ms)",
+                d50 * 1e3,
+                d99 * 1e3,
                 p50 * 1e3,
                 p99 * 1e3
             )?;

@@ -31,6 +31,8 @@ pub(super) struct Stats {
     /// Frame arrival (the source handed it over) → on the wire: what the pipeline itself adds
     /// after the camera (a camera delivers a frame after its exposure and readout).
     pub(super) arrival_latencies: Mutex<LatencyHistogram>,
+    /// Capture (the frame's stamp) → arrival: the camera's own delivery, before the pipeline.
+    pub(super) delivery_latencies: Mutex<LatencyHistogram>,
     /// When each recent frame arrived (frame number → run-clock s), for `arrival_latencies`.
     pub(super) arrivals: Mutex<std::collections::BTreeMap<u64, f64>>,
     /// Detection time per frame (the detect stage, luma extraction included).
@@ -69,8 +71,10 @@ impl Stats {
         g.holding()
     }
 
-    /// Frame `n` arrived at `t_s` (frames older than 256 before it are forgotten).
-    pub(super) fn arrived(&self, n: u64, t_s: f64) {
+    /// Frame `n`, captured at `capture_s`, arrived at `t_s` (frames older than 256 before it are
+    /// forgotten).
+    pub(super) fn arrived(&self, n: u64, t_s: f64, capture_s: f64) {
+        lock(&self.delivery_latencies).add(t_s - capture_s);
         let mut a = lock(&self.arrivals);
         a.insert(n, t_s);
         while a.first_key_value().is_some_and(|(k, _)| *k + 256 < n) {
