@@ -606,4 +606,37 @@ mod tests {
         assert!((c.actual[0] - 489.0).abs() < 1e-9, "{}", c.actual[0]);
         assert_eq!(c.state, MockState::Moving);
     }
+
+    /// Counts the leg reports the world hears.
+    #[derive(Default)]
+    struct Counting(std::sync::atomic::AtomicU64);
+
+    impl MockWorld for Counting {
+        fn tof_range_m(&self, _sensor: u8, _t_s: f64) -> Option<f64> {
+            None
+        }
+        fn platform_legs(&self, _t_s: f64, _commanded_m: [f64; 6], _actual_m: [f64; 6]) {
+            self.0.fetch_add(1, Ordering::SeqCst);
+        }
+    }
+
+    #[test]
+    fn the_world_hears_the_legs_while_feedback_is_muted() {
+        let world = Arc::new(Counting::default());
+        let cfg = StewartMockConfig::new([480.0; 6], 400.0, 560.0);
+        let mock = StewartMock::spawn(cfg, world.clone(), MonotonicClock::new()).unwrap();
+        mock.inject(StewartFault::MuteFeedback(Duration::from_secs(5)));
+        std::thread::sleep(Duration::from_millis(50));
+        let (fb0, heard0) = (mock.stats().feedback_sent, world.0.load(Ordering::SeqCst));
+        std::thread::sleep(Duration::from_millis(300));
+        let (fb1, heard1) = (mock.stats().feedback_sent, world.0.load(Ordering::SeqCst));
+        // No feedback goes out while muted, yet the world keeps hearing where the legs are
+        // (every 2 ms: some 150 times in 300 ms, far more than 100 Hz feedback would give).
+        assert_eq!(fb1, fb0, "feedback while muted");
+        assert!(
+            heard1 - heard0 > 40,
+            "the world heard the legs {} times",
+            heard1 - heard0
+        );
+    }
 }
