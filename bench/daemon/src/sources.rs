@@ -24,7 +24,7 @@ pub struct SyntheticSource {
 }
 
 /// The longest lead a render is given before its frame's exposure ends (s): the platform track
-/// carries the motion past its newest report (every 10 ms) for `sim_world::EXTRAPOLATE_S` (20 ms).
+/// carries the motion past its newest report (every 2 ms) for `sim_world::EXTRAPOLATE_S` (20 ms).
 pub const MAX_RENDER_LEAD_S: f64 = 0.008;
 /// Render times remembered for the lead.
 const RENDER_HISTORY: usize = 32;
