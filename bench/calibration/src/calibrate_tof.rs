@@ -488,9 +488,24 @@ pub fn synthetic(
     scene: &crhf_runs::synth::SceneArgs,
     rise: crhf_hw_mocks::world::RisingCamera,
 ) -> anyhow::Result<PathBuf> {
+    synthetic_with_camera(dir, scene, rise, None)
+}
+
+/// [`synthetic`], calibrated with the intrinsics of `camera` (a camera.toml) where given, else
+/// run.toml's.
+pub fn synthetic_with_camera(
+    dir: &Path,
+    scene: &crhf_runs::synth::SceneArgs,
+    rise: crhf_hw_mocks::world::RisingCamera,
+    camera: Option<PathBuf>,
+) -> anyhow::Result<PathBuf> {
     crhf_runs::synth::tof_calibration(dir, scene, rise)?;
     let out = dir.join("calib.toml");
-    calibrate(&TofCalibArgs::for_run(dir))?.save(&out)?;
+    calibrate(&TofCalibArgs {
+        camera,
+        ..TofCalibArgs::for_run(dir)
+    })?
+    .save(&out)?;
     Ok(out)
 }
 

@@ -7,7 +7,7 @@
 
 use anyhow::Context;
 use crhf_calibration::calibrate_camera::calibrate_synthetic;
-use crhf_calibration::calibrate_tof::{calibrate, TofCalibArgs};
+use crhf_calibration::calibrate_tof::synthetic_with_camera;
 use crhf_daemon::mock_bench::{fly_live_with, MockBenchArgs};
 use crhf_daemon::pipeline::DaemonReport;
 use crhf_estimator::align::Alignment;
@@ -147,13 +147,7 @@ pub fn measure(a: &LatencyArgs, out: &Path) -> anyhow::Result<[Flight; 2]> {
         steps: sim.scene.calibration_steps(),
         ..RisingCamera::default()
     };
-    crhf_runs::synth::tof_calibration(&cal_dir, &sim.scene, rise)?;
-    let calib_path = cal_dir.join("calib.toml");
-    calibrate(&TofCalibArgs {
-        camera,
-        ..TofCalibArgs::for_run(&cal_dir)
-    })?
-    .save(&calib_path)?;
+    let calib_path = synthetic_with_camera(&cal_dir, &sim.scene, rise, camera)?;
     eprintln!(
         "latency [2/3]: {} s at {} Hz in real time, look-ahead alignment",
         a.duration, a.rate
@@ -174,15 +168,6 @@ pub fn measure(a: &LatencyArgs, out: &Path) -> anyhow::Result<[Flight; 2]> {
         a.detector,
     )?;
     Ok([look, causal])
-}
-
-/// The exposure the flights are rendered with (ms).
-fn exposure_ms(a: &LatencyArgs) -> f64 {
-    a.exposure_ms.unwrap_or(if a.bench == "realistic" {
-        crhf_runs::synth::REALISTIC_EXPOSURE_MS
-    } else {
-        0.0
-    })
 }
 
 fn ms(v: Option<(f64, f64, f64)>, k: usize) -> f64 {
@@ -238,7 +223,7 @@ pub fn run(a: LatencyArgs) -> anyhow::Result<()> {
         ms(look.report.delivery_s, 1),
         ms(causal.report.delivery_s, 0),
         ms(causal.report.delivery_s, 1),
-        exposure_ms(&a),
+        mock_args(&a)?.scene.world_config()?.render.exposure_s * 1e3,
     );
     // What the pipeline adds after the camera hands a frame over.
     println!(
