@@ -592,6 +592,11 @@ mod tests {
         (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * rng.gen::<f64>()).cos()
     }
 
+    /// The deck plane of tag pose `p` (its z axis the normal).
+    fn deck_plane(p: &Pose) -> DeckPlane {
+        DeckPlane::from_point_normal(p.translation.vector, p.rotation * Vector3::z()).unwrap()
+    }
+
     /// The tag of pose `p` as the detector would report it, corners with noise σ `sigma_px`.
     fn detection(
         cam: &CameraModel,
@@ -635,9 +640,7 @@ mod tests {
         for k in 0..100 {
             let t = k as f64 * 0.05;
             let p = truth(t);
-            let plane =
-                DeckPlane::from_point_normal(p.translation.vector, p.rotation * Vector3::z())
-                    .unwrap();
+            let plane = deck_plane(&p);
             let ranges: Vec<Option<f64>> = rig
                 .iter()
                 .map(|s| {
@@ -694,9 +697,7 @@ mod tests {
         for k in 0..800 {
             let t = k as f64 * 0.01;
             let p = truth(t);
-            let plane =
-                DeckPlane::from_point_normal(p.translation.vector, p.rotation * Vector3::z())
-                    .unwrap();
+            let plane = deck_plane(&p);
             for (i, s) in truth_rig.iter().enumerate() {
                 f.push_range(i, t, plane.beam_range(&s.position, &s.direction));
             }
